@@ -1,0 +1,1 @@
+"""roughlog drivers: the hardware edge (ADC over CAN or serial, GPS NMEA)."""

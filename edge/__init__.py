@@ -1,0 +1,4 @@
+"""roughlog edge: everything that runs on the vehicle.
+
+Data flow: drivers -> timeline -> segments -> sections -> storage -> upload.
+"""

@@ -1,0 +1,1 @@
+"""One module per `roughlog` sub-command (see edge/cli.py)."""

@@ -1,0 +1,1 @@
+"""roughlog hardware-in-the-loop harness."""

@@ -1,0 +1,2 @@
+"""roughlog simulator: roughness profiles, the moving-element vehicle-track model,
+speed profiles, GPS synthesis and scenario files."""
