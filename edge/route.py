@@ -13,7 +13,7 @@ Geometry: vertices and fixes are placed on the ellipsoid surface (height 0) in
 Earth-centred Earth-fixed (ECEF) coordinates, and each route segment is the
 straight chord between two consecutive vertices. Segment lengths are chord lengths;
 the chord of an arc of length L on a sphere of radius R is shorter by L³/(24 R²),
-1.6e-6 m for a 1 km segment, so the chainage agrees with the geodesic distance
+1.0e-6 m for a 1 km segment, so the chainage agrees with the geodesic distance
 along the vertices (tested against the closed-form meridian and parallel arcs).
 Fix heights are ignored on purpose: GPS height is noisy and the route is 2-D.
 
