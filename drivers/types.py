@@ -168,7 +168,9 @@ class DriverCounters:
     """What a decoder/reader saw, by kind. Every frame offered to a decoder is
     counted exactly once in `frames_in` and once in exactly one of
     `frames_ok`, `frames_duplicated`, `frames_late`, `unknown_id`,
-    `bad_length`, `crc_errors`, `config_frames`, `bad_config`, so that
+    `bad_length`, `crc_errors`, `config_frames`, `bad_config`,
+    `frames_unconfigured` (sample frames before the ADC's configuration is
+    known), so that
     ``frames_in == sum of those`` (checked by `consistent()`).
 
     frames_lost / samples_lost count frames/samples that never arrived (gaps in
@@ -187,6 +189,8 @@ class DriverCounters:
     crc_errors: int = 0
     config_frames: int = 0
     bad_config: int = 0
+    frames_unconfigured: int = 0
+    config_changes: int = 0
     samples_ok: int = 0
     samples_lost: int = 0
     resyncs: int = 0
@@ -199,7 +203,8 @@ class DriverCounters:
     restarts: int = 0
 
     _DISPOSITIONS = ("frames_ok", "frames_duplicated", "frames_late", "unknown_id",
-                     "bad_length", "crc_errors", "config_frames", "bad_config")
+                     "bad_length", "crc_errors", "config_frames", "bad_config",
+                     "frames_unconfigured")
 
     def consistent(self) -> bool:
         """True when every frame offered is accounted for exactly once."""
