@@ -1,0 +1,333 @@
+"""Test helpers for the upload tests: a real nginx dav server, a test CA, a network
+namespace with a veth link, and a fake server that corrupts what it returns.
+
+Everything listens on 127.0.0.1 or inside a namespace the test creates; nothing
+goes off this machine. Used by tests/test_upload_*.py and bench/upload.py.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import http.server
+import os
+import signal
+import socket
+import subprocess
+import threading
+import time
+from pathlib import Path
+
+NGINX_CONF = """\
+daemon off;
+master_process on;
+worker_processes 1;
+user root;
+pid {prefix}/nginx.pid;
+error_log {prefix}/error.log warn;
+events {{ worker_connections 64; }}
+http {{
+    access_log {prefix}/access.log;
+    client_body_temp_path {body_tmp};
+    proxy_temp_path {prefix}/proxy_tmp;
+    fastcgi_temp_path {prefix}/fastcgi_tmp;
+    uwsgi_temp_path {prefix}/uwsgi_tmp;
+    scgi_temp_path {prefix}/scgi_tmp;
+    sendfile on;
+    server {{
+        listen {listen}{ssl};
+        {tls}
+        root {root};
+        location / {{
+            dav_methods PUT DELETE;
+            create_full_put_path on;
+            dav_access user:rw group:r all:r;
+            client_max_body_size 0;
+        }}
+        location /full/ {{
+            return 507;
+        }}
+    }}
+}}
+"""
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    with socket.socket() as s:
+        s.bind((host, 0))
+        return s.getsockname()[1]
+
+
+def sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+class Nginx:
+    """A real nginx (Debian package) serving a dav root; started/stopped by the test.
+
+    Args:
+        prefix: a temporary directory for conf, logs, pid, root.
+        host: address to listen on (127.0.0.1, or the namespace's veth address).
+        netns: run it inside this network namespace (``ip netns exec``).
+        tls: (cert, key) paths for an https listener.
+        root / body_tmp: override the dav root and body temp dir (a tmpfs for
+            the full-disk test: both on one filesystem, nginx renames the body).
+    """
+
+    def __init__(self, prefix: Path, host: str = "127.0.0.1", port: int | None = None,
+                 netns: str | None = None, tls: tuple[Path, Path] | None = None,
+                 root: Path | None = None, body_tmp: Path | None = None) -> None:
+        self.prefix = Path(prefix)
+        self.prefix.mkdir(parents=True, exist_ok=True)
+        self.host = host
+        self.port = port or free_port("127.0.0.1")
+        self.netns = netns
+        self.tls = tls
+        self.root = Path(root) if root else self.prefix / "root"
+        self.body_tmp = Path(body_tmp) if body_tmp else self.prefix / "body_tmp"
+        self.root.mkdir(parents=True, exist_ok=True)
+        self.body_tmp.mkdir(parents=True, exist_ok=True)
+        self.conf = self.prefix / "nginx.conf"
+        tls_lines = ""
+        if tls:
+            tls_lines = f"ssl_certificate {tls[0]}; ssl_certificate_key {tls[1]};"
+        self.conf.write_text(NGINX_CONF.format(
+            prefix=self.prefix, body_tmp=self.body_tmp, root=self.root,
+            listen=f"{host}:{self.port}", ssl=" ssl" if tls else "", tls=tls_lines))
+        self.proc: subprocess.Popen | None = None
+
+    @property
+    def url(self) -> str:
+        return f"{'https' if self.tls else 'http'}://{self.host}:{self.port}"
+
+    def _cmd(self) -> list[str]:
+        cmd = ["nginx", "-c", str(self.conf), "-p", str(self.prefix)]
+        if self.netns:
+            cmd = ["ip", "netns", "exec", self.netns] + cmd
+        return cmd
+
+    def start(self, timeout_s: float = 10.0) -> "Nginx":
+        self.proc = subprocess.Popen(self._cmd(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                err = self.proc.stderr.read().decode(errors="replace") if self.proc.stderr else ""
+                log = (self.prefix / "error.log").read_text() if (self.prefix / "error.log").exists() else ""
+                raise RuntimeError(f"nginx exited with {self.proc.returncode}: {err} {log}")
+            if self._listening():
+                return self
+            time.sleep(0.05)
+        self.stop()
+        raise RuntimeError("nginx did not start listening")
+
+    def _listening(self) -> bool:
+        if self.netns:
+            out = subprocess.run(["ip", "netns", "exec", self.netns, "ss", "-ltnH"], capture_output=True,
+                                 text=True).stdout
+            return f"{self.host}:{self.port}" in out
+        try:
+            with socket.create_connection((self.host, self.port), timeout=0.2):
+                return True
+        except OSError:
+            return False
+
+    def stop(self) -> None:
+        """Fast shutdown (SIGTERM: open connections are cut, as a server restart does)."""
+        if self.proc is None:
+            return
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(5)
+        if self.proc.stderr:
+            self.proc.stderr.close()
+        self.proc = None
+
+    def __enter__(self) -> "Nginx":
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def files(self) -> dict[str, str]:
+        """Every regular file under the dav root: relative path -> SHA-256."""
+        return {str(p.relative_to(self.root)): sha256_file(p) for p in sorted(self.root.rglob("*")) if p.is_file()}
+
+    def body_in_progress(self) -> bool:
+        """True while nginx is receiving a request body (a temp file exists)."""
+        return any(p.is_file() and p.stat().st_size > 0 for p in self.body_tmp.rglob("*"))
+
+
+def make_test_ca(directory: Path, host_ip: str = "127.0.0.1") -> dict[str, Path]:
+    """A throw-away CA and a server certificate for ``host_ip`` (IP SAN), with openssl."""
+    d = Path(directory)
+    d.mkdir(parents=True, exist_ok=True)
+    ca_key, ca_crt = d / "ca.key", d / "ca.crt"
+    srv_key, srv_csr, srv_crt = d / "server.key", d / "server.csr", d / "server.crt"
+    ext = d / "server.ext"
+    ext.write_text(f"subjectAltName=IP:{host_ip}\nbasicConstraints=CA:FALSE\n"
+                   "keyUsage=digitalSignature,keyEncipherment\nextendedKeyUsage=serverAuth\n")
+
+    def run(*args: str) -> None:
+        subprocess.run(["openssl", *args], check=True, capture_output=True)
+
+    run("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", str(ca_key), "-out", str(ca_crt),
+        "-days", "2", "-subj", "/CN=roughlog test CA")
+    run("req", "-newkey", "rsa:2048", "-nodes", "-keyout", str(srv_key), "-out", str(srv_csr),
+        "-subj", "/CN=depot test server")
+    run("x509", "-req", "-in", str(srv_csr), "-CA", str(ca_crt), "-CAkey", str(ca_key), "-CAcreateserial",
+        "-out", str(srv_crt), "-days", "2", "-extfile", str(ext))
+    return {"ca": ca_crt, "cert": srv_crt, "key": srv_key}
+
+
+class VethNamespace:
+    """A network namespace of the test's own, joined to this host by a veth pair.
+
+    host side ``10.213.N.1/30`` (N from the pid, so parallel runs differ), namespace
+    side ``10.213.N.2/30``. Removed (with its iptables rules) by `close()`.
+    """
+
+    def __init__(self, tag: str) -> None:
+        n = os.getpid() % 200 + 20
+        self.name = f"rlup-{tag}-{os.getpid()}"
+        self.host_if = f"rlu{os.getpid() % 100000}h"
+        self.ns_if = f"rlu{os.getpid() % 100000}n"
+        self.host_ip = f"10.213.{n}.1"
+        self.ns_ip = f"10.213.{n}.2"
+        self._up = False
+
+    def _ip(self, *args: str, ns: bool = False) -> None:
+        cmd = (["ip", "netns", "exec", self.name] if ns else []) + ["ip", *args]
+        subprocess.run(cmd, check=True, capture_output=True)
+
+    def open(self) -> "VethNamespace":
+        subprocess.run(["ip", "netns", "add", self.name], check=True, capture_output=True)
+        self._up = True
+        self._ip("link", "add", self.host_if, "type", "veth", "peer", "name", self.ns_if)
+        self._ip("link", "set", self.ns_if, "netns", self.name)
+        self._ip("addr", "add", f"{self.host_ip}/30", "dev", self.host_if)
+        self._ip("link", "set", self.host_if, "up")
+        self._ip("addr", "add", f"{self.ns_ip}/30", "dev", self.ns_if, ns=True)
+        self._ip("link", "set", self.ns_if, "up", ns=True)
+        self._ip("link", "set", "lo", "up", ns=True)
+        return self
+
+    def link(self, up: bool) -> None:
+        self._ip("link", "set", self.host_if, "up" if up else "down")
+
+    def iptables(self, *args: str) -> None:
+        """iptables inside the namespace (its own tables: nothing on the host changes)."""
+        subprocess.run(["ip", "netns", "exec", self.name, "iptables", *args], check=True, capture_output=True)
+
+    def close(self) -> None:
+        if not self._up:
+            return
+        subprocess.run(["ip", "link", "del", self.host_if], capture_output=True)
+        subprocess.run(["ip", "netns", "del", self.name], capture_output=True)
+        self._up = False
+
+    def __enter__(self) -> "VethNamespace":
+        return self.open()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class HashCorruptingFakeServer:
+    """A FAKE depot (http.server, not nginx) that stores PUTs faithfully but, for the
+    first ``corrupt_reads`` GETs, returns the content with one byte flipped: what a
+    server with a bad disk or a broken proxy does. Used to test the hash check."""
+
+    def __init__(self, root: Path, corrupt_reads: int) -> None:
+        self.root = Path(root)
+        self.root.mkdir(parents=True, exist_ok=True)
+        self.corrupt_left = corrupt_reads
+        self.puts = 0
+        self.lock = threading.Lock()
+        outer = self
+
+        class Handler(http.server.BaseHTTPRequestHandler):
+            protocol_version = "HTTP/1.1"
+
+            def log_message(self, *args: object) -> None:
+                pass
+
+            def _file(self) -> Path:
+                rel = self.path.lstrip("/")
+                p = (outer.root / rel).resolve()
+                assert str(p).startswith(str(outer.root.resolve()))
+                return p
+
+            def do_HEAD(self) -> None:  # noqa: N802
+                p = self._file()
+                if p.is_file():
+                    self.send_response(200)
+                    self.send_header("Content-Length", str(p.stat().st_size))
+                else:
+                    self.send_response(404)
+                    self.send_header("Content-Length", "0")
+                self.end_headers()
+
+            def do_GET(self) -> None:  # noqa: N802
+                p = self._file()
+                if not p.is_file():
+                    self.send_response(404)
+                    self.send_header("Content-Length", "0")
+                    self.end_headers()
+                    return
+                data = bytearray(p.read_bytes())
+                with outer.lock:
+                    corrupt = outer.corrupt_left > 0 and len(data) > 0
+                    if corrupt:
+                        outer.corrupt_left -= 1
+                if corrupt:
+                    data[len(data) // 2] ^= 0x01
+                self.send_response(200)
+                self.send_header("Content-Length", str(len(data)))
+                self.end_headers()
+                self.wfile.write(bytes(data))
+
+            def do_PUT(self) -> None:  # noqa: N802
+                n = int(self.headers["Content-Length"])
+                p = self._file()
+                p.parent.mkdir(parents=True, exist_ok=True)
+                tmp = p.with_name(p.name + ".incoming")
+                with open(tmp, "wb") as f:
+                    left = n
+                    while left:
+                        chunk = self.rfile.read(min(left, 1 << 16))
+                        if not chunk:
+                            return
+                        f.write(chunk)
+                        left -= len(chunk)
+                os.replace(tmp, p)
+                with outer.lock:
+                    outer.puts += 1
+                self.send_response(201)
+                self.send_header("Content-Length", "0")
+                self.end_headers()
+
+        self.server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+        self.port = self.server.server_address[1]
+        self.thread = threading.Thread(target=self.server.serve_forever, daemon=True)
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    def __enter__(self) -> "HashCorruptingFakeServer":
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.server.shutdown()
+        self.server.server_close()
+
+    def files(self) -> dict[str, str]:
+        return {str(p.relative_to(self.root)): sha256_file(p) for p in sorted(self.root.rglob("*")) if p.is_file()}
