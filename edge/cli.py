@@ -17,6 +17,7 @@ import importlib
 import sys
 
 COMMANDS: dict[str, tuple[str, str]] = {
+    "upload": ("edge.commands.upload", "send closed summaries/raw files to the depot server (verified, exactly once)"),
 }
 
 
