@@ -17,6 +17,7 @@ import importlib
 import sys
 
 COMMANDS: dict[str, tuple[str, str]] = {
+    "aggregate": ("edge.commands.aggregate", "average summaries over the passes of a day or week, per section and band"),
     "upload": ("edge.commands.upload", "send closed summaries/raw files to the depot server (verified, exactly once)"),
 }
 
