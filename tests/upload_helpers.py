@@ -38,6 +38,7 @@ http {{
         {tls}
         root {root};
         location / {{
+            {auth}
             dav_methods PUT DELETE;
             create_full_put_path on;
             dav_access user:rw group:r all:r;
@@ -75,11 +76,14 @@ class Nginx:
         tls: (cert, key) paths for an https listener.
         root / body_tmp: override the dav root and body temp dir (a tmpfs for
             the full-disk test: both on one filesystem, nginx renames the body).
+        auth_token: if given, every request without ``Authorization: Bearer TOKEN``
+            gets 401.
     """
 
     def __init__(self, prefix: Path, host: str = "127.0.0.1", port: int | None = None,
                  netns: str | None = None, tls: tuple[Path, Path] | None = None,
-                 root: Path | None = None, body_tmp: Path | None = None) -> None:
+                 root: Path | None = None, body_tmp: Path | None = None,
+                 auth_token: str | None = None) -> None:
         self.prefix = Path(prefix)
         self.prefix.mkdir(parents=True, exist_ok=True)
         self.host = host
@@ -96,7 +100,8 @@ class Nginx:
             tls_lines = f"ssl_certificate {tls[0]}; ssl_certificate_key {tls[1]};"
         self.conf.write_text(NGINX_CONF.format(
             prefix=self.prefix, body_tmp=self.body_tmp, root=self.root,
-            listen=f"{host}:{self.port}", ssl=" ssl" if tls else "", tls=tls_lines))
+            listen=f"{host}:{self.port}", ssl=" ssl" if tls else "", tls=tls_lines,
+            auth=(f'if ($http_authorization != "Bearer {auth_token}") {{ return 401; }}' if auth_token else "")))
         self.proc: subprocess.Popen | None = None
 
     @property
@@ -331,3 +336,81 @@ class HashCorruptingFakeServer:
 
     def files(self) -> dict[str, str]:
         return {str(p.relative_to(self.root)): sha256_file(p) for p in sorted(self.root.rglob("*")) if p.is_file()}
+
+
+def make_files(directory: Path, raw_sizes: tuple[int, ...] = (3_000_000, 2_000_000), n_summaries: int = 3,
+               seed: int = 0) -> dict[Path, str]:
+    """Closed files as the daemon leaves them: small JSONL summaries and raw MCAP-named
+    blobs (random bytes: the uploader does not look inside). Returns path -> SHA-256."""
+    import random
+
+    rng = random.Random(seed)
+    d = Path(directory)
+    (d / "summaries").mkdir(parents=True, exist_ok=True)
+    (d / "raw").mkdir(parents=True, exist_ok=True)
+    out: dict[Path, str] = {}
+    t0 = time.time() - 3600
+    for i in range(n_summaries):
+        p = d / "summaries" / f"summaries-2026-12-11T08{i:02d}00Z.jsonl"
+        p.write_bytes(b"".join(b'{"section": %d, "x": "%s"}\n' % (k, rng.randbytes(8).hex().encode())
+                               for k in range(200 + 50 * i)))
+        os.utime(p, (t0 + 10 * i, t0 + 10 * i))
+        out[p] = sha256_file(p)
+    for i, size in enumerate(raw_sizes):
+        p = d / "raw" / f"raw-2026-12-11T08{i:02d}00Z.mcap"
+        p.write_bytes(rng.randbytes(size))
+        os.utime(p, (t0 + 10 * i, t0 + 10 * i))
+        out[p] = sha256_file(p)
+    return out
+
+
+def expected_remote(files: dict[Path, str], vehicle: str, base_path: str = "") -> dict[str, str]:
+    """Where each file must end up under the server's root: relative path -> SHA-256."""
+    from edge.upload import date_for
+
+    base = base_path.strip("/")
+    return {"/".join(x for x in (base, vehicle, date_for(p.name, p.stat().st_mtime), p.name) if x): sha
+            for p, sha in files.items()}
+
+
+def wait_for(predicate, timeout_s: float, interval_s: float = 0.01) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(interval_s)
+    return bool(predicate())
+
+
+class LossWatch(threading.Thread):
+    """Watches, every few ms, that no local file disappears before the server holds
+    it with the right hash (the "nothing deleted locally before that" rule)."""
+
+    def __init__(self, files: dict[Path, str], remote: dict[Path, Path]) -> None:
+        super().__init__(daemon=True)
+        self.files = files
+        self.remote = remote  # local path -> server-side file path
+        self.violations: list[str] = []
+        self.deleted: set[Path] = set()
+        self._stop_event = threading.Event()
+
+    def check(self) -> None:
+        for p, sha in self.files.items():
+            if p in self.deleted or p.exists():
+                continue
+            r = self.remote[p]
+            if not r.is_file():
+                self.violations.append(f"{p.name} deleted locally but not on the server")
+            elif sha256_file(r) != sha:
+                self.violations.append(f"{p.name} deleted locally but the server's copy has another hash")
+            self.deleted.add(p)
+
+    def run(self) -> None:
+        while not self._stop_event.wait(0.005):
+            self.check()
+
+    def stop(self) -> list[str]:
+        self._stop_event.set()
+        self.join(5)
+        self.check()
+        return self.violations
