@@ -158,6 +158,24 @@ class AdcEncoder:
         return [can.Message(arbitration_id=aid, is_extended_id=False, data=p.tobytes(),
                             is_fd=fd, bitrate_switch=fd) for p in payloads]
 
+    @property
+    def samples_per_frame(self) -> int:
+        """Sample slots per frame (K)."""
+        return self.k
+
+    def sample_frames(self, first_counter: int, counts: np.ndarray):
+        """Stateless: the frames carrying `counts` (n, C), n a multiple of K,
+        starting at sample `first_counter` (for emulators that keep their own counter)."""
+        n = np.asarray(counts).shape[0]
+        if n % self.k:
+            raise ValueError(f"sample_frames needs a multiple of {self.k} slots, got {n}")
+        saved_counter, saved_rest = self.counter, self._rest
+        self.counter, self._rest = int(first_counter), np.zeros((0, self.config.n_channels), np.int16)
+        try:
+            return self.feed(counts)
+        finally:
+            self.counter, self._rest = saved_counter, saved_rest
+
     def config_message(self):
         """The configuration/heartbeat frame (classic, 8 bytes; valid on FD buses too)."""
         import can

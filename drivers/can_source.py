@@ -1,0 +1,287 @@
+"""Reading any python-can bus in a thread of its own, into a bounded buffer.
+
+The bus is configuration, not code (`BusConfig`): ``socketcan`` (``can0`` on the
+vehicle), ``slcan`` (serial-line USB-CAN adapters, also on a pseudo-terminal;
+give it a small ``sleep_after_open``, python-can's default waits 2 s),
+``udp_multicast`` or ``virtual``.
+
+`CanSource` owns the bus: a reader thread calls ``bus.recv`` and appends
+``(monotonic receive time, message)`` to a buffer of fixed capacity; when the
+consumer stalls and the buffer is full the newest frames are dropped and counted
+(`counters.buffer_overflow`), so memory never grows (python-can's
+`BufferedReader` is unbounded). The decoder then sees the dropped frames as a
+sequence gap and marks it.
+
+Error frames are counted (`bus_errors`); a bus-off error frame (SocketCAN error
+class ``CAN_ERR_BUSOFF``), a ``bus.state`` of ERROR, or an exception from the
+interface (adapter unplugged, pty closed, socket error) closes the bus and reopens
+it with exponential backoff (`reopens`), reporting the reason in `last_error`.
+
+Below this, on SocketCAN the kernel's socket receive buffer absorbs stalls of the
+whole process: raise ``net.core.rmem_default`` (see docs/protocols/can-adc.md,
+python-can issue 657).
+"""
+
+from __future__ import annotations
+
+import collections
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+from .types import DriverCounters
+
+INTERFACES = ("socketcan", "slcan", "udp_multicast", "virtual")
+
+# SocketCAN error-frame class bit for bus-off (linux/can/error.h CAN_ERR_BUSOFF)
+CAN_ERR_BUSOFF = 0x00000040
+
+
+def _parse_value(text: str) -> Any:
+    low = text.lower()
+    if low in ("true", "yes", "on"):
+        return True
+    if low in ("false", "no", "off"):
+        return False
+    for conv in (int, float):
+        try:
+            return conv(text)
+        except ValueError:
+            pass
+    return text
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    """Which python-can bus to open.
+
+    Attributes
+    ----------
+    interface : str
+        python-can interface name: one of `INTERFACES` (others python-can knows are
+        accepted too, but untested here).
+    channel : str
+        ``can0``, ``/dev/ttyACM0`` / a pty path, a multicast group, a virtual
+        channel name.
+    options : mapping
+        Passed to `can.Bus` (e.g. ``fd``, ``bitrate``, ``data_bitrate``,
+        ``sleep_after_open``, ``receive_own_messages``).
+    """
+
+    interface: str
+    channel: str
+    options: Mapping[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.interface, str) or not self.interface:
+            raise ValueError(f"bus interface must be a non-empty string, got {self.interface!r}")
+        if not isinstance(self.channel, str) or not self.channel:
+            raise ValueError(f"bus channel must be a non-empty string, got {self.channel!r}")
+        object.__setattr__(self, "options", dict(self.options))
+
+    @classmethod
+    def from_mapping(cls, m: Mapping[str, Any], where: str = "bus") -> "BusConfig":
+        """From a TOML table ``{interface, channel, ...options}``; unknown interface
+        names are refused with the key's location."""
+        if not isinstance(m, Mapping):
+            raise ValueError(f"{where}: expected a table, got {type(m).__name__}")
+        m = dict(m)
+        if "interface" not in m:
+            raise ValueError(f"{where}.interface is missing (one of {', '.join(INTERFACES)})")
+        if "channel" not in m:
+            raise ValueError(f"{where}.channel is missing")
+        iface = m.pop("interface")
+        chan = m.pop("channel")
+        import can
+        if iface not in can.interfaces.VALID_INTERFACES:
+            raise ValueError(f"{where}.interface: unknown python-can interface {iface!r}")
+        return cls(str(iface), str(chan), m)
+
+    @classmethod
+    def parse(cls, spec: str) -> "BusConfig":
+        """From ``INTERFACE:CHANNEL[,key=value...]``, e.g.
+        ``slcan:/dev/ttyACM0,bitrate=1000000,fd=true`` or ``virtual:adc``."""
+        head, *opts = spec.split(",")
+        if ":" not in head:
+            raise ValueError(f"bus {spec!r}: expected INTERFACE:CHANNEL[,key=value...]")
+        iface, chan = head.split(":", 1)
+        options: dict[str, Any] = {}
+        for o in opts:
+            if "=" not in o:
+                raise ValueError(f"bus {spec!r}: option {o!r} is not key=value")
+            k, v = o.split("=", 1)
+            options[k.strip()] = _parse_value(v.strip())
+        return cls.from_mapping({"interface": iface, "channel": chan, **options}, where=f"bus {spec!r}")
+
+    def open(self):
+        """Open the bus (`can.Bus`)."""
+        import can
+        opts = dict(self.options)
+        if self.interface == "slcan":
+            opts.setdefault("sleep_after_open", 0.05)
+        return can.Bus(interface=self.interface, channel=self.channel, **opts)
+
+    def describe(self) -> str:
+        extra = ",".join(f"{k}={v}" for k, v in self.options.items())
+        return f"{self.interface}:{self.channel}" + (f",{extra}" if extra else "")
+
+
+class CanSource:
+    """A python-can bus read by its own thread into a bounded buffer.
+
+    Parameters
+    ----------
+    bus_config : BusConfig
+    capacity_frames : int
+        Buffer capacity; beyond it new frames are dropped and counted.
+    backoff_s : (float, float)
+        First and largest wait before reopening a failed bus, s (doubling).
+    bus : optional
+        An already-open bus to use first (tests, HIL); reopened from the config
+        after a failure.
+
+    Use as a context manager, or `start()` / `stop()`. `get_batch()` returns the
+    frames received so far.
+    """
+
+    def __init__(self, bus_config: BusConfig, capacity_frames: int = 65536,
+                 backoff_s: tuple[float, float] = (0.1, 5.0), bus=None) -> None:
+        if capacity_frames < 1:
+            raise ValueError("capacity_frames must be >= 1")
+        self.config = bus_config
+        self.capacity = int(capacity_frames)
+        self.backoff_s = (float(backoff_s[0]), float(backoff_s[1]))
+        self.counters = DriverCounters()
+        self.frames_received = 0
+        self.last_error: str | None = None
+        self.is_open = False
+        self.cpu_s = 0.0   # CPU time of the reader thread (time.thread_time), s
+        self._bus = bus
+        self._buf: collections.deque = collections.deque()
+        self._cond = threading.Condition()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    # -- lifecycle
+    def start(self) -> "CanSource":
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._run, name="can-source", daemon=True)
+            self._thread.start()
+        return self
+
+    def stop(self, timeout_s: float = 2.0) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+        self._close()
+        with self._cond:
+            self._cond.notify_all()
+
+    def __enter__(self) -> "CanSource":
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    # -- consumer side
+    def get_batch(self, max_frames: int = 4096, timeout_s: float = 0.05) -> tuple[list, list[float]]:
+        """Up to `max_frames` received frames and their monotonic receive times.
+
+        Waits up to `timeout_s` for the first frame; returns empty lists if none.
+        """
+        with self._cond:
+            if not self._buf and timeout_s > 0:
+                self._cond.wait(timeout_s)
+            n = min(len(self._buf), max_frames)
+            items = [self._buf.popleft() for _ in range(n)]
+        return [m for _, m in items], [t for t, _ in items]
+
+    def send(self, msg) -> None:
+        """Transmit on the bus (used by tools; raises if the bus is not open)."""
+        bus = self._bus
+        if bus is None:
+            raise RuntimeError("the bus is not open")
+        bus.send(msg)
+
+    @property
+    def buffered(self) -> int:
+        return len(self._buf)
+
+    # -- reader thread
+    def _close(self) -> None:
+        bus, self._bus = self._bus, None
+        self.is_open = False
+        if bus is not None:
+            try:
+                bus.shutdown()
+            except Exception:  # noqa: BLE001 - a broken bus may fail to close; it is dropped anyway
+                pass
+
+    def _fail(self, reason: str) -> None:
+        self.last_error = reason
+        self._close()
+
+    def _run(self) -> None:
+        import can
+        backoff = self.backoff_s[0]
+        c = self.counters
+        cpu0 = time.thread_time()
+        first = True
+        next_state_check = 0.0
+        while not self._stop.is_set():
+            self.cpu_s = time.thread_time() - cpu0
+            if self._bus is None:
+                try:
+                    self._bus = self.config.open()
+                except Exception as exc:  # noqa: BLE001 - any interface error: retry later
+                    self.last_error = f"open {self.config.describe()}: {type(exc).__name__}: {exc}"
+                    c.bus_errors += 1
+                    if self._stop.wait(backoff):
+                        break
+                    backoff = min(backoff * 2, self.backoff_s[1])
+                    continue
+                if not first:
+                    c.reopens += 1
+            first = False
+            self.is_open = True
+            bus = self._bus
+            try:
+                msg = bus.recv(timeout=0.1)
+            except Exception as exc:  # noqa: BLE001 - adapter gone / pty closed / socket error
+                c.bus_errors += 1
+                self._fail(f"recv: {type(exc).__name__}: {exc}")
+                if self._stop.wait(backoff):
+                    break
+                backoff = min(backoff * 2, self.backoff_s[1])
+                continue
+            now = time.monotonic()
+            if msg is None:
+                if now >= next_state_check:
+                    next_state_check = now + 1.0
+                    try:
+                        state = bus.state
+                    except Exception:  # noqa: BLE001 - not every interface reports a state
+                        state = None
+                    if state is can.BusState.ERROR:
+                        c.bus_off += 1
+                        self._fail("bus state ERROR (bus-off)")
+                continue
+            backoff = self.backoff_s[0]
+            if msg.is_error_frame:
+                c.bus_errors += 1
+                if msg.arbitration_id & CAN_ERR_BUSOFF:
+                    c.bus_off += 1
+                    self._fail("bus-off error frame")
+                continue
+            self.frames_received += 1
+            with self._cond:
+                if len(self._buf) >= self.capacity:
+                    c.buffer_overflow += 1
+                else:
+                    self._buf.append((now, msg))
+                    self._cond.notify()
+        self.cpu_s = time.thread_time() - cpu0
+
+
+__all__ = ["BusConfig", "CanSource", "INTERFACES", "CAN_ERR_BUSOFF"]
