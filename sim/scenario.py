@@ -380,6 +380,7 @@ class GpsConfig:
 
     rate_hz: float = 10.0
     noise_m: float = 0.0
+    noise_correlation_s: float = 0.0
     speed_noise_mps: float = 0.0
     outages: tuple[tuple[float, float], ...] = ()
     outage_output: str = "void"
@@ -396,7 +397,7 @@ class GpsConfig:
     def _validate(self, where: str) -> None:
         if not 0.1 <= self.rate_hz <= 20:
             raise ScenarioError(f"{where}.rate_hz must be 0.1..20 Hz, got {self.rate_hz!r}")
-        for name in ("noise_m", "speed_noise_mps", "latency_s"):
+        for name in ("noise_m", "noise_correlation_s", "speed_noise_mps", "latency_s"):
             _positive(where, name, getattr(self, name), allow_zero=True)
         if self.outage_output not in ("void", "silent"):
             raise ScenarioError(f"{where}.outage_output must be 'void' or 'silent', got {self.outage_output!r}")
