@@ -369,7 +369,7 @@ def expected_remote(files: dict[Path, str], vehicle: str, base_path: str = "") -
     from edge.upload import date_for
 
     base = base_path.strip("/")
-    return {"/".join(x for x in (base, vehicle, date_for(p.name, p.stat().st_mtime), p.name) if x): sha
+    return {"/".join(x for x in (base, vehicle, date_for(p.name, p.stat().st_mtime if p.exists() else 0.0), p.name) if x): sha
             for p, sha in files.items()}
 
 
