@@ -32,6 +32,7 @@ import can
 from drivers.can_adc import AdcEncoder
 from drivers.types import AdcConfig
 from hil.ptypair import PtyPair
+from sim.gps import nmea_checksum, nmea_sentence
 
 # --------------------------------------------------------------------------
 # The ADC
@@ -430,14 +431,6 @@ class EmulatedAdc(PacedThread):
 # The GPS receiver
 
 
-def nmea_checksum(body: str) -> str:
-    """XOR of the characters between '$' and '*', two upper-case hex digits (NMEA 0183)."""
-    x = 0
-    for ch in body.encode("ascii", "replace"):
-        x ^= ch
-    return f"{x:02X}"
-
-
 def _split_sentence(line: str) -> tuple[str, str | None]:
     """('GPRMC,...' body, checksum or None) of a '$...*hh' line."""
     s = line.strip()
@@ -447,10 +440,6 @@ def _split_sentence(line: str) -> tuple[str, str | None]:
         body, cs = s.rsplit("*", 1)
         return body, cs
     return s, None
-
-
-def _join_sentence(body: str) -> str:
-    return f"${body}*{nmea_checksum(body)}"
 
 
 def void_sentence(line: str) -> str | None:
@@ -472,19 +461,19 @@ def void_sentence(line: str) -> str | None:
             g.append("N")
         if len(f) >= 14:
             g.append("V")
-        return _join_sentence(",".join(g))
+        return nmea_sentence(",".join(g))
     if kind == "GGA" and len(f) >= 15:
         g = [f[0], f[1], "", "", "", "", "0", "00", "", "", "M", "", "M", "", ""]
-        return _join_sentence(",".join(g))
+        return nmea_sentence(",".join(g))
     if kind == "VTG" and len(f) >= 9:
         g = [f[0], "", "T", "", "M", "", "N", "", "K"]
         if len(f) >= 10:
             g.append("N")
-        return _join_sentence(",".join(g))
+        return nmea_sentence(",".join(g))
     if kind == "GNS" and len(f) >= 7:
         g = [f[0], f[1], "", "", "", "", "NN", "00", "", "", "", "", ""]
-        return _join_sentence(",".join(g[:len(f)]))
-    return _join_sentence(body)
+        return nmea_sentence(",".join(g[:len(f)]))
+    return nmea_sentence(body)
 
 
 @dataclass(frozen=True)
@@ -548,9 +537,10 @@ class EmulatedGps(PacedThread):
     ----------
     port : PtyPair
         The pseudo-terminal; the daemon opens ``port.slave_path``.
-    sentences : sequence of (time_s, line)
-        The run's sentences with their run times, s (the receiver's epochs; every
-        sentence of one epoch shares its time). Lines without line ends.
+    sentences : sequence of (time_s, line) or (time_s, line, epoch)
+        The run's sentences with the run time at which each is complete on the
+        line, s, and optionally the epoch (fix index) it belongs to (default:
+        sentences with equal times form one epoch). Lines without line ends.
     faults : GpsFaults
     speedup : float
     latency_s : float
@@ -574,19 +564,20 @@ class EmulatedGps(PacedThread):
 
     @property
     def duration_s(self) -> float:
-        return self.epochs[-1][0] if self.epochs else 0.0
+        return self.epochs[-1][-1][0] if self.epochs else 0.0
 
     def _run(self) -> None:
         f = self.faults
         rng = np.random.default_rng(f.seed)
         c = self.counters
         n = 0
-        for t_s, lines in self.epochs:
-            if not self.sleep_until(self.wall_of(t_s + self.latency_s)):
-                return
-            in_outage = f.outage_at_s <= t_s < f.outage_at_s + f.outage_s
-            out: list[str] = []
-            for line in lines:
+        for epoch in self.epochs:
+            t_epoch = epoch[0][0]
+            in_outage = f.outage_at_s <= t_epoch < f.outage_at_s + f.outage_s
+            c.epochs += 1
+            for t_s, line in epoch:
+                if not self.sleep_until(self.wall_of(t_s + self.latency_s)):
+                    return
                 c.sentences += 1
                 if in_outage:
                     if f.outage_mode == "silent":
@@ -602,14 +593,10 @@ class EmulatedGps(PacedThread):
                         (f.bad_checksum_prob and rng.random() < f.bad_checksum_prob):
                     line = corrupt_checksum(line)
                     c.bad_checksums += 1
-                out.append(line)
-            c.epochs += 1
-            if not out:
-                continue
-            data = ("\r\n".join(out) + "\r\n").encode("ascii", "replace")
-            lost = self.port.write(data, timeout_s=0.5)
-            c.bytes_overrun += lost
-            c.sentences_written += len(out) if lost == 0 else 0
+                lost = self.port.write((line + "\r\n").encode("ascii", "replace"), timeout_s=0.5)
+                c.bytes_overrun += lost
+                if lost == 0:
+                    c.sentences_written += 1
 
 
 def corrupt_checksum(line: str) -> str:
@@ -619,24 +606,34 @@ def corrupt_checksum(line: str) -> str:
     return f"${body}*{good ^ 0x5A:02X}"
 
 
-def _epochs(sentences: Iterable[tuple[float, str]], divisor: int) -> list[tuple[float, list[str]]]:
-    """Group sentences by time (epochs), keep every `divisor`-th epoch."""
-    epochs: list[tuple[float, list[str]]] = []
-    for t_s, line in sentences:
-        t_s = float(t_s)
-        line = line.rstrip("\r\n")
+def _epochs(sentences: Iterable[tuple], divisor: int) -> list[list[tuple[float, str]]]:
+    """Group (time_s, line[, epoch]) into epochs, keep every `divisor`-th epoch."""
+    epochs: list[list[tuple[float, str]]] = []
+    last_key: Any = None
+    last_t = -math.inf
+    for item in sentences:
+        t_s, line = float(item[0]), str(item[1]).rstrip("\r\n")
+        key = item[2] if len(item) > 2 else round(t_s, 6)
         if not line:
             continue
-        if epochs and abs(epochs[-1][0] - t_s) < 1e-6:
-            epochs[-1][1].append(line)
+        if t_s < last_t - 1e-9:
+            raise ValueError(f"NMEA sentence times must not decrease ({t_s} after {last_t})")
+        last_t = t_s
+        if epochs and key == last_key:
+            epochs[-1].append((t_s, line))
         else:
-            if epochs and t_s < epochs[-1][0]:
-                raise ValueError(f"NMEA sentence times must not decrease ({t_s} after {epochs[-1][0]})")
-            epochs.append((t_s, [line]))
+            epochs.append([(t_s, line)])
+            last_key = key
     return epochs[::divisor]
+
+
+def gps_sentences_from_lines(lines: Iterable[Any]) -> list[tuple[float, str, int]]:
+    """(time_s, text, epoch) from the simulator's `sim.gps.NmeaLine`s (or anything
+    with `receive_time_s`, `text` and `fix_index`)."""
+    return [(float(x.receive_time_s), str(x.text), int(x.fix_index)) for x in lines]
 
 
 __all__ = [
     "AdcClock", "AdcFaults", "AdcCounters", "EmulatedAdc", "resample_for_clock", "GpsFaults", "GpsCounters", "EmulatedGps", "void_sentence",
-    "corrupt_checksum", "nmea_checksum", "PacedThread",
+    "corrupt_checksum", "PacedThread", "gps_sentences_from_lines",
 ]

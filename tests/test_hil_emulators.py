@@ -13,7 +13,8 @@ import serial
 
 from drivers.can_adc import AdcDecoder, concat_blocks
 from hil.emulators import (AdcClock, AdcFaults, EmulatedAdc, EmulatedGps, GpsFaults,
-                           corrupt_checksum, nmea_checksum, resample_for_clock, void_sentence)
+                           corrupt_checksum, resample_for_clock, void_sentence)
+from sim.gps import nmea_checksum
 from hil.ptypair import PtyPair
 from hil.slcan_adapter import SlcanAdapter, open_host_bus
 
