@@ -47,6 +47,7 @@ __all__ = [
     "aggregate_files",
     "write_jsonl",
     "read_aggregate",
+    "read_summaries",
     "import_duckdb",
 ]
 
@@ -411,4 +412,32 @@ def read_aggregate(path: str | Path) -> list[dict]:
                 records.append(rec)
     except OSError as exc:
         raise AggregateError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    return records
+
+
+def read_summaries(paths: Iterable[str | Path], warn: IO[str] | None = None) -> list[dict]:
+    """Read summary JSON Lines files into a list of dicts (no DuckDB needed).
+
+    Lines that are not JSON objects (a torn last line after a power cut) are
+    skipped with a warning naming the file and line; a missing file raises
+    AggregateError.
+    """
+    warn = sys.stderr if warn is None else warn
+    records: list[dict] = []
+    for path in (Path(p) for p in paths):
+        try:
+            with open(path, encoding="utf-8", errors="replace") as f:
+                for line_no, line in enumerate(f, start=1):
+                    if not line.strip():
+                        continue
+                    try:
+                        rec = json.loads(line)
+                    except json.JSONDecodeError:
+                        rec = None
+                    if not isinstance(rec, dict):
+                        warn.write(f"roughlog: {path}: line {line_no}: not a JSON object, skipped\n")
+                        continue
+                    records.append(rec)
+        except OSError as exc:
+            raise AggregateError(f"{path}: cannot read summaries: {exc.strerror or exc}") from None
     return records

@@ -18,6 +18,7 @@ import sys
 
 COMMANDS: dict[str, tuple[str, str]] = {
     "aggregate": ("edge.commands.aggregate", "average summaries over the passes of a day or week, per section and band"),
+    "plot": ("edge.commands.plot", "PNG plots: a section's spectrum, levels along the line per day, derived vs actual"),
     "upload": ("edge.commands.upload", "send closed summaries/raw files to the depot server (verified, exactly once)"),
 }
 
