@@ -1,0 +1,268 @@
+"""The transports the HIL harness plays the ADC over, and the daemon process it tests.
+
+A *rig* is one way of connecting the emulated ADC to the daemon in another process:
+
+- ``slcan``: an emulated USB-CAN adapter on a pseudo-terminal (`hil.slcan_adapter`);
+  the daemon opens the pty with python-can's ``slcan`` interface.
+- ``udp_multicast``: python-can's ``udp_multicast`` in a network namespace of our
+  own (`hil.netns`); the daemon runs inside it (``ip netns exec``).
+- ``vcan``: SocketCAN ``vcan0`` where the kernel has it (created when allowed).
+
+python-can's ``virtual`` bus only connects buses inside ONE process, so it cannot
+reach a daemon in a process of its own: ``--bus virtual`` is refused here with
+that reason (``roughlog run --simulate`` is the in-process way).
+
+Every rig gives the emulator a bus (`adc_bus`), the daemon's ``[sources.adc.can]``
+table (`daemon_can_table`), wraps the daemon's command line (`wrap`) and reports
+its own counters (`counters`).
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any, Sequence
+
+import can
+
+from hil.netns import MULTICAST_GROUP_V4, MULTICAST_PORT, NetNamespace, netns_available, vcan_status
+from hil.slcan_adapter import SlcanAdapter
+
+BUS_NAMES = ("slcan", "udp_multicast", "vcan", "virtual")
+
+
+class RigUnavailable(RuntimeError):
+    """This machine cannot provide the transport; the message says why."""
+
+
+def bus_availability() -> dict[str, tuple[bool, str]]:
+    """Per bus name: (available, reason if not)."""
+    out: dict[str, tuple[bool, str]] = {}
+    out["vcan"] = vcan_status()
+    out["udp_multicast"] = netns_available()
+    out["slcan"] = (True, "")
+    out["virtual"] = (False, "python-can's virtual bus does not cross processes; the daemon runs in its own "
+                             "(use `roughlog run --simulate` for the in-process simulated tram)")
+    return out
+
+
+def best_bus() -> str:
+    """The best transport this machine has: real SocketCAN, else udp_multicast in a
+    namespace (highest throughput, needs root), else slcan on a pty."""
+    avail = bus_availability()
+    for name in ("vcan", "udp_multicast", "slcan"):
+        if avail[name][0]:
+            return name
+    return "slcan"  # pragma: no cover - slcan is always available
+
+
+class Rig:
+    name = "?"
+    fd = True
+
+    def __enter__(self) -> "Rig":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    adc_bus: can.BusABC
+
+    def daemon_can_table(self) -> dict[str, Any]:  # pragma: no cover - overridden
+        raise NotImplementedError
+
+    def wrap(self, argv: Sequence[str]) -> list[str]:
+        return list(argv)
+
+    def wait_host_ready(self, timeout_s: float) -> bool:
+        """True once the daemon has opened its end (where the rig can tell)."""
+        return True
+
+    def host_closed(self) -> None:
+        """The daemon went away (killed): forget that it had opened its end."""
+
+    def counters(self) -> dict[str, Any]:
+        return {}
+
+    def close(self) -> None:
+        pass
+
+
+class SlcanRig(Rig):
+    name = "slcan"
+
+    def __init__(self, fd: bool = True) -> None:
+        self.fd = fd
+        self.adapter = SlcanAdapter().start()
+        self.adc_bus = self.adapter.bus
+
+    def daemon_can_table(self) -> dict[str, Any]:
+        # sleep_after_open: python-can waits 2 s by default for a USB device to boot.
+        return {"interface": "slcan", "channel": self.adapter.slave_path, "bitrate": 500_000,
+                "fd": self.fd, "options": {"sleep_after_open": 0.05}}
+
+    def wait_host_ready(self, timeout_s: float) -> bool:
+        t_end = time.monotonic() + timeout_s
+        while time.monotonic() < t_end:
+            if self.adapter.is_open:
+                return True
+            time.sleep(0.02)
+        return self.adapter.is_open
+
+    def host_closed(self) -> None:
+        self.adapter.opened.clear()
+        # a killed host sends no 'C': the adapter stays open and its frames pile up in
+        # the pty until the next host opens it, as with a real USB adapter.
+
+    def counters(self) -> dict[str, Any]:
+        return {"adapter": self.adapter.counters.as_dict(), "pty_bytes_overrun": self.adapter.pty.bytes_overrun}
+
+    def close(self) -> None:
+        self.adapter.close()
+
+
+class UdpMulticastRig(Rig):
+    name = "udp_multicast"
+
+    def __init__(self, fd: bool = True, port: int = MULTICAST_PORT) -> None:
+        ok, why = netns_available()
+        if not ok:
+            raise RigUnavailable(f"udp_multicast needs a network namespace of our own: {why}")
+        self.fd = fd
+        self.port = port
+        self.ns = NetNamespace().create()
+        try:
+            self.adc_bus = self.ns.udp_multicast_bus(fd=fd, port=port)
+        except Exception:
+            self.ns.destroy()
+            raise
+
+    def daemon_can_table(self) -> dict[str, Any]:
+        return {"interface": "udp_multicast", "channel": MULTICAST_GROUP_V4, "fd": self.fd,
+                "options": {"port": self.port}}
+
+    def wrap(self, argv: Sequence[str]) -> list[str]:
+        return self.ns.wrap(argv)
+
+    def counters(self) -> dict[str, Any]:
+        return {"netns": self.ns.name}
+
+    def close(self) -> None:
+        try:
+            self.adc_bus.shutdown()
+        finally:
+            self.ns.destroy()
+
+
+class VcanRig(Rig):
+    name = "vcan"
+
+    def __init__(self, fd: bool = True, channel: str = "vcan0") -> None:
+        ok, why = vcan_status(channel)
+        if not ok:
+            raise RigUnavailable(why)
+        self.fd = fd
+        self.channel = channel
+        self.adc_bus = can.Bus(interface="socketcan", channel=channel, fd=fd)
+
+    def daemon_can_table(self) -> dict[str, Any]:
+        return {"interface": "socketcan", "channel": self.channel, "fd": self.fd, "options": {}}
+
+    def close(self) -> None:
+        self.adc_bus.shutdown()
+
+
+def open_rig(name: str, fd: bool = True) -> Rig:
+    """The rig for bus `name`; RigUnavailable (saying why) where this machine lacks it."""
+    if name == "slcan":
+        return SlcanRig(fd=fd)
+    if name == "udp_multicast":
+        return UdpMulticastRig(fd=fd)
+    if name == "vcan":
+        return VcanRig(fd=fd)
+    if name == "virtual":
+        raise RigUnavailable(bus_availability()["virtual"][1])
+    raise ValueError(f"unknown bus {name!r}; choose one of {', '.join(BUS_NAMES)}")
+
+
+# ---------------------------------------------------------------------------- the daemon
+
+
+class DaemonProcess:
+    """The real `roughlog run --config FILE` in a process of its own.
+
+    stdout/stderr go to `log_path` (appended across restarts). `wrap` prefixes the
+    command (``ip netns exec NAME``).
+    """
+
+    def __init__(self, config_path: Path, log_path: Path, wrap=lambda argv: list(argv),
+                 extra_args: Sequence[str] = ()) -> None:
+        self.config_path = Path(config_path)
+        self.log_path = Path(log_path)
+        self.wrap = wrap
+        self.extra_args = list(extra_args)
+        self.proc: subprocess.Popen | None = None
+        self.starts = 0
+        self.exit_codes: list[int] = []
+
+    @property
+    def argv(self) -> list[str]:
+        return self.wrap([sys.executable, "-m", "edge.cli", "run", "--config", str(self.config_path),
+                          *self.extra_args])
+
+    def start(self) -> None:
+        env = dict(os.environ)
+        env.setdefault("PYTHONUNBUFFERED", "1")
+        log = open(self.log_path, "ab")
+        try:
+            self.proc = subprocess.Popen(self.argv, stdout=log, stderr=subprocess.STDOUT, env=env,
+                                         stdin=subprocess.DEVNULL, start_new_session=True)
+        finally:
+            log.close()
+        self.starts += 1
+
+    def alive(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def terminate(self, timeout_s: float = 30.0) -> int:
+        """SIGTERM and wait; SIGKILL after `timeout_s` (then the code is recorded as such)."""
+        p = self.proc
+        if p is None:
+            return 0
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+            try:
+                p.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait(5)
+        self.exit_codes.append(p.returncode)
+        self.proc = None
+        return p.returncode
+
+    def kill(self) -> int:
+        """SIGKILL (a power cut of the daemon) and reap."""
+        p = self.proc
+        if p is None:
+            return 0
+        if p.poll() is None:
+            p.kill()
+        p.wait(10)
+        self.exit_codes.append(p.returncode)
+        self.proc = None
+        return p.returncode
+
+    def log_tail(self, n_lines: int = 40) -> str:
+        try:
+            lines = self.log_path.read_text(errors="replace").splitlines()
+        except OSError:
+            return ""
+        return "\n".join(lines[-n_lines:])
+
+
+__all__ = ["BUS_NAMES", "Rig", "SlcanRig", "UdpMulticastRig", "VcanRig", "RigUnavailable", "open_rig",
+           "best_bus", "bus_availability", "DaemonProcess"]
