@@ -162,7 +162,7 @@ class Corrugation:
 
     wavelength_m: float = 0.1
     amplitude_m: float = 50e-6
-    phase_rad: float = 0.0
+    phase_rad: float | None = None  # None: random from the seed
 
     def _validate(self, where: str) -> None:
         _positive(where, "wavelength_m", self.wavelength_m)
@@ -181,14 +181,19 @@ class RoughnessConfig:
     envelope_table: tuple[tuple[float, float], ...] = ()
     offset_db: float = 0.0
     taper_m: float = 0.5
+    spacing_m: float = 0.0005
     seed: int | None = None
     corrugations: tuple[Corrugation, ...] = (Corrugation(),)
+    wheel: "WheelConfig | None" = None
 
     def _validate(self, where: str) -> None:
         _positive(where, "length_m", self.length_m)
         _positive(where, "lambda_min_m", self.lambda_min_m)
         _positive(where, "lambda_max_m", self.lambda_max_m)
         _positive(where, "taper_m", self.taper_m, allow_zero=True)
+        _positive(where, "spacing_m", self.spacing_m)
+        if self.seed is not None and self.seed < 0:
+            raise ScenarioError(f"{where}.seed must be >= 0, got {self.seed!r}")
         if self.lambda_min_m > self.lambda_max_m:
             raise ScenarioError(
                 f"{where}.lambda_min_m ({self.lambda_min_m}) must not exceed {where}.lambda_max_m ({self.lambda_max_m})"
@@ -212,6 +217,41 @@ class RoughnessConfig:
         for i, c in enumerate(self.corrugations):
             if c.wavelength_m > self.length_m:
                 raise ScenarioError(f"{where}.corrugations[{i}].wavelength_m exceeds {where}.length_m")
+
+
+@dataclass(frozen=True)
+class WheelConfig:
+    """[roughness.wheel]: an optional wheel roughness, periodic with the circumference."""
+
+    circumference_m: float = math.pi * 0.92
+    lambda_min_m: float = 0.02
+    lambda_max_m: float = 0.8
+    envelope: str = "iso3095"
+    extension: str = "slope"
+    envelope_table: tuple[tuple[float, float], ...] = ()
+    offset_db: float = -5.0
+    corrugations: tuple[Corrugation, ...] = ()
+
+    def _validate(self, where: str) -> None:
+        _positive(where, "circumference_m", self.circumference_m)
+        _positive(where, "lambda_min_m", self.lambda_min_m)
+        _positive(where, "lambda_max_m", self.lambda_max_m)
+        if self.lambda_min_m > self.lambda_max_m:
+            raise ScenarioError(
+                f"{where}.lambda_min_m ({self.lambda_min_m}) must not exceed {where}.lambda_max_m ({self.lambda_max_m})"
+            )
+        if self.lambda_max_m > self.circumference_m:
+            raise ScenarioError(f"{where}.lambda_max_m must not exceed {where}.circumference_m")
+        if self.envelope not in ("iso3095", "table"):
+            raise ScenarioError(f"{where}.envelope must be 'iso3095' or 'table', got {self.envelope!r}")
+        if self.extension not in ("slope", "flat"):
+            raise ScenarioError(f"{where}.extension must be 'slope' or 'flat', got {self.extension!r}")
+        if self.envelope == "table" and len(self.envelope_table) < 2:
+            raise ScenarioError(f"{where}.envelope_table needs at least 2 rows when envelope = 'table'")
+
+
+def _read_wheel(values: Any, where: str) -> WheelConfig:
+    return _read_table(WheelConfig, values, where, {"corrugations": _read_corrugations})
 
 
 def _read_corrugations(values: Any, where: str) -> tuple[Corrugation, ...]:
@@ -446,6 +486,15 @@ class RouteConfig:
                     raise ScenarioError(f"{where}.polyline[{i}] = {[lat, lon]!r} is not a [lat_deg, lon_deg] on Earth")
 
 
+def _read_roughness(values: Any, where: str) -> RoughnessConfig:
+    cfg = _read_table(RoughnessConfig, values, where, {"corrugations": _read_corrugations, "wheel": _read_wheel})
+    # S's RoughnessSpec has further rules (band centres, grid resolution): apply them now, by key.
+    from sim.run import roughness_spec
+
+    roughness_spec(Scenario(roughness=cfg))
+    return cfg
+
+
 def _read_vehicle_track(values: Any, where: str) -> VehicleTrack:
     if not isinstance(values, Mapping):
         raise ScenarioError(f"{where} must be a table, got {values!r}")
@@ -483,7 +532,7 @@ class Scenario:
         builders = {
             "run": lambda v, w: _read_table(RunInfo, v, w),
             "vehicle_track": _read_vehicle_track,
-            "roughness": lambda v, w: _read_table(RoughnessConfig, v, w, {"corrugations": _read_corrugations}),
+            "roughness": _read_roughness,
             "speed": lambda v, w: _read_table(SpeedConfig, v, w),
             "simulation": lambda v, w: _read_table(SimulationConfig, v, w),
             "acquisition": lambda v, w: _read_table(AcquisitionConfig, v, w, {"channels": _read_channels}),
