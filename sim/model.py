@@ -43,7 +43,7 @@ convolution of the roughness samples with the scheme's own impulse response
 same numbers as step-by-step integration to ~1e-9 at a fraction of the cost.
 
 Output: the wheel's (axle box's) vertical acceleration F/m_w at the internal rate
-is low-pass filtered by a linear-phase FIR (Kaiser, cut-off 0.45 f_s) with its
+is low-pass filtered by a linear-phase FIR (Kaiser beta 8, cut-off 0.42 f_s) with its
 delay compensated and decimated by R to ``sample_rate_hz``.
 """
 
@@ -62,7 +62,9 @@ from edge.params import ParameterError, VehicleTrack
 
 _KL = 4
 _KU = 4
-_GRAVITY = 9.80665
+# decimation low-pass cut-off as a fraction of the output rate (flat to ~0.37 f_s,
+# >= 80 dB down from ~0.47 f_s with the default 48 R + 1 taps)
+DECIMATION_CUTOFF = 0.42
 
 
 @dataclass(frozen=True)
@@ -93,9 +95,9 @@ class ModelOptions:
             multiple so the delay is a whole number of output samples).
     """
 
-    half_length_m: float = 20.0
-    element_length_m: float = 0.1
-    absorbing_length_m: float = 6.0
+    half_length_m: float = 8.0
+    element_length_m: float = 0.125
+    absorbing_length_m: float = 3.0
     absorbing_damping_factor: float = 20.0
     oversampling: int = 2
     min_internal_rate_hz: float = 20000.0
@@ -104,8 +106,8 @@ class ModelOptions:
     speed_tolerance_mps: float = 0.05
     accel_tolerance_mps2: float = 1.0
     method: str = "auto"
-    impulse_tolerance: float = 1e-12
-    decimation_taps_per_step: int = 32
+    impulse_tolerance: float = 1e-10
+    decimation_taps_per_step: int = 48
 
     def __post_init__(self) -> None:
         for name in ("half_length_m", "element_length_m", "absorbing_length_m", "min_internal_rate_hz",
@@ -302,7 +304,14 @@ class _Stepper:
         self.e = np.zeros(n)
         self.e[mesh.i_rail] = -1.0
         self.e[mesh.i_wheel] = 1.0
+        # band storage of every component once; C(v), K(v, alpha) and S are combined from
+        # them with a few array operations (no sparse algebra inside the time loop)
         self.m_band = _band(mesh.m)
+        self.c0_band = _band(mesh.c0)
+        self.gm_band = _band(mesh.g_m)
+        self.gc_band = _band(mesh.g_c)
+        self.k0_band = _band(mesh.k0)
+        self.kg_band = _band(mesh.kg_m)
         self.v_ref = None
         self.a_ref = None
         self.v_rhs = None
@@ -316,8 +325,10 @@ class _Stepper:
     def _factorise(self, v: float, a: float) -> None:
         m = self.mesh
         dt = self.dt
-        s = m.m + 0.5 * dt * m.c(v) + 0.25 * dt * dt * m.k(v, a)
-        lu, piv, info = lapack.dgbtrf(_band(s, extra_rows=_KL), _KL, _KU)
+        s = self.m_band + 0.5 * dt * self._c_band(v) + 0.25 * dt * dt * self._k_band(v, a)
+        ab = np.zeros((2 * _KL + _KU + 1, m.n_dof))
+        ab[_KL:] = s
+        lu, piv, info = lapack.dgbtrf(ab, _KL, _KU)
         if info != 0:
             raise ArithmeticError(f"LU factorisation of the Newmark matrix failed (info={info})")
         self.lu, self.piv = lu, piv
@@ -327,9 +338,15 @@ class _Stepper:
         self.v_ref, self.a_ref = v, a
         self.factorisations += 1
 
+    def _c_band(self, v: float) -> np.ndarray:
+        return self.c0_band - (2.0 * v) * self.gm_band
+
+    def _k_band(self, v: float, a: float) -> np.ndarray:
+        return self.k0_band - (v * v) * self.kg_band - v * self.gc_band - a * self.gm_band
+
     def _rhs_matrices(self, v: float, a: float) -> None:
-        self.c_band = _band(self.mesh.c(v))
-        self.k_band = _band(self.mesh.k(v, a))
+        self.c_band = self._c_band(v)
+        self.k_band = self._k_band(v, a)
         self.v_rhs, self.a_rhs = v, a
 
     def run(self, delta: np.ndarray, speed: np.ndarray, accel: np.ndarray) -> np.ndarray:
@@ -421,7 +438,7 @@ def replace_opt(opt: ModelOptions, **changes) -> ModelOptions:
 
 def _decimation_filter(ratio: int, opt: ModelOptions, internal_rate_hz: float, out_rate_hz: float) -> np.ndarray:
     taps = opt.decimation_taps_per_step * ratio + 1
-    return signal.firwin(taps, 0.45 * out_rate_hz, window=("kaiser", 8.0), fs=internal_rate_hz)
+    return signal.firwin(taps, DECIMATION_CUTOFF * out_rate_hz, window=("kaiser", 8.0), fs=internal_rate_hz)
 
 
 def _decimate(x: np.ndarray, ratio: int, fir: np.ndarray, n_out: int) -> np.ndarray:
