@@ -39,6 +39,7 @@ __all__ = [
     "RouteError",
     "ChainageTracker",
     "TrackedFix",
+    "RouteChainage",
     "geodetic_to_ecef",
     "ecef_to_geodetic",
     "WGS84_A_M",
@@ -469,3 +470,36 @@ class ChainageTracker:
             if jump < gap:
                 choice, gap = k, jump
         return choice if gap <= self.continuity_m else best
+
+
+class RouteChainage:
+    """The `chainage_fn` for `edge.timeline.Timeline`: fix -> route chainage, NaN off the route.
+
+    A `ChainageTracker` called once per valid fix in time order (as the timeline
+    does), so it gets the tracker's continuity on loops; `direction` is the
+    direction of travel so far, `off_route_fixes` counts the fixes it refused.
+
+        timeline = Timeline(config, rate_hz, chainage_fn=RouteChainage(route))
+    """
+
+    def __init__(self, route: Route, off_route_m: float | None = None,
+                 hysteresis_m: float = 2.0, continuity_m: float = 200.0) -> None:
+        self.tracker = ChainageTracker(route, off_route_m, hysteresis_m, continuity_m)
+        self.off_route_fixes = 0
+        self.last: TrackedFix | None = None
+
+    @property
+    def route(self) -> Route:
+        return self.tracker.route
+
+    @property
+    def direction(self) -> str | None:
+        return self.tracker.direction
+
+    def __call__(self, lat_deg: float, lon_deg: float) -> float:
+        fix = self.tracker.update(lat_deg, lon_deg)
+        self.last = fix
+        if fix.off_route:
+            self.off_route_fixes += 1
+            return math.nan
+        return fix.chainage_m

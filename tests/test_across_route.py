@@ -245,3 +245,16 @@ def test_tracker_continuity_on_a_route_that_passes_close_to_itself():
     out = [tracker.update(a, b) for a, b in zip(flat, flon)]
     np.testing.assert_allclose([f.chainage_m for f in out], chain, atol=1.0)
     assert out[-1].direction == "increasing"
+
+
+def test_route_chainage_callable_gives_nan_off_the_route():
+    from edge.route import RouteChainage
+
+    route = Route.from_points([52.0, 52.01], [0.0, 0.0], off_route_m=20)
+    fn = RouteChainage(route)
+    lat, lon = _fixes_along(route, [300.0, 290.0, 280.0])
+    out = [fn(a, b) for a, b in zip(lat, lon)]
+    np.testing.assert_allclose(out, [300.0, 290.0, 280.0], atol=1e-3)
+    assert fn.direction == "decreasing"
+    assert math.isnan(fn(52.0 + 270 / 111_250, 0.001)) and fn.off_route_fixes == 1
+    assert fn.last.off_route and fn.route is route
