@@ -1,0 +1,61 @@
+"""`roughlog sim [SCENARIO] --out DIR`: a simulated run, stored as the vehicle stores its runs.
+
+Writes DIR/raw.mcap (raw MCAP format 1, docs/formats/raw-mcap.md), DIR/truth.csv
+(`distance_m,roughness_m`: the roughness under the wheel, distance from the start
+of the run) and DIR/route.geojson (the route the GPS fixes lie on). SCENARIO is a
+TOML file or a built-in name (docs/scenario.md); none = the paper's scenario.
+
+Exit status: 0 done, 2 bad scenario.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    from sim.scenario import builtin_names
+
+    parser.formatter_class = argparse.RawDescriptionHelpFormatter
+    parser.epilog = (
+        f"built-in scenarios: {', '.join(builtin_names())} (default: paper)\n"
+        "examples:\n"
+        "  roughlog sim --out run1                    # the paper's 30.5 m at 10 m/s\n"
+        "  roughlog sim paper-accel --out run2\n"
+        "  roughlog sim my-scenario.toml --out run3 --json\n"
+        "exit status: 0 done, 2 bad scenario")
+    parser.add_argument("scenario", nargs="?", default=None, metavar="SCENARIO",
+                        help="scenario TOML file or built-in name (default: paper)")
+    parser.add_argument("--out", required=True, metavar="DIR", help="output directory (created if needed)")
+    parser.add_argument("--json", action="store_true", help="print the run's report as JSON")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    from edge.progress import Progress
+    from sim.run import write_scenario
+    from sim.scenario import ScenarioError, load_scenario
+
+    try:
+        scenario = load_scenario(args.scenario)
+    except ScenarioError as exc:
+        print(f"roughlog sim: {exc}", file=sys.stderr)
+        return 2
+    enabled = False if args.no_progress else None
+    try:
+        with Progress(total=scenario.duration_s, label=f"sim {scenario.run.name}", unit="s", enabled=enabled) as bar:
+            report = write_scenario(scenario, args.out, progress=bar.update)
+    except ScenarioError as exc:
+        print(f"roughlog sim: {exc}", file=sys.stderr)
+        return 2
+    report = {"scenario": scenario.run.name, **report}
+    if args.json:
+        print(json.dumps(report, indent=2))
+    else:
+        print(f"{scenario.run.name}: {report['length_m']:.2f} m in {report['duration_s']:.3f} s, "
+              f"{report['samples']} samples x {scenario.acquisition.n_channels} ch, "
+              f"{report['fixes']} GPS fixes, clipped {report['clipped']}")
+        print(f"wrote {report['raw']}, {report['truth']}, {report['route']}")
+    return 0
