@@ -19,6 +19,7 @@ import sys
 COMMANDS: dict[str, tuple[str, str]] = {
     "aggregate": ("edge.commands.aggregate", "average summaries over the passes of a day or week, per section and band"),
     "plot": ("edge.commands.plot", "PNG plots: a section's spectrum, levels along the line per day, derived vs actual"),
+    "sim": ("edge.commands.sim", "simulate a run from a scenario: DIR/raw.mcap (as the daemon writes) + DIR/truth.csv"),
     "upload": ("edge.commands.upload", "send closed summaries/raw files to the depot server (verified, exactly once)"),
 }
 
