@@ -285,7 +285,8 @@ class EmulatedAdc(PacedThread):
                  scale_mps2_per_count: float, *, adc_id: int = 0, fd: bool = True,
                  clock: AdcClock = AdcClock(), faults: AdcFaults = AdcFaults(),
                  speedup: float = 1.0, heartbeat_s: float = 1.0,
-                 batch_s: float = 0.002, send_timeout_s: float = 0.2,
+                 batch_s: float = 0.002, send_timeout_s: float = 0.2, first_counter: int = 0,
+                 signal_drift_ppm: float = 0.0,
                  on_frame: Callable[[can.Message], None] | None = None) -> None:
         super().__init__("hil-adc", speedup)
         counts = np.asarray(counts)
@@ -304,17 +305,28 @@ class EmulatedAdc(PacedThread):
         self.configured_rate_hz = float(sample_rate_hz) / div
         signal = counts[::div] if div > 1 else counts
         self.counts = resample_for_clock(signal, clock.drift_ppm)
-        self.true_rate_hz = self.configured_rate_hz * (1.0 + clock.drift_ppm * 1e-6)
+        # The counts may already carry a clock error (a scenario's clock_error_ppm:
+        # sampled at f (1 + e)); pacing follows both that and the emulated drift.
+        self.true_rate_hz = self.configured_rate_hz * (1.0 + signal_drift_ppm * 1e-6) * (1.0 + clock.drift_ppm * 1e-6)
+        self.first_counter = int(first_counter)
         # The drivers' own encoder, so the wire is exactly what the daemon decodes.
         self.adc_config = AdcConfig(adc_id=int(adc_id), sample_rate_hz=self.configured_rate_hz,
                                     n_channels=int(self.counts.shape[1]),
                                     scale_mps2_per_count=float(scale_mps2_per_count))
-        self.encoder = AdcEncoder(self.adc_config, fd=fd)
+        self.encoder = AdcEncoder(self.adc_config, fd=fd, first_counter=self.first_counter)
         self.heartbeat_s = float(heartbeat_s)
         self.batch_s = float(batch_s)
         self.send_timeout_s = float(send_timeout_s)
         self.on_frame = on_frame
         self.counters = AdcCounters(samples_total=int(self.counts.shape[0]))
+
+    @classmethod
+    def from_run(cls, bus: can.BusABC, run: Any, **kwargs: Any) -> "EmulatedAdc":
+        """The ADC of a simulated run (`sim.run.SimRun`: counts, scale, nominal and true
+        rate, first counter); keyword arguments as for the constructor."""
+        drift = (run.true_sample_rate_hz / run.sample_rate_hz - 1.0) * 1e6
+        return cls(bus, run.counts, run.sample_rate_hz, run.scale_mps2_per_count,
+                   first_counter=run.first_counter, signal_drift_ppm=drift, **kwargs)
 
     @property
     def duration_s(self) -> float:
@@ -376,11 +388,11 @@ class EmulatedAdc(PacedThread):
                     return
                 if f.bus_off_at_s <= sample_done_s < f.bus_off_at_s + f.bus_off_s:
                     c.frames_bus_off += 1
-                    self._withhold(k * spf, spf)
+                    self._withhold(self.first_counter + k * spf, spf)
                     continue
                 if k in drop_set or u_drop[i] < f.drop_prob:
                     c.frames_dropped += 1
-                    self._withhold(k * spf, spf)
+                    self._withhold(self.first_counter + k * spf, spf)
                     continue
                 if pending_swap is not None:
                     # the held-back frame goes after this one: a reordered pair
@@ -561,6 +573,11 @@ class EmulatedGps(PacedThread):
         self.latency_s = float(latency_s)
         self.epochs = _epochs(sentences, int(rate_divisor))
         self.counters = GpsCounters()
+
+    @classmethod
+    def from_run(cls, port: PtyPair, run: Any, **kwargs: Any) -> "EmulatedGps":
+        """The GPS receiver of a simulated run (`run.gps.lines`: `sim.gps.NmeaLine`)."""
+        return cls(port, gps_sentences_from_lines(run.gps.lines), **kwargs)
 
     @property
     def duration_s(self) -> float:
