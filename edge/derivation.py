@@ -1,0 +1,842 @@
+"""The derivation: axle-box acceleration + position per sample -> roughness spectra per section.
+
+Method (docs/derivation.md, method.md sections 2-6):
+
+* Segments of fixed length l_s (4 m) start on the chainage grid x_g = g * step,
+  step = l_s (1 - overlap) (2 m); section i holds the K segments starting at
+  i * hop + m * step, m = 0 .. K-1 (hop 20 m, K = 10: 22 m sections). The grid is
+  fixed in chainage, so repeated passes land in the same sections.
+* A segment is discarded, with the reason counted, when samples are missing in it (or
+  the pre-whitening is settling after a start or a gap), its position is unknown or
+  jumps (gps-gap), the vehicle reverses, its speed is below v_min (low-speed), or its
+  smearing (method section 4, from the entry/exit speeds) exceeds the limit.
+* The acceleration is pre-whitened by a fixed filter G ~ 1/H (edge.inverse), each kept
+  segment Hann-windowed and its periodogram turned into a roughness periodogram with the
+  segment's own average speed and the exact |G H|^2 (edge.spectra), on kappa_j = j / l_s.
+  Lines above a segment's Nyquist wavenumber f_s / (2 v) are not valid.
+* A section's roughness PSD is the mean of its kept segments; a line is valid only where
+  every kept segment covers it, a band only where all its lines are valid. Band levels
+  follow EN 15610 (edge.bands); the ISO 3095 limit and the exceedance are reported.
+
+`SectionDeriver` is the streaming form (blocks of any size, fixed memory: the buffer
+holds at most one segment at the lowest accepted speed plus one input chunk);
+`derive_sections` is the whole-record entry point.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields
+from datetime import datetime, timezone
+
+import numpy as np
+
+from edge.bands import (EXTENSIONS, band_edges, band_mean_squares, exact_centres_cpm, iso3095_limit_db,
+                        level_db, nominal_wavelengths_m)
+from edge.inverse import StreamingPrewhitener, design_prewhitening, identity_prewhitening
+from edge.params import ParameterError, VehicleTrack
+from edge.segmenter import DISCARD_REASONS, segment_kinematics
+from edge.spectra import SegmentSpectra
+
+SCHEMA_VERSION = 1
+MODES = ("paper",)
+_EPS_M = 1e-9          # positions within 1 nm of a segment boundary count as on it
+_CHUNK = 8192          # input samples processed at a time (bounds the buffer)
+_F_MISSING, _F_GPS, _F_REVERSE = 1, 2, 4
+
+
+class SampleRateError(ParameterError):
+    """The sample rate is below the method's minimum 2 v_max / lambda_min."""
+
+
+@dataclass(frozen=True)
+class DerivationConfig:
+    """Parameters of the derivation (SI units; defaults are the paper's).
+
+    Attributes:
+        segment_length_m: l_s, the segment length (>= 4 x the longest band) [m].
+        segment_overlap: overlap of consecutive segments (0.5 = 50 %).
+        segments_per_section: K.
+        section_hop_m: distance between section starts; a whole multiple of the
+            segment step l_s (1 - overlap) [m].
+        v_min_mps: segments with an end speed or average speed below it are discarded.
+        smearing_max_pct: segments whose smearing exceeds it are discarded [%].
+        v_max_mps, lambda_min_m: the sampling-rate rule f_s >= 2 v_max / lambda_min.
+        band_lambda_min_m, band_lambda_max_m: the one-third-octave bands reported [m].
+        mode: "paper" (segment spectra with each segment's average speed).
+        prewhiten: apply the fixed pre-whitening G ~ 1/H before the window (False: the
+            paper's procedure exactly as written).
+        prewhiten_corner_hz: corner of the leaky double integrator in G [Hz].
+        prewhiten_fir_s: length of G's FIR part [s].
+        max_frequency_hz: lines above it are not valid (an anti-alias filter's pass
+            band edge), or None.
+        position_jitter_m: backward steps of the position up to this are noise (held);
+            larger ones are reversing.
+        position_jump_m: a forward step between two samples larger than this is a
+            position jump (a GPS correction): the segments around it are gps-gap.
+        iso3095_extension: "slope" or "flat", the ISO 3095 limit from 40 cm to 1 m.
+        include_psd: put the section's roughness PSD into the record.
+        vehicle_track: the vehicle-track parameters of H.
+        sample_rate_hz: if given, checked against the sampling-rate rule.
+    """
+
+    segment_length_m: float = 4.0
+    segment_overlap: float = 0.5
+    segments_per_section: int = 10
+    section_hop_m: float = 20.0
+    v_min_mps: float = 3.8
+    smearing_max_pct: float = 19.0
+    v_max_mps: float = 20.0
+    lambda_min_m: float = 0.03
+    band_lambda_min_m: float = 0.02
+    band_lambda_max_m: float = 1.0
+    mode: str = "paper"
+    prewhiten: bool = True
+    prewhiten_corner_hz: float = 0.5
+    prewhiten_fir_s: float = 0.1
+    max_frequency_hz: float | None = None
+    position_jitter_m: float = 0.1
+    position_jump_m: float = 0.1
+    iso3095_extension: str = "slope"
+    include_psd: bool = False
+    vehicle_track: VehicleTrack = field(default_factory=VehicleTrack)
+    sample_rate_hz: float | None = None
+
+    def __post_init__(self) -> None:
+        def num(name, lo=None, lo_open=True, hi=None):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise ParameterError(f"derivation parameter {name} must be a finite number, got {v!r}")
+            if lo is not None and (v <= lo if lo_open else v < lo):
+                raise ParameterError(f"derivation parameter {name} must be {'>' if lo_open else '>='} {lo}, got {v!r}")
+            if hi is not None and v >= hi:
+                raise ParameterError(f"derivation parameter {name} must be < {hi}, got {v!r}")
+
+        num("segment_length_m", 0)
+        num("segment_overlap", 0, lo_open=False, hi=1)
+        if not isinstance(self.segments_per_section, int) or isinstance(self.segments_per_section, bool) \
+                or self.segments_per_section < 1:
+            raise ParameterError(f"derivation parameter segments_per_section must be an integer >= 1, "
+                                 f"got {self.segments_per_section!r}")
+        num("section_hop_m", 0)
+        num("v_min_mps", 0)
+        num("smearing_max_pct", 0)
+        num("v_max_mps", 0)
+        num("lambda_min_m", 0)
+        num("band_lambda_min_m", 0)
+        num("band_lambda_max_m", 0)
+        num("prewhiten_corner_hz", 0)
+        num("prewhiten_fir_s", 0)
+        num("position_jitter_m", 0, lo_open=False)
+        num("position_jump_m", 0)
+        if self.v_min_mps >= self.v_max_mps:
+            raise ParameterError(f"derivation parameter v_min_mps ({self.v_min_mps}) must be below "
+                                 f"v_max_mps ({self.v_max_mps})")
+        if self.mode not in MODES:
+            raise ParameterError(f"derivation parameter mode must be one of {MODES}, got {self.mode!r}")
+        if self.iso3095_extension not in EXTENSIONS:
+            raise ParameterError(f"derivation parameter iso3095_extension must be one of {EXTENSIONS}, "
+                                 f"got {self.iso3095_extension!r}")
+        if not isinstance(self.vehicle_track, VehicleTrack):
+            raise ParameterError("derivation parameter vehicle_track must be a VehicleTrack")
+        try:
+            nominal_wavelengths_m(self.band_lambda_min_m, self.band_lambda_max_m)
+        except ValueError as exc:
+            raise ParameterError(f"derivation band range: {exc}") from None
+        if self.band_lambda_max_m * 4 > self.segment_length_m * (1 + 1e-9):
+            raise ParameterError(f"derivation parameter segment_length_m ({self.segment_length_m}) must be "
+                                 f">= 4 x band_lambda_max_m ({self.band_lambda_max_m}) (EN 15610)")
+        q = self.section_hop_m / self.segment_step_m
+        if abs(q - round(q)) > 1e-9 * max(1.0, q) or round(q) < 1:
+            raise ParameterError(f"derivation parameter section_hop_m ({self.section_hop_m}) must be a whole "
+                                 f"multiple of the segment step {self.segment_step_m} m")
+        if self.max_frequency_hz is not None:
+            num("max_frequency_hz", 0)
+        if self.sample_rate_hz is not None:
+            num("sample_rate_hz", 0)
+            check_sample_rate(self.sample_rate_hz, self)
+
+    @property
+    def segment_step_m(self) -> float:
+        return self.segment_length_m * (1.0 - self.segment_overlap)
+
+    @property
+    def section_length_m(self) -> float:
+        return self.segment_length_m + (self.segments_per_section - 1) * self.segment_step_m
+
+    @property
+    def min_sample_rate_hz(self) -> float:
+        """2 v_max / lambda_min [Hz] (1333.3 Hz for 20 m/s and 30 mm)."""
+        return 2.0 * self.v_max_mps / self.lambda_min_m
+
+    @classmethod
+    def from_mapping(cls, values: dict, where: str = "derivation") -> "DerivationConfig":
+        """Build from a mapping (a TOML table); unknown keys are refused by name."""
+        known = {f.name for f in fields(cls)}
+        vals = dict(values)
+        for key in vals:
+            if key not in known:
+                raise ParameterError(f"unknown key {where}.{key} (known: {', '.join(sorted(known))})")
+        if isinstance(vals.get("vehicle_track"), dict):
+            vals["vehicle_track"] = VehicleTrack.from_mapping(vals["vehicle_track"], f"{where}.vehicle_track")
+        return cls(**vals)
+
+
+def check_sample_rate(sample_rate_hz: float, config: DerivationConfig) -> None:
+    """Refuse a sample rate below 2 v_max / lambda_min with the numbers in the message."""
+    if not (isinstance(sample_rate_hz, (int, float)) and math.isfinite(sample_rate_hz) and sample_rate_hz > 0):
+        raise ParameterError(f"sample_rate_hz must be a finite number > 0, got {sample_rate_hz!r}")
+    need = config.min_sample_rate_hz
+    if sample_rate_hz < need * (1 - 1e-12):
+        raise SampleRateError(
+            f"sample_rate_hz {sample_rate_hz:g} Hz is below the minimum 2 v_max / lambda_min = "
+            f"2 x {config.v_max_mps:g} m/s / {config.lambda_min_m:g} m = {need:.1f} Hz")
+
+
+def _iso_utc(t: float | None) -> str | None:
+    if t is None or not math.isfinite(t):
+        return None
+    return datetime.fromtimestamp(t, tz=timezone.utc).strftime("%Y-%m-%dT%H:%M:%S.%f")[:-3] + "Z"
+
+
+def _nan_to_none(a) -> list:
+    return [None if not math.isfinite(x) else float(x) for x in np.asarray(a, dtype=float).ravel()]
+
+
+_RECORD_META = ("vehicle_id", "sensor_id", "axle_box", "rail", "run_id", "chainage_ref", "direction",
+                "lat_deg", "lon_deg", "time_start_utc", "time_end_utc", "snr_db")
+
+
+@dataclass(frozen=True, eq=False)
+class Section:
+    """One section of one accelerometer channel.
+
+    Attributes (arrays per band are longest wavelength first):
+        index: section index on the fixed grid (chainage_start = index x hop).
+        channel: accelerometer channel.
+        chainage_start_m, chainage_end_m: the section's span [m].
+        mode: derivation mode.
+        bands_m: nominal band centre wavelengths [m].
+        levels_db: band levels [dB re 1 um], NaN where not valid.
+        limit_db: ISO 3095 limit per band [dB re 1 um].
+        kappa_cpm, roughness_psd: the section's roughness PSD [m^2/(cycle/m)] on
+            kappa_j = j / l_s (NaN where not valid).
+        prewhitened_psd: mean windowed periodogram of the pre-whitened signal per line
+            index (at constant speed: exactly Welch of that signal) [(units of y)^2/Hz].
+        segments_used, segments_discarded: kept segments and discards by reason.
+        speed_min_mps, speed_mean_mps, speed_max_mps: over the segments with known kinematics.
+        rms_accel_mps2: RMS of the acceleration (mean removed per segment) over the kept segments.
+        time_start_s, time_end_s: sample-clock span (sample index / f_s) [s].
+        utc_start_s, utc_end_s: UTC span (POSIX seconds) when UTC was fed, else None.
+        quality: flag strings.
+    """
+
+    index: int
+    channel: int
+    chainage_start_m: float
+    chainage_end_m: float
+    mode: str
+    bands_m: np.ndarray
+    levels_db: np.ndarray
+    limit_db: np.ndarray
+    kappa_cpm: np.ndarray
+    roughness_psd: np.ndarray
+    prewhitened_psd: np.ndarray
+    segments_used: int
+    segments_discarded: dict
+    speed_min_mps: float | None
+    speed_mean_mps: float | None
+    speed_max_mps: float | None
+    rms_accel_mps2: float | None
+    time_start_s: float | None
+    time_end_s: float | None
+    utc_start_s: float | None
+    utc_end_s: float | None
+    quality: tuple
+    include_psd: bool = False
+
+    @property
+    def exceedance_db(self) -> np.ndarray:
+        return self.levels_db - self.limit_db
+
+    def record(self, **meta) -> dict:
+        """The shared summary record (schema_version 1, docs/summary.schema.json).
+
+        Keyword arguments fill the metadata keys (vehicle_id, sensor_id, axle_box, rail,
+        run_id, chainage_ref, direction, lat_deg, lon_deg, time_start_utc, time_end_utc,
+        snr_db); `extra_discarded` ({reason: count}) adds discards counted outside the
+        derivation (off-route, queue-overflow, below-min-rate). Unknown keys raise
+        ValueError naming them.
+        """
+        extra = meta.pop("extra_discarded", None) or {}
+        for key in meta:
+            if key not in _RECORD_META:
+                raise ValueError(f"unknown record key {key!r} (known: {', '.join(_RECORD_META)}, extra_discarded)")
+        discarded = dict(self.segments_discarded)
+        for reason, count in extra.items():
+            if reason not in DISCARD_REASONS:
+                raise ValueError(f"unknown discard reason {reason!r} (known: {', '.join(DISCARD_REASONS)})")
+            if not isinstance(count, int) or count < 0:
+                raise ValueError(f"discard count for {reason!r} must be an integer >= 0, got {count!r}")
+            discarded[reason] = discarded.get(reason, 0) + count
+        rec = {
+            "schema_version": SCHEMA_VERSION,
+            "mode": self.mode,
+            "vehicle_id": None, "sensor_id": None,
+            "channel": int(self.channel),
+            "axle_box": None, "rail": None, "run_id": None,
+            "section": int(self.index),
+            "chainage_start_m": float(self.chainage_start_m),
+            "chainage_end_m": float(self.chainage_end_m),
+            "chainage_ref": "run", "direction": None,
+            "time_start_utc": _iso_utc(self.utc_start_s),
+            "time_end_utc": _iso_utc(self.utc_end_s),
+            "lat_deg": None, "lon_deg": None,
+            "speed_min_mps": self.speed_min_mps,
+            "speed_mean_mps": self.speed_mean_mps,
+            "speed_max_mps": self.speed_max_mps,
+            "segments_used": int(self.segments_used),
+            "segments_discarded": discarded,
+            "bands_m": [float(b) for b in self.bands_m],
+            "levels_db": _nan_to_none(self.levels_db),
+            "limit_db": _nan_to_none(self.limit_db),
+            "exceedance_db": _nan_to_none(self.exceedance_db),
+            "rms_accel_mps2": self.rms_accel_mps2,
+            "quality": list(self.quality),
+        }
+        rec.update(meta)
+        if self.include_psd:
+            sel = np.isfinite(self.roughness_psd)
+            rec["psd"] = {"kappa_cpm": [float(k) for k in self.kappa_cpm[sel]],
+                          "roughness_m2_per_cpm": [float(r) for r in self.roughness_psd[sel]]}
+        return rec
+
+
+class _SectionAccumulator:
+    """Sums over the kept segments of one section (all channels)."""
+
+    def __init__(self, index: int, n_channels: int, n_lines: int):
+        self.index = index
+        self.used = 0
+        self.discarded: dict[str, int] = {}
+        self.sum_r = np.zeros((n_channels, n_lines))
+        self.sum_p = np.zeros((n_channels, n_lines))
+        self.valid = np.ones(n_lines, dtype=bool)
+        self.sum_ms = np.zeros(n_channels)
+        self.speeds: list[float] = []      # v1, v2 of segments with kinematics (<= 2K values)
+        self.v_avgs: list[float] = []
+        self.t0 = math.inf
+        self.t1 = -math.inf
+        self.u0 = math.inf
+        self.u1 = -math.inf
+        self.resolved = 0
+
+    def discard(self, reason: str) -> None:
+        self.discarded[reason] = self.discarded.get(reason, 0) + 1
+
+
+class SectionDeriver:
+    """Streaming derivation: feed blocks of samples, get sections as soon as they are complete.
+
+    Parameters
+    ----------
+    sample_rate_hz : float
+        f_s [Hz]; refused (SampleRateError) below 2 v_max / lambda_min.
+    config : DerivationConfig, optional
+    n_channels : int
+        Accelerometer channels C (columns of the acceleration).
+
+    The memory held is fixed by l_s, K, f_s and v_min: the buffer keeps at most the
+    samples of one segment at v_min plus one input chunk, the pre-whitening filter state,
+    and at most ceil(K / (hop/step)) open section accumulators.
+    """
+
+    def __init__(self, sample_rate_hz: float, config: DerivationConfig | None = None, n_channels: int = 1):
+        cfg = config if config is not None else DerivationConfig()
+        if not isinstance(cfg, DerivationConfig):
+            raise ValueError("config must be a DerivationConfig")
+        check_sample_rate(sample_rate_hz, cfg)
+        if isinstance(n_channels, bool) or not isinstance(n_channels, (int, np.integer)) or n_channels < 1:
+            raise ValueError(f"n_channels must be an integer >= 1, got {n_channels!r}")
+        self.config = cfg
+        self.fs = float(sample_rate_hz)
+        self.n_channels = int(n_channels)
+        l = cfg.segment_length_m
+        self._l = l
+        self._step = cfg.segment_step_m
+        self._q = int(round(cfg.section_hop_m / self._step))
+        self._k = cfg.segments_per_section
+        self.bands_m = nominal_wavelengths_m(cfg.band_lambda_min_m, cfg.band_lambda_max_m)
+        self._centres = exact_centres_cpm(self.bands_m)
+        lo, hi = band_edges(self._centres)
+        self._n_lines = int(math.ceil(hi[-1] * l + 0.5)) + 1
+        self._first_line = max(int(math.floor(lo[0] * l + 0.5)), 1)
+        self.limit_db = iso3095_limit_db(self.bands_m, cfg.iso3095_extension)
+        if cfg.prewhiten:
+            top = min(0.45 * self.fs, 2.0 * cfg.v_max_mps * hi[-1])
+            self.prewhitening = design_prewhitening(self.fs, cfg.vehicle_track, top_hz=top,
+                                                    corner_hz=cfg.prewhiten_corner_hz,
+                                                    fir_duration_s=cfg.prewhiten_fir_s)
+        else:
+            self.prewhitening = identity_prewhitening(self.fs, cfg.vehicle_track)
+        self._spectra = SegmentSpectra(self.fs, l, self._n_lines, self._first_line, self.prewhitening,
+                                       cfg.max_frequency_hz)
+        self._pw = StreamingPrewhitener(self.prewhitening, self.n_channels)
+        # a segment holding more samples than this is slower than v_min on average
+        self._cap_seg = int(math.ceil(l * self.fs / cfg.v_min_mps)) + 2
+        cap = self._cap_seg + 2 * _CHUNK + self._pw._nfft + 16
+        self._cap = cap
+        c = self.n_channels
+        self._pos = np.zeros(cap)
+        self._flags = np.zeros(cap, dtype=np.uint8)
+        self._raw = np.zeros((cap, c))
+        self._y = np.zeros((cap, c))
+        self._utc = np.full(cap, np.nan)
+        self._base = 0        # global index of buffer row 0
+        self._n = 0           # rows filled (metadata)
+        self._ny = 0          # global count of pre-whitened samples received
+        self._in = 0          # global count of samples fed
+        self._hw = -math.inf  # high-water position
+        self._last_valid = None
+        self._last_bad = -1   # global index of the last missing sample (start counts as one)
+        self._settle = self.prewhitening.settle_samples
+        self._g_next: int | None = None
+        self._acc: dict[int, _SectionAccumulator] = {}
+        self._flushed = False
+
+    # ------------------------------------------------------------------ input
+    def feed(self, accel_mps2, position_m, valid=None, utc_s=None) -> list[Section]:
+        """Add samples; return the sections completed by them (in order, channels within a section).
+
+        Parameters
+        ----------
+        accel_mps2 : array_like (n,) or (n, C)
+            Axle-box acceleration [m/s^2]; must be finite where valid.
+        position_m : array_like (n,)
+            Position along the track per sample [m]; NaN = unknown (gps-gap).
+        valid : array_like (n,) bool, optional
+            False for samples that did not arrive (their acceleration is ignored).
+        utc_s : array_like (n,), optional
+            UTC of each sample, POSIX seconds (for the record's time span).
+        """
+        if self._flushed:
+            raise ValueError("feed() after flush(): create a new SectionDeriver for a new run")
+        a = np.asarray(accel_mps2, dtype=float)
+        if a.ndim == 1:
+            a = a[:, None]
+        if a.ndim != 2 or a.shape[1] != self.n_channels:
+            raise ValueError(f"accel_mps2 must have shape (n,) or (n, {self.n_channels}), got {np.shape(accel_mps2)}")
+        n = a.shape[0]
+        p = np.asarray(position_m, dtype=float)
+        if p.shape != (n,):
+            raise ValueError(f"position_m must have shape ({n},) to match accel_mps2, got {p.shape}")
+        if np.any(np.isinf(p)):
+            raise ValueError(f"position_m is infinite at sample {int(np.nonzero(np.isinf(p))[0][0])} of the block")
+        if valid is None:
+            v = np.ones(n, dtype=bool)
+        else:
+            v = np.asarray(valid)
+            if v.shape != (n,):
+                raise ValueError(f"valid must have shape ({n},) to match accel_mps2, got {v.shape}")
+            v = v.astype(bool)
+        bad = v & ~np.all(np.isfinite(a), axis=1)
+        if np.any(bad):
+            raise ValueError(f"accel_mps2 is not finite at sample {int(np.nonzero(bad)[0][0])} of the block "
+                             f"(mark samples that did not arrive with valid=False)")
+        if utc_s is None:
+            u = None
+        else:
+            u = np.asarray(utc_s, dtype=float)
+            if u.shape != (n,):
+                raise ValueError(f"utc_s must have shape ({n},) to match accel_mps2, got {u.shape}")
+        out: list[Section] = []
+        for s in range(0, n, _CHUNK):
+            e = min(n, s + _CHUNK)
+            out.extend(self._ingest(a[s:e], p[s:e], v[s:e], None if u is None else u[s:e]))
+        return out
+
+    def flush(self) -> list[Section]:
+        """End of the run: finish the pre-whitening, emit the sections still open."""
+        if self._flushed:
+            return []
+        self._flushed = True
+        y = self._pw.flush()
+        self._store_y(y)
+        out = self._resolve_segments(final=True)
+        for idx in sorted(self._acc):
+            out.extend(self._emit(self._acc.pop(idx), flushed=True))
+        return out
+
+    # --------------------------------------------------------------- internals
+    def _ingest(self, a, p, v, u) -> list[Section]:
+        n = a.shape[0]
+        g0 = self._in
+        gidx = g0 + np.arange(n)
+        # hold the last valid value through missing samples (no offset step into G)
+        if not np.all(v):
+            idx = np.where(v, np.arange(n), -1)
+            np.maximum.accumulate(idx, out=idx)
+            a = a.copy()
+            if self._last_valid is None:
+                first = int(np.argmax(v)) if np.any(v) else None
+                self._last_valid = a[first].copy() if first is not None else np.zeros(self.n_channels)
+            filled = np.where(idx[:, None] >= 0, a[np.maximum(idx, 0)], self._last_valid[None, :])
+            a = filled
+            last_bad = int(gidx[np.nonzero(~v)[0][-1]])
+        else:
+            last_bad = None
+        if np.any(v):
+            self._last_valid = a[np.nonzero(v)[0][-1]].copy()
+        # settling after the start and after every missing sample
+        bad_idx = np.where(~v, gidx, -1)
+        bad_idx = np.maximum(np.maximum.accumulate(bad_idx), self._last_bad)
+        flags = np.where(gidx - bad_idx <= self._settle, _F_MISSING, 0).astype(np.uint8)
+        if last_bad is not None:
+            self._last_bad = max(self._last_bad, last_bad)
+        # positions: NaN -> held (gps-gap), backward jitter held, reversing flagged
+        finite = np.isfinite(p)
+        pf = np.where(finite, p, -np.inf)
+        run_max = np.maximum.accumulate(np.maximum(pf, self._hw))
+        prev_max = np.empty(n)
+        prev_max[0] = self._hw
+        prev_max[1:] = run_max[:-1]
+        flags |= np.where(~finite, _F_GPS, 0).astype(np.uint8)
+        flags |= np.where(finite & (pf < prev_max - self.config.position_jitter_m), _F_REVERSE, 0).astype(np.uint8)
+        pe = run_max
+        step = np.diff(np.r_[self._hw, pe])
+        jump = np.isfinite(step) & (step > self.config.position_jump_m) & np.isfinite(np.r_[self._hw, pe[:-1]])
+        if np.any(jump):
+            flags |= np.where(jump, _F_GPS, 0).astype(np.uint8)
+            jb = np.nonzero(jump)[0]
+            before = jb - 1
+            flags[before[before >= 0]] |= _F_GPS
+            if jb[0] == 0 and self._n > 0:
+                self._flags[self._n - 1] |= _F_GPS
+        self._hw = float(pe[-1]) if np.isfinite(pe[-1]) else self._hw
+        self._in += n
+        # pre-whiten (aligned output, with latency)
+        y = self._pw.process(a)
+        # store metadata for positioned samples (unpositioned samples before any fix are dropped)
+        keep = np.isfinite(pe)
+        if not np.all(keep):
+            # these samples lie before the first position of the run: nothing can contain them
+            first = int(np.argmax(keep)) if np.any(keep) else n
+            a, pe, flags, gidx_k = a[first:], pe[first:], flags[first:], gidx[first:]
+            u = None if u is None else u[first:]
+            if self._n == 0:
+                self._base = int(gidx_k[0]) if gidx_k.size else self._in
+        m = pe.shape[0]
+        if m:
+            if self._n == 0:
+                self._base = self._in - m
+            self._make_room(m)
+            sl = slice(self._n, self._n + m)
+            self._pos[sl] = pe
+            self._flags[sl] = flags
+            self._raw[sl] = a
+            self._utc[sl] = np.nan if u is None else u
+            self._n += m
+        self._store_y(y)
+        return self._resolve_segments(final=False)
+
+    def _store_y(self, y) -> None:
+        m = y.shape[0]
+        if not m:
+            return
+        g_start = self._ny
+        self._ny += m
+        # rows of the buffer these outputs belong to
+        r0 = g_start - self._base
+        r1 = r0 + m
+        s0 = max(r0, 0)
+        s1 = min(r1, self._n)
+        if s1 > s0:
+            self._y[s0:s1] = y[s0 - r0: s1 - r0]
+
+    def _make_room(self, m: int) -> None:
+        if self._n + m <= self._cap:
+            return
+        # should not happen: segments are resolved or discarded before the buffer fills
+        raise RuntimeError("derivation buffer overflow (internal error)")  # pragma: no cover
+
+    def _drop_before(self, row: int) -> None:
+        if row <= 0:
+            return
+        row = min(row, self._n)
+        keep = self._n - row
+        if keep:
+            self._pos[:keep] = self._pos[row:self._n]
+            self._flags[:keep] = self._flags[row:self._n]
+            self._raw[:keep] = self._raw[row:self._n]
+            self._y[:keep] = self._y[row:self._n]
+            self._utc[:keep] = self._utc[row:self._n]
+        self._n = keep
+        self._base += row
+
+    def _sections_of(self, g: int) -> range:
+        lo = -((-(g - self._k + 1)) // self._q)  # ceil((g - K + 1) / Q)
+        hi = g // self._q
+        return range(max(lo, hi - 10**9), hi + 1) if lo <= hi else range(0)
+
+    def _acc_for(self, i: int) -> _SectionAccumulator:
+        acc = self._acc.get(i)
+        if acc is None:
+            acc = _SectionAccumulator(i, self.n_channels, self._n_lines)
+            self._acc[i] = acc
+        return acc
+
+    def _resolve_segments(self, final: bool) -> list[Section]:
+        out: list[Section] = []
+        l = self._l
+        while True:
+            n = self._n
+            if n == 0:
+                break
+            pos = self._pos[:n]
+            if self._g_next is None:
+                self._g_next = int(math.ceil((pos[0] - _EPS_M) / self._step))
+            g = self._g_next
+            x0 = g * self._step
+            x1 = x0 + l
+            i0 = int(np.searchsorted(pos, x0 - _EPS_M, "left"))
+            i1 = int(np.searchsorted(pos, x1 - _EPS_M, "left"))
+            ny_rows = self._ny - self._base
+            if i1 < n or (final and i1 == n and pos[n - 1] >= x1 - _EPS_M):
+                if i1 > ny_rows:
+                    break  # the pre-whitened samples are not there yet
+                if i0 == i1 and i1 < n and pos[i1] >= x1 + l:
+                    out.extend(self._skip_jump(pos[i1]))
+                    continue
+                out.extend(self._resolve(g, i0, i1))
+                self._g_next = g + 1
+                continue
+            if final:
+                break
+            if n - i0 > self._cap_seg:
+                f = np.bitwise_or.reduce(self._flags[i0:n]) if n > i0 else 0
+                out.extend(self._add_discard(g, self._reason_from_flags(f) or "low-speed", None))
+                self._g_next = g + 1
+                continue
+            break
+        # drop samples no open segment needs
+        if self._n and self._g_next is not None:
+            x0 = self._g_next * self._step
+            row = int(np.searchsorted(self._pos[:self._n], x0 - _EPS_M, "left"))
+            # keep one sample before the segment start for the entry-crossing interpolation
+            self._drop_before(min(row - 1, self._ny - self._base) if row > 0 else 0)
+        return out
+
+    @staticmethod
+    def _reason_from_flags(f: int) -> str | None:
+        if f & _F_MISSING:
+            return "missing-samples"
+        if f & _F_GPS:
+            return "gps-gap"
+        if f & _F_REVERSE:
+            return "reversing"
+        return None
+
+    def _skip_jump(self, landing_m: float) -> list[Section]:
+        """The position jumped far past the next segment: count gps-gap in open sections only."""
+        g_new = int(math.floor((landing_m - self._l) / self._step)) + 1
+        g_new = max(g_new, self._g_next + 1)
+        out: list[Section] = []
+        for i in sorted(list(self._acc)):
+            acc = self._acc[i]
+            first, last = i * self._q, i * self._q + self._k - 1
+            lo, hi = max(first, self._g_next), min(last, g_new - 1)
+            for _ in range(max(0, hi - lo + 1)):
+                acc.discard("gps-gap")
+                acc.resolved += 1
+            if last < g_new:
+                out.extend(self._emit(self._acc.pop(i), flushed=False))
+        self._g_next = g_new
+        return out
+
+    def _crossing_time(self, x: float, i: int) -> tuple[float, float]:
+        """Sample-clock time and UTC at which position x is crossed, between rows i-1 and i."""
+        pos = self._pos
+        if i <= 0:
+            j = 0.0
+        elif i >= self._n:
+            j = float(self._n - 1)
+        else:
+            p0, p1 = pos[i - 1], pos[i]
+            frac = (x - p0) / (p1 - p0) if p1 > p0 else 1.0
+            j = (i - 1) + min(max(frac, 0.0), 1.0)
+        jf = int(math.floor(j))
+        jc = min(jf + 1, self._n - 1)
+        u = self._utc[jf] + (self._utc[jc] - self._utc[jf]) * (j - jf)
+        return (self._base + j) / self.fs, float(u)
+
+    def _resolve(self, g: int, i0: int, i1: int) -> list[Section]:
+        l = self._l
+        x0 = g * self._step
+        nseg = i1 - i0
+        if nseg < 16:
+            return self._add_discard(g, "gps-gap", None)
+        f = int(np.bitwise_or.reduce(self._flags[i0:i1]))
+        reason = self._reason_from_flags(f)
+        t0, u0 = self._crossing_time(x0, i0)
+        tm, _ = self._crossing_time(x0 + l / 2, int(np.searchsorted(self._pos[:self._n], x0 + l / 2 - _EPS_M)))
+        t1, u1 = self._crossing_time(x0 + l, i1)
+        kin = None
+        if not (f & _F_GPS):
+            v1, va, v2, _acc = segment_kinematics(t0, tm, t1, l)
+            kin = (v1, va, v2, t0, t1, u0, u1)
+        if reason is None and kin is not None:
+            v1, va, v2 = kin[:3]
+            if not (min(v1, v2, va) >= self.config.v_min_mps):
+                reason = "low-speed"
+            else:
+                sm = max(max(va, v1) / min(va, v1), max(va, v2) / min(va, v2)) - 1.0
+                if sm * 100.0 > self.config.smearing_max_pct:
+                    reason = "smearing"
+        elif reason is None:
+            reason = "gps-gap"
+        if reason is not None:
+            return self._add_discard(g, reason, kin)
+        y = self._y[i0:i1]
+        p, r, valid, _v = self._spectra.periodograms(y)
+        raw = self._raw[i0:i1]
+        ms = np.mean((raw - raw.mean(axis=0)) ** 2, axis=0)
+        out: list[Section] = []
+        for i in self._sections_of(g):
+            acc = self._acc_for(i)
+            acc.used += 1
+            acc.sum_r += np.where(np.isfinite(r), r, 0.0)
+            acc.sum_p += np.where(np.isfinite(p), p, 0.0)
+            acc.valid &= valid
+            acc.sum_ms += ms
+            self._note_kin(acc, kin)
+            acc.resolved += 1
+            if g == i * self._q + self._k - 1:
+                out.extend(self._emit(self._acc.pop(i), flushed=False))
+        return out
+
+    @staticmethod
+    def _note_kin(acc: _SectionAccumulator, kin) -> None:
+        if kin is None:
+            return
+        v1, va, v2, t0, t1, u0, u1 = kin
+        for s in (v1, v2):
+            if math.isfinite(s):
+                acc.speeds.append(max(s, 0.0))
+        if math.isfinite(va):
+            acc.v_avgs.append(va)
+        acc.t0 = min(acc.t0, t0)
+        acc.t1 = max(acc.t1, t1)
+        if math.isfinite(u0):
+            acc.u0 = min(acc.u0, u0)
+        if math.isfinite(u1):
+            acc.u1 = max(acc.u1, u1)
+
+    def _add_discard(self, g: int, reason: str, kin) -> list[Section]:
+        out: list[Section] = []
+        for i in self._sections_of(g):
+            acc = self._acc_for(i)
+            acc.discard(reason)
+            self._note_kin(acc, kin)
+            acc.resolved += 1
+            if g == i * self._q + self._k - 1:
+                out.extend(self._emit(self._acc.pop(i), flushed=False))
+        return out
+
+    def _emit(self, acc: _SectionAccumulator, flushed: bool) -> list[Section]:
+        cfg = self.config
+        c = self.n_channels
+        kappa = np.arange(self._n_lines) / self._l
+        quality = []
+        if acc.used:
+            r = acc.sum_r / acc.used
+            p = acc.sum_p / acc.used
+            r[:, ~acc.valid] = np.nan
+            p[:, ~acc.valid] = np.nan
+            ms = band_mean_squares(r, 1.0 / self._l, self._centres)
+            levels = level_db(ms)
+            rms = np.sqrt(acc.sum_ms / acc.used)
+            if np.any(np.isnan(levels[0])):
+                quality.append("bands-limited")
+        else:
+            r = np.full((c, self._n_lines), np.nan)
+            p = np.full((c, self._n_lines), np.nan)
+            levels = np.full((c, self.bands_m.size), np.nan)
+            rms = [None] * c
+            quality.append("no-valid-segments")
+        if acc.used + sum(acc.discarded.values()) < self._k:
+            quality.append("incomplete")
+        if flushed:
+            quality.append("flushed")
+        if not cfg.prewhiten:
+            quality.append("no-prewhitening")
+        sp = acc.speeds
+        vmin = float(min(sp)) if sp else None
+        vmax = float(max(sp)) if sp else None
+        vmean = float(np.mean(acc.v_avgs)) if acc.v_avgs else None
+        start = acc.index * cfg.section_hop_m
+        out = []
+        for ch in range(c):
+            out.append(Section(
+                index=acc.index, channel=ch, chainage_start_m=start,
+                chainage_end_m=start + cfg.section_length_m, mode=cfg.mode,
+                bands_m=self.bands_m, levels_db=levels[ch], limit_db=self.limit_db,
+                kappa_cpm=kappa, roughness_psd=r[ch], prewhitened_psd=p[ch],
+                segments_used=acc.used, segments_discarded=dict(acc.discarded),
+                speed_min_mps=vmin, speed_mean_mps=vmean, speed_max_mps=vmax,
+                rms_accel_mps2=None if rms[ch] is None else float(rms[ch]),
+                time_start_s=acc.t0 if math.isfinite(acc.t0) else None,
+                time_end_s=acc.t1 if math.isfinite(acc.t1) else None,
+                utc_start_s=acc.u0 if math.isfinite(acc.u0) else None,
+                utc_end_s=acc.u1 if math.isfinite(acc.u1) else None,
+                quality=tuple(quality), include_psd=cfg.include_psd))
+        return out
+
+
+def derive_sections(acceleration, sample_rate, position, config: DerivationConfig | None = None,
+                    valid=None, utc_s=None) -> list[Section]:
+    """Derive the roughness sections of a whole record.
+
+    Parameters
+    ----------
+    acceleration : array_like (n,) or (n, C)
+        Axle-box acceleration [m/s^2], finite.
+    sample_rate : float
+        f_s [Hz], at least 2 v_max / lambda_min (SampleRateError otherwise).
+    position : array_like (n,)
+        Position along the track of each sample [m], non-decreasing up to
+        config.position_jitter_m; NaN where unknown (those segments are gps-gap).
+    config : DerivationConfig, optional
+    valid, utc_s : optional, as for SectionDeriver.feed.
+
+    Returns
+    -------
+    list of Section, in order of section index, channels within a section; each gives its
+    record with `.record(**meta)`. A record that reverses is refused here (use
+    SectionDeriver, which discards the segments as "reversing").
+    """
+    if isinstance(sample_rate, bool) or not isinstance(sample_rate, (int, float, np.floating, np.integer)):
+        raise ValueError(f"sample_rate must be a number in Hz, got {sample_rate!r}")
+    a = np.asarray(acceleration, dtype=float)
+    p = np.asarray(position, dtype=float)
+    if a.ndim not in (1, 2) or a.shape[0] == 0:
+        raise ValueError(f"acceleration must have shape (n,) or (n, C) with n >= 1, got {a.shape}")
+    if p.ndim != 1 or p.shape[0] != a.shape[0]:
+        raise ValueError(f"position must have one value per sample: {a.shape[0]} samples but position has shape {p.shape}")
+    if valid is None and not np.all(np.isfinite(a)):
+        bad = int(np.nonzero(~np.all(np.isfinite(a.reshape(a.shape[0], -1)), axis=1))[0][0])
+        raise ValueError(f"acceleration is not finite (NaN or inf) at sample {bad}")
+    cfg = config if config is not None else DerivationConfig()
+    fin = np.isfinite(p)
+    if np.any(np.isinf(p)):
+        raise ValueError(f"position is infinite at sample {int(np.nonzero(np.isinf(p))[0][0])}")
+    pf = p[fin]
+    if pf.size > 1:
+        back = np.maximum.accumulate(pf) - pf
+        if np.any(back > cfg.position_jitter_m):
+            k = int(np.nonzero(fin)[0][np.argmax(back > cfg.position_jitter_m)])
+            raise ValueError(f"position goes backwards by {float(back.max()):.3g} m (at sample {k}), more than "
+                             f"position_jitter_m = {cfg.position_jitter_m} m")
+    deriver = SectionDeriver(float(sample_rate), cfg, 1 if a.ndim == 1 else a.shape[1])
+    out = deriver.feed(a, p, valid=valid, utc_s=utc_s)
+    out.extend(deriver.flush())
+    return out

@@ -1,0 +1,284 @@
+"""Speed-independent pre-whitening of the axle-box acceleration (a band-limited 1/H in time).
+
+The roughness-to-acceleration transfer H(omega) (method eq. 3) depends on omega only,
+so its inverse is a fixed filter in time, whatever the speed. Applying an
+approximation G(omega) ~ 1/H(omega) to the acceleration stream before the Hann window
+makes the windowed spectrum nearly white in roughness terms, so the window's leakage
+no longer carries the omega^2 rise and the 44 Hz resonance of H from strong lines
+into weak ones. The derivation then divides each segment's periodogram by the exact
+|G H|^2 at that segment's own line frequencies (edge.spectra), so G need not be exact,
+only smooth.
+
+G is the cascade of
+  * an IIR leaky double integrator G_1(s) = s^2 / (s + omega_c)^4 (bilinear transform):
+    1/s^2 above the corner f_c, zero gain at DC so a sensor offset does not integrate;
+  * a linear-phase-delayed FIR G_2 ~ 1/Q(omega), Q = H / (-omega^2) = 1 / (1 - m_w omega^2
+    (H_r + 1/k_H)), designed by frequency sampling of the complex 1/Q (magnitude clamped
+    above f_top), delayed by D = (M-1)/2 samples and Tukey-windowed. 1/Q contains the rail
+    receptance only (no coupled resonance), so a short FIR (0.1 s) represents it.
+The FIR's delay D is removed exactly: output sample n is aligned with input sample n.
+
+`prewhiten` is the one-shot reference; `StreamingPrewhitener` gives the same samples
+for any block sizes, in fixed memory (overlap-save FFT convolution).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import fft as sfft
+from scipy import signal
+
+from edge.params import VehicleTrack
+from edge.receptance import transfer
+
+_TABLE_POINTS = 1 << 17  # fine grid for |G_2 H|^2: fs / 2^17 spacing (0.076 Hz at 10 kHz)
+
+
+@dataclass(frozen=True, eq=False)
+class Prewhitening:
+    """A designed pre-whitening filter and its exact response.
+
+    Attributes:
+        sample_rate_hz: f_s the filter was designed for [Hz].
+        sos: second-order sections of the IIR part G_1 (scipy layout), or an identity section.
+        taps: FIR part G_2 (length M, odd).
+        delay_samples: D = (M - 1) / 2, removed from the output.
+        settle_samples: samples after a start or a gap during which the output is not trusted.
+        corner_hz, top_hz: design corner of G_1 and top of the 1/Q design band [Hz].
+        params: the VehicleTrack whose H the filter inverts.
+    """
+
+    sample_rate_hz: float
+    sos: np.ndarray
+    taps: np.ndarray
+    delay_samples: int
+    settle_samples: int
+    corner_hz: float
+    top_hz: float
+    params: VehicleTrack
+    _table: np.ndarray = field(repr=False)
+
+    @property
+    def is_identity(self) -> bool:
+        return self.taps.size == 1 and self.sos.shape[0] == 1 and np.array_equal(self.sos[0], [1, 0, 0, 1, 0, 0])
+
+    def response(self, freq_hz) -> np.ndarray:
+        """Exact complex response G(f) of the cascade, with the delay D removed (direct sums)."""
+        f = np.atleast_1d(np.asarray(freq_hz, dtype=float))
+        g1 = signal.sosfreqz(self.sos, worN=f, fs=self.sample_rate_hz)[1]
+        n = np.arange(self.taps.size) - self.delay_samples
+        g2 = np.exp(-2j * np.pi * np.outer(f, n) / self.sample_rate_hz) @ self.taps
+        return g1 * g2
+
+    def gh_magnitude_sq(self, freq_hz) -> np.ndarray:
+        """|G(f) H(f)|^2 [dimensionless when G ~ 1/H] at frequencies 0 <= f <= f_s/2.
+
+        |G_1|^2 omega^4 is evaluated exactly; |G_2 Q|^2 = |G_2 H|^2 / omega^4 (-> 1 at low
+        frequency, smooth on the scale of f_s / M and of the 44 Hz resonance) by linear
+        interpolation in a table of spacing f_s / 2^17 (relative error below 1e-5).
+        """
+        f = np.asarray(freq_hz, dtype=float)
+        f1 = np.atleast_1d(f)
+        g1 = signal.sosfreqz(self.sos, worN=f1, fs=self.sample_rate_hz)[1]
+        df = self.sample_rate_hz / _TABLE_POINTS
+        t = np.interp(f1 / df, np.arange(self._table.size), self._table)
+        w2 = (2 * np.pi * f1) ** 2
+        out = (g1.real ** 2 + g1.imag ** 2) * (w2 * w2) * t
+        return out.reshape(f.shape)
+
+
+def design_prewhitening(sample_rate_hz: float, params: VehicleTrack = VehicleTrack(),
+                        top_hz: float | None = None, corner_hz: float = 0.5,
+                        fir_duration_s: float = 0.1, settle_rel: float = 1e-4) -> Prewhitening:
+    """Design G ~ 1/H for a sample rate.
+
+    Parameters
+    ----------
+    sample_rate_hz : float
+        f_s [Hz], > 0.
+    params : VehicleTrack
+        Parameters of H (method eq. 3).
+    top_hz : float, optional
+        Top of the band where G_2 follows 1/Q; above it |G_2| is held (default 0.45 f_s).
+    corner_hz : float
+        Corner f_c of the leaky double integrator G_1 [Hz] (0.5 Hz: G_1 (2 pi f)^2 is
+        within 0.2 dB of 1 above 5 Hz, the 1 m band at 5 m/s).
+    fir_duration_s : float
+        Length of G_2 [s] (M = odd number of taps nearest to it).
+    settle_rel : float
+        The settling time is where the envelope of G_1's impulse response stays below
+        settle_rel times its peak, plus the FIR length.
+    """
+    if not (math.isfinite(sample_rate_hz) and sample_rate_hz > 0):
+        raise ValueError(f"sample_rate_hz must be finite and > 0, got {sample_rate_hz!r}")
+    fs = float(sample_rate_hz)
+    if top_hz is None:
+        top_hz = 0.45 * fs
+    if not (0 < top_hz <= fs / 2):
+        raise ValueError(f"top_hz must be in (0, f_s/2 = {fs / 2}], got {top_hz!r}")
+    if not (0 < corner_hz < top_hz / 10):
+        raise ValueError(f"corner_hz must be in (0, top_hz/10), got {corner_hz!r}")
+    if not (fir_duration_s > 0):
+        raise ValueError(f"fir_duration_s must be > 0, got {fir_duration_s!r}")
+    wc = 2 * np.pi * corner_hz
+    z, p, k = signal.bilinear_zpk([0.0, 0.0], [-wc] * 4, 1.0, fs)
+    sos = signal.zpk2sos(z, p, k)
+
+    m = 2 * int(round(fir_duration_s * fs / 2)) + 1
+    m = max(m, 3)
+    d = (m - 1) // 2
+    nf = 1 << int(math.ceil(math.log2(8 * m)))
+    f = np.arange(nf // 2 + 1) * fs / nf
+    w = 2 * np.pi * f
+    inv_q = np.ones(f.size, dtype=complex)
+    inv_q[1:] = (-w[1:] ** 2) / transfer(w[1:], params)
+    i_top = int(np.searchsorted(f, top_hz))
+    if i_top < f.size:
+        inv_q[i_top:] *= np.abs(inv_q[i_top]) / np.abs(inv_q[i_top:])
+    taps = np.fft.irfft(inv_q * np.exp(-2j * np.pi * f * d / fs), nf)[:m]
+    taps = taps * signal.windows.tukey(m, 0.5)
+
+    # settling of G_1: envelope of its impulse response
+    n_imp = int(60 / corner_hz * fs / (2 * np.pi)) + 16
+    imp = signal.sosfilt(sos, np.r_[1.0, np.zeros(n_imp - 1)])
+    env = np.abs(imp)
+    above = np.nonzero(env > settle_rel * env.max())[0]
+    settle = int(above[-1] + 1) + m
+
+    # table of |G_2 Q|^2, Q = H / (-omega^2) (magnitude is delay independent)
+    g2 = np.fft.rfft(taps, _TABLE_POINTS)
+    table = (np.abs(g2) ** 2) * _q_magnitude_sq(fs, params)
+    return Prewhitening(fs, sos, taps, d, settle, float(corner_hz), float(top_hz), params, table)
+
+
+def identity_prewhitening(sample_rate_hz: float, params: VehicleTrack = VehicleTrack()) -> Prewhitening:
+    """No pre-whitening (the paper's procedure exactly): G = 1, |G H|^2 = |H|^2."""
+    fs = float(sample_rate_hz)
+    return Prewhitening(fs, np.array([[1.0, 0, 0, 1.0, 0, 0]]), np.array([1.0]), 0, 0, 0.0, fs / 2,
+                        params, _q_magnitude_sq(fs, params))
+
+
+def _q_magnitude_sq(fs: float, params: VehicleTrack) -> np.ndarray:
+    """|Q|^2 = |H|^2 / omega^4 on the table grid (Q(0) = 1: the wheel follows the roughness)."""
+    ft = np.arange(_TABLE_POINTS // 2 + 1) * fs / _TABLE_POINTS
+    w = 2 * np.pi * ft
+    q2 = np.ones(ft.size)
+    h = transfer(w[1:], params)
+    q2[1:] = (h.real ** 2 + h.imag ** 2) / w[1:] ** 4
+    return q2
+
+
+def prewhiten(accel, design: Prewhitening) -> np.ndarray:
+    """One-shot reference: y = G a along axis 0, delay removed, history before a[0] held at a[0].
+
+    The IIR starts in the steady state of a constant input a[0] (so an offset makes no
+    step); the FIR sees zeros before the start (the steady IIR output of a constant is
+    0, its DC gain) and after the end.
+    """
+    a = np.asarray(accel, dtype=float)
+    squeeze = a.ndim == 1
+    if squeeze:
+        a = a[:, None]
+    zi = signal.sosfilt_zi(design.sos)[:, :, None] * a[0][None, None, :]
+    u, _ = signal.sosfilt(design.sos, a, axis=0, zi=zi)
+    y = np.stack([np.convolve(u[:, c], design.taps)[design.delay_samples: design.delay_samples + a.shape[0]]
+                  for c in range(a.shape[1])], axis=1)
+    return y[:, 0] if squeeze else y
+
+
+class StreamingPrewhitener:
+    """Block-wise `prewhiten` in fixed memory: overlap-save FFT convolution after the IIR.
+
+    `process(block)` takes (n, C) samples and returns the output samples that are
+    complete so far (aligned with input samples emitted in order, i.e. output k is G a at
+    input k); the latency is D + up to one FFT block. `flush()` returns the rest, as if
+    zeros followed the last sample in the FIR stage (exactly as `prewhiten`).
+    """
+
+    def __init__(self, design: Prewhitening, n_channels: int):
+        self.design = design
+        self.n_channels = int(n_channels)
+        m = design.taps.size
+        self._m = m
+        self._nfft = 1 << int(math.ceil(math.log2(max(4 * m, 1024))))
+        self._block = self._nfft - (m - 1)
+        self._taps_f = sfft.rfft(design.taps, self._nfft)[:, None]
+        self._zi = None
+        # FIR input window: the last M-1 IIR outputs then up to `block` new ones
+        self._buf = np.zeros((self._nfft, self.n_channels))
+        self._fill = m - 1
+        self._skip = design.delay_samples
+        self._identity = design.is_identity
+
+    def _iir(self, a: np.ndarray) -> np.ndarray:
+        if self._zi is None:
+            self._zi = signal.sosfilt_zi(self.design.sos)[:, :, None] * a[0][None, None, :]
+        u, self._zi = signal.sosfilt(self.design.sos, a, axis=0, zi=self._zi)
+        return u
+
+    def _run_fir(self, n_new: int) -> np.ndarray:
+        spec = sfft.rfft(self._buf, axis=0) * self._taps_f
+        out = sfft.irfft(spec, self._nfft, axis=0)[self._m - 1: self._m - 1 + n_new]
+        # keep the last M-1 inputs as history
+        keep = self._m - 1
+        if keep:
+            self._buf[:keep] = self._buf[self._fill - keep: self._fill]
+        self._buf[keep:] = 0.0
+        self._fill = keep
+        return out
+
+    def _emit(self, y: np.ndarray) -> np.ndarray:
+        if self._skip:
+            cut = min(self._skip, y.shape[0])
+            self._skip -= cut
+            y = y[cut:]
+        return y
+
+    def process(self, block) -> np.ndarray:
+        a = np.asarray(block, dtype=float)
+        if a.ndim != 2 or a.shape[1] != self.n_channels:
+            raise ValueError(f"block must have shape (n, {self.n_channels}), got {a.shape}")
+        if a.shape[0] == 0:
+            return np.zeros((0, self.n_channels))
+        if self._identity:
+            return a.copy()
+        u = self._iir(a)
+        outs = []
+        pos = 0
+        while pos < u.shape[0]:
+            take = min(self._nfft - self._fill, u.shape[0] - pos)
+            self._buf[self._fill: self._fill + take] = u[pos: pos + take]
+            self._fill += take
+            pos += take
+            if self._fill == self._nfft:
+                outs.append(self._emit(self._run_fir(self._block)))
+        if not outs:
+            return np.zeros((0, self.n_channels))
+        return np.concatenate(outs, axis=0)
+
+    def flush(self) -> np.ndarray:
+        """The remaining outputs (the last D + pending), with zeros after the end."""
+        if self._identity:
+            return np.zeros((0, self.n_channels))
+        pending = self._fill - (self._m - 1)
+        n_out = pending + self.design.delay_samples
+        outs = []
+        if pending > 0 or self.design.delay_samples:
+            # zeros are already in the buffer beyond fill; one or two FIR runs cover n_out
+            remaining = n_out
+            while remaining > 0:
+                self._fill = self._nfft if remaining > self._block else self._fill
+                n_new = min(remaining, self._block)
+                fill_before = self._fill
+                out = self._run_fir(n_new)
+                outs.append(self._emit(out))
+                remaining -= n_new
+                if fill_before != self._nfft:
+                    break
+        if not outs:
+            return np.zeros((0, self.n_channels))
+        y = np.concatenate(outs, axis=0)
+        return y

@@ -1,0 +1,119 @@
+"""Per-segment periodograms and their roughness translation (method.md sections 1, 2).
+
+A segment of N samples (the samples whose position lies in [x0, x0 + l_s)) is
+Hann-windowed (the periodic Hann of scipy.signal.get_window, as scipy.signal.welch uses),
+its mean removed first (scipy's default detrend="constant"), and its one-sided
+periodogram taken (eq. 5-7):
+
+    P(f_k) = c_k |sum_n y[n] w[n] e^{-2 pi i k n / N}|^2 / (f_s S_2),  S_2 = sum w^2,
+    c_k = 2 except c_0 = 1 and c_{N/2} = 1 (N even),   f_k = k f_s / N.
+
+The segment's average speed is taken as v = l_s f_s / N (its duration rounded to whole
+samples, a relative error below 1/N), so that kappa_k = f_k / v = k / l_s exactly: every
+segment lands on the common grid kappa_j = j / l_s without interpolation. The roughness
+periodogram (eq. 4) is
+
+    S_delta(kappa_k) = v P(f_k) / |G(f_k) H(f_k)|^2,
+
+with G the fixed pre-whitening applied before the window (edge.inverse; G = 1 for the
+paper's procedure as written). Lines above the segment's Nyquist (k > N/2) or above
+an anti-alias cutoff are NaN (not valid).
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+
+import numpy as np
+from scipy import fft as sfft
+from scipy import signal
+
+from edge.inverse import Prewhitening
+
+
+class SegmentSpectra:
+    """Periodograms on the kappa grid for one sample rate and segment length, with small caches.
+
+    Parameters
+    ----------
+    sample_rate_hz, segment_length_m : float
+    n_lines : int
+        Lines kappa_j = j / l_s, j = 0 .. n_lines - 1, that are kept.
+    first_line : int
+        Lines below it are set NaN (no band uses them; G has a zero at DC).
+    prewhitening : Prewhitening
+        The filter applied before the window (its |G H|^2 is divided out).
+    max_frequency_hz : float or None
+        Lines above this frequency (an anti-alias filter's pass band) are NaN.
+    """
+
+    _CACHE = 64  # distinct segment lengths N kept (bounded: fixed memory)
+
+    def __init__(self, sample_rate_hz: float, segment_length_m: float, n_lines: int, first_line: int,
+                 prewhitening: Prewhitening, max_frequency_hz: float | None = None):
+        self.fs = float(sample_rate_hz)
+        self.l = float(segment_length_m)
+        self.n_lines = int(n_lines)
+        self.first_line = int(first_line)
+        self.pw = prewhitening
+        self.max_frequency_hz = max_frequency_hz
+        self._cache: OrderedDict[int, tuple] = OrderedDict()
+
+    def _for_length(self, n: int):
+        hit = self._cache.get(n)
+        if hit is not None:
+            self._cache.move_to_end(n)
+            return hit
+        w = signal.get_window("hann", n)
+        s2 = float(np.sum(w * w))
+        k_max = min(self.n_lines, n // 2 + 1)  # Nyquist line k = N/2 is valid
+        scale = np.full(k_max, 2.0 / (self.fs * s2))
+        scale[0] = 1.0 / (self.fs * s2)
+        if n % 2 == 0 and k_max == n // 2 + 1:
+            scale[-1] = 1.0 / (self.fs * s2)
+        f = np.arange(k_max) * self.fs / n
+        v = self.l * self.fs / n
+        valid = np.zeros(self.n_lines, dtype=bool)
+        valid[self.first_line:k_max] = True
+        if self.max_frequency_hz is not None:
+            valid[:k_max] &= f <= self.max_frequency_hz
+        gh2 = np.ones(k_max)
+        sel = valid[:k_max]
+        gh2[sel] = self.pw.gh_magnitude_sq(f[sel])
+        conv = np.zeros(k_max)
+        conv[sel] = v / gh2[sel]
+        entry = (w, scale, k_max, valid, conv, v)
+        self._cache[n] = entry
+        if len(self._cache) > self._CACHE:
+            self._cache.popitem(last=False)
+        return entry
+
+    def periodograms(self, y: np.ndarray):
+        """Windowed periodogram P and roughness periodogram S_delta of one segment.
+
+        Parameters
+        ----------
+        y : ndarray, shape (N, C)
+            The (pre-whitened) samples of the segment.
+
+        Returns
+        -------
+        p : ndarray (C, n_lines)
+            P(f_k) of the windowed signal, units of y^2 / Hz (NaN beyond Nyquist).
+        r : ndarray (C, n_lines)
+            S_delta(kappa_k) [m^2 / (cycle/m)] (NaN where not valid).
+        valid : ndarray (n_lines,) bool
+        v_mps : float
+            The grid speed l_s f_s / N.
+        """
+        n = y.shape[0]
+        w, scale, k_max, valid, conv, v = self._for_length(n)
+        yd = y - y.mean(axis=0, keepdims=True)
+        spec = sfft.rfft(yd * w[:, None], axis=0)[:k_max]
+        pk = (spec.real ** 2 + spec.imag ** 2) * scale[:, None]
+        c = y.shape[1]
+        p = np.full((c, self.n_lines), np.nan)
+        p[:, :k_max] = pk.T
+        r = np.full((c, self.n_lines), np.nan)
+        r[:, valid] = (pk.T * conv[None, :])[:, valid[:k_max]]
+        return p, r, valid, v
