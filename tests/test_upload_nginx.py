@@ -293,3 +293,47 @@ def test_command_with_daemon_config(tmp_path, nginx):
     with Outbox(data / "outbox"):
         p = _roughlog("--config", str(cfg))
     assert p.returncode == 3 and "in use" in p.stderr
+
+
+def test_the_documented_depot_nginx_block_works(tmp_path, test_ca):
+    """docs/upload.md's nginx block, with paths, port and token substituted, run for real."""
+    require_tool("nginx")
+    import http.client
+    import re
+    import ssl
+
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "upload.md").read_text()
+    block = re.search(r"```nginx\n(.*?)```", doc, re.S).group(1)
+    token = "fleet-token-9f8e7d"
+    port = free_port()
+    srv = tmp_path / "srv"
+    (srv / "roughlog").mkdir(parents=True)
+    (srv / "roughlog-incoming").mkdir()
+    for old, new in (("listen 443 ssl;", f"listen 127.0.0.1:{port} ssl;"),
+                     ("/etc/nginx/roughlog/depot.crt", str(test_ca["cert"])),
+                     ("/etc/nginx/roughlog/depot.key", str(test_ca["key"])),
+                     ("/srv/roughlog-incoming", str(srv / "roughlog-incoming")),
+                     ("root /srv;", f"root {srv};"),
+                     ("REPLACE-WITH-THE-FLEET-TOKEN", token)):
+        assert old in block, old
+        block = block.replace(old, new)
+    tok = tmp_path / "token"
+    tok.write_text(token + "\n")
+    os.chmod(tok, 0o600)
+    files = make_files(tmp_path / "data", raw_sizes=(200_000,))
+    ng = Nginx(tmp_path / "nginx", port=port, tls=(test_ca["cert"], test_ca["key"]), root=srv,
+               body_tmp=srv / "roughlog-incoming", server_block=block)
+    with ng, Outbox(tmp_path / "ob") as ob:
+        ob.scan([tmp_path / "data"])
+        cfg = dict(base_url=f"{ng.url}/roughlog", ca_bundle=str(test_ca["ca"]), **FAST)
+        assert Uploader(UploadConfig(**cfg), ob, VEHICLE).run_pass().uploaded == 0  # no token: 401
+        up = Uploader(UploadConfig(token_file=str(tok), **cfg), ob, VEHICLE)
+        assert up.run(until_empty=True, max_time_s=20)
+        got = {k: v for k, v in ng.files().items() if not k.startswith("roughlog-incoming")}
+        assert got == expected_remote(files, VEHICLE, "roughlog")
+        conn = http.client.HTTPSConnection("127.0.0.1", port, context=ssl.create_default_context(
+            cafile=str(test_ca["ca"])))
+        conn.request("DELETE", f"/roughlog/{next(iter(got)).split('/', 1)[1]}",
+                     headers={"Authorization": f"Bearer {token}"})
+        assert conn.getresponse().status == 403  # vehicles never delete
+        conn.close()

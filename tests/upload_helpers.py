@@ -17,6 +17,24 @@ import threading
 import time
 from pathlib import Path
 
+SERVER_BLOCK = """\
+    server {{
+        listen {listen}{ssl};
+        {tls}
+        root {root};
+        location / {{
+            {auth}
+            dav_methods PUT DELETE;
+            create_full_put_path on;
+            dav_access user:rw group:r all:r;
+            client_max_body_size 0;
+        }}
+        location /full/ {{
+            return 507;
+        }}
+    }}
+"""
+
 NGINX_CONF = """\
 daemon off;
 master_process on;
@@ -33,21 +51,7 @@ http {{
     uwsgi_temp_path {prefix}/uwsgi_tmp;
     scgi_temp_path {prefix}/scgi_tmp;
     sendfile on;
-    server {{
-        listen {listen}{ssl};
-        {tls}
-        root {root};
-        location / {{
-            {auth}
-            dav_methods PUT DELETE;
-            create_full_put_path on;
-            dav_access user:rw group:r all:r;
-            client_max_body_size 0;
-        }}
-        location /full/ {{
-            return 507;
-        }}
-    }}
+{server}
 }}
 """
 
@@ -78,12 +82,14 @@ class Nginx:
             the full-disk test: both on one filesystem, nginx renames the body).
         auth_token: if given, every request without ``Authorization: Bearer TOKEN``
             gets 401.
+        server_block: the ``server { }`` text (and anything else inside ``http { }``)
+            instead of the built-in one (e.g. docs/upload.md's depot block).
     """
 
     def __init__(self, prefix: Path, host: str = "127.0.0.1", port: int | None = None,
                  netns: str | None = None, tls: tuple[Path, Path] | None = None,
                  root: Path | None = None, body_tmp: Path | None = None,
-                 auth_token: str | None = None) -> None:
+                 auth_token: str | None = None, server_block: str | None = None) -> None:
         self.prefix = Path(prefix)
         self.prefix.mkdir(parents=True, exist_ok=True)
         self.host = host
@@ -98,10 +104,11 @@ class Nginx:
         tls_lines = ""
         if tls:
             tls_lines = f"ssl_certificate {tls[0]}; ssl_certificate_key {tls[1]};"
-        self.conf.write_text(NGINX_CONF.format(
-            prefix=self.prefix, body_tmp=self.body_tmp, root=self.root,
-            listen=f"{host}:{self.port}", ssl=" ssl" if tls else "", tls=tls_lines,
-            auth=(f'if ($http_authorization != "Bearer {auth_token}") {{ return 401; }}' if auth_token else "")))
+        if server_block is None:
+            server_block = SERVER_BLOCK.format(
+                root=self.root, listen=f"{host}:{self.port}", ssl=" ssl" if tls else "", tls=tls_lines,
+                auth=(f'if ($http_authorization != "Bearer {auth_token}") {{ return 401; }}' if auth_token else ""))
+        self.conf.write_text(NGINX_CONF.format(prefix=self.prefix, body_tmp=self.body_tmp, server=server_block))
         self.proc: subprocess.Popen | None = None
 
     @property
