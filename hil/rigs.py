@@ -196,11 +196,13 @@ class DaemonProcess:
     """The real `roughlog run --config FILE` in a process of its own.
 
     stdout/stderr go to `log_path` (appended across restarts). `wrap` prefixes the
-    command (``ip netns exec NAME``).
+    command (``ip netns exec NAME``). With `speedup` != 1 the daemon runs under
+    `hil.timewarp` (its monotonic clock scaled to the playback's pace).
     """
 
     def __init__(self, config_path: Path, log_path: Path, wrap=lambda argv: list(argv),
-                 extra_args: Sequence[str] = ()) -> None:
+                 extra_args: Sequence[str] = (), speedup: float = 1.0) -> None:
+        self.speedup = float(speedup)
         self.config_path = Path(config_path)
         self.log_path = Path(log_path)
         self.wrap = wrap
@@ -211,7 +213,8 @@ class DaemonProcess:
 
     @property
     def argv(self) -> list[str]:
-        return self.wrap([sys.executable, "-m", "edge.cli", "run", "--config", str(self.config_path),
+        warp = [] if self.speedup == 1.0 else ["-m", "hil.timewarp", "--speedup", repr(self.speedup), "--"]
+        return self.wrap([sys.executable, *warp, "-m", "edge.cli", "run", "--config", str(self.config_path),
                           *self.extra_args])
 
     def start(self) -> None:

@@ -1,0 +1,108 @@
+"""`roughlog hil`: a hardware-in-the-loop run of the real daemon, with a pass/fail report.
+
+    roughlog hil                          # the paper's scenario on the best bus here
+    roughlog hil paper --bus slcan --speedup 2
+    roughlog hil --faults drop=0.01,outage=3:4
+    roughlog hil --faults matrix          # every fault, each with its expected outcome
+
+Exit code 0 when every check passed, 1 when one failed, 2 for bad arguments.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("scenario", nargs="?", default=None,
+                        help="built-in scenario name or scenario TOML file (default: paper)")
+    parser.add_argument("--bus", default="auto", choices=("auto", "slcan", "udp_multicast", "vcan", "virtual"),
+                        help="how the emulated ADC reaches the daemon (default: the best this machine has: "
+                             "vcan0, else udp_multicast in a private network namespace (root), else slcan on a pty)")
+    parser.add_argument("--speedup", default="auto",
+                        help="playback speed, times real time, or 'auto': as fast as the bus sustains "
+                             "with margin (the daemon's monotonic clock is scaled to match; see docs/hil.md)")
+    parser.add_argument("--faults", default=None,
+                        help="faults to inject: key=value,... (drop, dup, reorder, busoff=AT:FOR, ppm, jitter, "
+                             "lowrate, daemonrate, outage=AT:FOR[:silent], badcs, kill=AT), or 'matrix' / "
+                             "'matrix-short' for the fault matrix")
+    parser.add_argument("--only", default=None, help="with --faults matrix: comma-separated case names")
+    parser.add_argument("--length-m", type=float, default=None,
+                        help="override the scenario's roughness length (a longer stretch), m")
+    parser.add_argument("--duration-s", type=float, default=None,
+                        help="a constant-speed stretch of this many seconds (sets --length-m from the speed)")
+    parser.add_argument("--tolerance-db", type=float, default=1.0,
+                        help="largest accepted |derived - true| band level, dB (default 1)")
+    parser.add_argument("--classic", action="store_true", help="classic 8-byte CAN frames instead of CAN FD")
+    parser.add_argument("--work-dir", type=Path, default=None,
+                        help="keep configuration, daemon data and log here (default: a temporary directory, "
+                             "removed when the run passes)")
+    parser.add_argument("--keep", action="store_true", help="keep the temporary work directory")
+    parser.add_argument("--json", action="store_true", help="print the report as one JSON object")
+
+
+#: FD (or classic) frames per second each bus carries to the daemon with margin,
+#: from bench/hil.py on a 2-core machine shared with the daemon.
+FRAME_BUDGET = {"slcan": 800.0, "udp_multicast": 3000.0, "vcan": 6000.0}
+MAX_AUTO_SPEEDUP = 8.0
+
+
+def auto_speedup(bus: str, sample_rate_hz: float, n_channels: int, fd: bool) -> float:
+    """As fast as the bus sustains with margin, at most 8x, never below 1x."""
+    from drivers.can_adc import slots_per_frame
+
+    frames_per_s = sample_rate_hz / slots_per_frame(n_channels, fd)
+    budget = FRAME_BUDGET.get(bus, 800.0) * (1.0 if fd else 3.0)
+    return max(1.0, min(MAX_AUTO_SPEEDUP, float(int(budget / frames_per_s * 2) / 2)))
+
+
+def run(args: argparse.Namespace) -> int:
+    from hil.faults import HilFaults
+    from hil.harness import (HilOptions, format_matrix, load_run_scenario, run_hil, run_matrix)
+    from hil.rigs import best_bus
+
+    log = (lambda s: print(s, file=sys.stderr, flush=True))
+    matrix = args.faults in ("matrix", "matrix-short")
+    try:
+        faults = HilFaults() if matrix else HilFaults.parse(args.faults)
+        sc = load_run_scenario(args.scenario, args.length_m)
+        length_m = args.length_m
+        if args.duration_s is not None:
+            if sc.speed.profile != "constant":
+                raise ValueError("--duration-s needs a constant-speed scenario")
+            length_m = float(args.duration_s) * float(sc.speed.speed_mps)
+            sc = load_run_scenario(args.scenario, length_m)
+    except ValueError as exc:
+        print(f"roughlog hil: {exc}", file=sys.stderr)
+        return 2
+    bus = best_bus() if args.bus == "auto" else args.bus
+    if args.speedup == "auto":
+        speedup = auto_speedup(bus, sc.acquisition.sample_rate_hz, sc.acquisition.n_channels, not args.classic)
+    else:
+        try:
+            speedup = float(args.speedup)
+            if not speedup > 0:
+                raise ValueError
+        except ValueError:
+            print(f"roughlog hil: --speedup must be a number > 0 or 'auto', got {args.speedup!r}", file=sys.stderr)
+            return 2
+    opts = HilOptions(scenario=args.scenario, length_m=length_m, bus=bus, speedup=speedup, faults=faults,
+                      tolerance_db=args.tolerance_db, work_dir=args.work_dir, keep=args.keep,
+                      fd=not args.classic)
+    if matrix:
+        only = args.only.split(",") if args.only else None
+        rows, reports = run_matrix(opts, short=args.faults == "matrix-short", log=log, only=only)
+        if args.json:
+            print(json.dumps({"matrix": [r.__dict__ for r in rows]}, default=str))
+        else:
+            print(format_matrix(rows))
+        return 0 if rows and all(r.passed for r in rows) else 1
+    report = run_hil(opts, log=log)
+    if args.json:
+        print(json.dumps(report.to_json(), default=str))
+    else:
+        print(report.format_text())
+    return 0 if report.passed else 1

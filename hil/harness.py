@@ -1,0 +1,866 @@
+"""The HIL harness: a simulated run played to the REAL daemon in its own process.
+
+    report = run_hil(HilOptions(scenario="paper", bus="slcan", speedup=2))
+    print(report.format_text()); sys.exit(0 if report.passed else 1)
+
+Steps (`run_hil`):
+
+1. simulate the scenario (`sim.run.simulate_scenario`), or take a `SimRun` given;
+2. open the bus rig (`hil.rigs`: slcan adapter on a pty, udp_multicast in a namespace
+   of our own, vcan0) and a pseudo-terminal for the GPS receiver;
+3. write a daemon configuration (TOML) pointing at them, with the scenario's
+   channels and vehicle-track parameters, validated by the daemon's own
+   `edge.config.config_from_mapping` first;
+4. start ``roughlog run --config FILE`` (`hil.rigs.DaemonProcess`), wait until it has
+   opened the bus and answers on its status socket;
+5. play the run: `hil.emulators.EmulatedAdc` on the bus, `EmulatedGps` on the pty,
+   from one start instant, with the faults asked for (SIGKILL + restart of the
+   daemon at the given run times);
+6. let the daemon drain, read its final status, stop it with SIGTERM (it must exit 0);
+7. read what it wrote — summaries (JSON Lines) and raw MCAP (`edge.rawlog.RawReader`)
+   — and check: every sample that reached the daemon is in the raw files at its
+   counter with its value; the daemon's loss counters equal what the harness withheld;
+   the summaries' bands against the truth (engineer R's comparison, `sim.compare`);
+   the fault's expected outcome.
+
+The report lists per section the bands, the errors against the truth and the
+segments used and discarded (and why), and the frame and sentence counters of
+both sides. `passed` is False with `failures` saying why.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import shutil
+import signal
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterable
+
+import numpy as np
+
+from hil.emulators import EmulatedAdc, EmulatedGps
+from hil.faults import HilFaults
+from hil.ptypair import PtyPair
+from hil.rigs import DaemonProcess, RigUnavailable, best_bus, open_rig
+
+Log = Callable[[str], None]
+
+
+# --------------------------------------------------------------------------- options
+
+
+@dataclass(frozen=True)
+class HilOptions:
+    """What to run.
+
+    Attributes
+    ----------
+    scenario : str or None
+        Built-in scenario name or TOML path (None: the built-in default, "paper").
+    length_m : float or None
+        Override the roughness length (a longer constant-speed stretch), m.
+    bus : str
+        "auto" (the best this machine has), "slcan", "udp_multicast", "vcan".
+    speedup : float
+        Wall-clock speedup of the playback (1 = real time).
+    faults : HilFaults
+    tolerance_db : float
+        Largest |derived - true| band level accepted, dB.
+    work_dir : Path or None
+        Where the configuration, the daemon's data and logs go (None: a temporary
+        directory, removed afterwards unless `keep`).
+    fd : bool
+        CAN FD frames (else classic CAN, 1-3 channels).
+    drain_s : float
+        After the playback, how long the daemon may take to finish, s (it is
+        stopped earlier once its sections stop coming).
+    """
+
+    scenario: str | None = None
+    length_m: float | None = None
+    bus: str = "auto"
+    speedup: float = 1.0
+    faults: HilFaults = HilFaults()
+    tolerance_db: float = 1.0
+    work_dir: Path | None = None
+    keep: bool = False
+    fd: bool = True
+    drain_s: float = 15.0
+    ready_timeout_s: float = 60.0
+    gps_rate_divisor: int = 1
+
+
+def load_run_scenario(name: str | None, length_m: float | None = None):
+    """The scenario (sim.scenario.Scenario), with the roughness length overridden."""
+    from sim.scenario import Scenario, load_scenario
+
+    sc = load_scenario(name)
+    if length_m is not None:
+        m = sc.to_mapping()
+        m["roughness"]["length_m"] = float(length_m)
+        if m.get("simulation", {}).get("end_m") is not None:
+            m["simulation"]["end_m"] = None
+        m["simulation"] = {k: v for k, v in m.get("simulation", {}).items() if v is not None}
+        sc = Scenario.from_mapping(_drop_none(m), source=f"{sc.source or name} (length_m={length_m:g})")
+    return sc
+
+
+def _drop_none(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {k: _drop_none(v) for k, v in obj.items() if v is not None}
+    if isinstance(obj, (list, tuple)):
+        return [_drop_none(v) for v in obj]
+    return obj
+
+
+# --------------------------------------------------------------------------- TOML out
+
+
+def to_toml(mapping: dict) -> str:
+    """A TOML document for a mapping of tables (str/int/float/bool/list values,
+    nested dicts as tables, lists of dicts as arrays of tables)."""
+    lines: list[str] = []
+
+    def value(v: Any) -> str:
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, (int, np.integer)):
+            return str(int(v))
+        if isinstance(v, (float, np.floating)):
+            v = float(v)
+            if not math.isfinite(v):
+                raise ValueError(f"TOML has no {v}")
+            return repr(v)
+        if isinstance(v, (str, Path)):
+            return json.dumps(str(v))
+        if isinstance(v, (list, tuple)):
+            return "[" + ", ".join(value(x) for x in v) + "]"
+        raise ValueError(f"cannot write {v!r} as TOML")
+
+    def table(prefix: str, m: dict) -> None:
+        scalars = {k: v for k, v in m.items() if not isinstance(v, dict) and not _is_aot(v) and v is not None}
+        subs = {k: v for k, v in m.items() if isinstance(v, dict)}
+        aots = {k: v for k, v in m.items() if _is_aot(v)}
+        if prefix and (scalars or not (subs or aots)):
+            lines.append(f"[{prefix}]")
+        for k, v in scalars.items():
+            lines.append(f"{k} = {value(v)}")
+        if scalars:
+            lines.append("")
+        for k, v in subs.items():
+            table(f"{prefix}.{k}" if prefix else k, v)
+        for k, items in aots.items():
+            for it in items:
+                lines.append(f"[[{prefix + '.' if prefix else ''}{k}]]")
+                for kk, vv in it.items():
+                    if vv is not None:
+                        lines.append(f"{kk} = {value(vv)}")
+                lines.append("")
+
+    table("", mapping)
+    return "\n".join(lines) + "\n"
+
+
+def _is_aot(v: Any) -> bool:
+    return isinstance(v, (list, tuple)) and bool(v) and all(isinstance(x, dict) for x in v)
+
+
+# --------------------------------------------------------------------------- report
+
+
+@dataclass
+class SectionReport:
+    section: int
+    channel: int
+    chainage_start_m: float
+    chainage_end_m: float
+    bands_m: list[float]
+    levels_db: list[float | None]
+    truth_db: list[float | None]
+    errors_db: list[float | None]
+    segments_used: int
+    segments_discarded: dict[str, int]
+    quality: list[str]
+    checked: bool  # compared against the truth (constant-speed, fully used)
+    worst_error_db: float | None = None
+
+
+@dataclass
+class HilReport:
+    scenario: str
+    bus: str
+    speedup: float
+    faults: str
+    passed: bool = False
+    failures: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+    played_s: float = 0.0
+    wall_s: float = 0.0
+    samples_sent: int = 0
+    samples_withheld: int = 0
+    samples_in_raw: int = 0
+    samples_lost_unexpected: int = 0
+    samples_wrong: int = 0
+    adc: dict = field(default_factory=dict)
+    gps: dict = field(default_factory=dict)
+    rig: dict = field(default_factory=dict)
+    daemon_status: dict = field(default_factory=dict)
+    daemon_exit_codes: list[int] = field(default_factory=list)
+    daemon_starts: int = 0
+    daemon_log_tail: str = ""
+    sections: list[SectionReport] = field(default_factory=list)
+    discarded_total: dict[str, int] = field(default_factory=dict)
+    nmea_in_raw: int = 0
+    work_dir: str = ""
+
+    def fail(self, why: str) -> None:
+        self.failures.append(why)
+
+    def to_json(self) -> dict:
+        d = dataclasses.asdict(self)
+        return d
+
+    def format_text(self) -> str:
+        out = [f"roughlog hil: scenario {self.scenario}, bus {self.bus}, speedup {self.speedup:g}, "
+               f"faults: {self.faults}",
+               f"  played {self.played_s:.1f} s of run in {self.wall_s:.1f} s; daemon started {self.daemon_starts}x, "
+               f"exit codes {self.daemon_exit_codes}"]
+        a = self.adc
+        if a:
+            out.append(f"  ADC emulator: {a.get('frames_sent', 0)} frames sent ({a.get('config_frames', 0)} config), "
+                       f"dropped {a.get('frames_dropped', 0)}, duplicated {a.get('frames_duplicated', 0)}, "
+                       f"reordered {a.get('frames_reordered', 0)}, bus-off {a.get('frames_bus_off', 0)}, "
+                       f"send errors {a.get('send_errors', 0)}")
+        g = self.gps
+        if g:
+            out.append(f"  GPS emulator: {g.get('sentences_written', 0)} sentences written, void {g.get('sentences_void', 0)}, "
+                       f"silenced {g.get('sentences_silenced', 0)}, bad checksums {g.get('bad_checksums', 0)}")
+        if self.rig:
+            out.append(f"  bus rig: {json.dumps(self.rig, default=str)}")
+        ds = self.daemon_status
+        if ds:
+            out.append(f"  daemon status: {json.dumps(_status_digest(ds), default=str)}")
+        out.append(f"  samples: sent {self.samples_sent}, withheld by the harness {self.samples_withheld}, "
+                   f"in the daemon's raw files {self.samples_in_raw}, lost unexpectedly "
+                   f"{self.samples_lost_unexpected}, wrong values {self.samples_wrong}; NMEA lines in raw "
+                   f"{self.nmea_in_raw}")
+        if self.discarded_total:
+            out.append(f"  segments discarded: {self.discarded_total}")
+        for s in self.sections:
+            worst = "n/a" if s.worst_error_db is None else f"{s.worst_error_db:+.2f} dB"
+            out.append(f"  section {s.section} ch {s.channel} [{s.chainage_start_m:.1f}, {s.chainage_end_m:.1f}] m: "
+                       f"segments used {s.segments_used}, discarded {s.segments_discarded or {}}, "
+                       f"quality {s.quality or []}, {'checked' if s.checked else 'not checked'}, worst error {worst}")
+            if s.checked or any(v is not None for v in s.levels_db):
+                out.append("    band m   derived dB   true dB   error dB")
+                for lam, lv, tv, e in zip(s.bands_m, s.levels_db, s.truth_db, s.errors_db):
+                    out.append(f"    {lam:6.3f}   {_f(lv):>9}   {_f(tv):>7}   {_f(e, '+.2f'):>8}")
+        for n in self.notes:
+            out.append(f"  note: {n}")
+        if self.passed:
+            out.append("PASS")
+        else:
+            out.append("FAIL")
+            for f in self.failures:
+                out.append(f"  - {f}")
+            if self.daemon_log_tail:
+                out.append("  daemon log (tail):")
+                out += ["    " + line for line in self.daemon_log_tail.splitlines()[-15:]]
+        return "\n".join(out)
+
+
+def _f(v: Any, spec: str = ".2f") -> str:
+    return "-" if v is None else format(v, spec)
+
+
+def _status_digest(s: dict) -> dict:
+    """The counters of a daemon status worth printing (the whole dict is in the JSON report)."""
+    keep = {}
+    for k, v in s.items():
+        if isinstance(v, (int, float, str, bool)) or v is None:
+            keep[k] = v
+        elif isinstance(v, dict):
+            sub = {kk: vv for kk, vv in v.items() if isinstance(vv, (int, float, str, bool)) and vv not in (0, None, "")}
+            if sub:
+                keep[k] = sub
+    return keep
+
+
+# --------------------------------------------------------------------------- the run
+
+
+def daemon_config(run: Any, rig, gps_port: str, work: Path, faults: HilFaults) -> dict:
+    """The daemon's configuration mapping for this HIL run (see docs/config.md)."""
+    sc = run.scenario
+    acq = sc.acquisition
+    can_table = dict(rig.daemon_can_table())
+    rate = faults.daemon_rate_hz if faults.daemon_rate_hz is not None else float(run.sample_rate_hz)
+    cfg: dict[str, Any] = {
+        "vehicle": {"id": sc.run.vehicle_id},
+        "sources": {
+            "adc": {"kind": "can", "sample_rate_hz": rate, "adc_id": 0, "can": can_table},
+            "gps": {"port": gps_port, "baud": int(sc.gps.baud)},
+        },
+        "channels": [{"id": i, "axle_box": ch.axle_box, "side": ch.rail, "sensor_id": sc.run.sensor_id}
+                     for i, ch in enumerate(acq.channels)],
+        "vehicle_track": dataclasses.asdict(sc.vehicle_track),
+        "storage": {"data_dir": str(work / "data"), "fsync_interval_s": 0.5},
+        "status": {"socket": str(work / "status.sock")},
+    }
+    return cfg
+
+
+def _validate_config(cfg: dict) -> list[str]:
+    """The daemon's own verdict on the configuration (empty = valid)."""
+    from edge.config import ConfigError, config_from_mapping
+
+    try:
+        config_from_mapping(cfg, source="hil")
+        return []
+    except ConfigError as exc:
+        return list(exc.problems)
+
+
+def _query(sock: Path) -> dict | None:
+    from edge.status import query_status
+
+    try:
+        return query_status(sock, timeout_s=2.0)
+    except (OSError, ValueError):
+        return None
+
+
+def _wait_ready(daemon: DaemonProcess, rig, sock: Path, timeout_s: float) -> tuple[bool, str]:
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        if not daemon.alive():
+            return False, f"the daemon exited with code {daemon.proc.returncode if daemon.proc else '?'} before it was ready"
+        st = _query(sock)
+        if st is not None and rig.wait_host_ready(0.05) and _sources_open(st):
+            return True, ""
+        time.sleep(0.1)
+    return False, f"the daemon was not ready within {timeout_s:g} s"
+
+
+def _sources_open(status: dict) -> bool:
+    """True when the status says the ADC source is open (tolerant of how it is spelled)."""
+    src = status.get("sources") or {}
+    adc = src.get("adc") if isinstance(src, dict) else None
+    if isinstance(adc, dict):
+        state = str(adc.get("state", adc.get("is_open", ""))).lower()
+        return state in ("open", "running", "ok", "true", "receiving", "waiting")
+    return True
+
+
+def run_hil(opts: HilOptions, run: Any = None, log: Log = lambda s: None) -> HilReport:
+    """Run one HIL scenario (see the module doc); never raises for what the daemon does."""
+    from sim.run import simulate_scenario
+
+    t_wall0 = time.monotonic()
+    bus = best_bus() if opts.bus == "auto" else opts.bus
+    if run is None:
+        sc = load_run_scenario(opts.scenario, opts.length_m)
+        log(f"simulating {sc.run.name} ({sc.run_length_m:g} m, {sc.duration_s:.1f} s) ...")
+        run = simulate_scenario(sc)
+    report = HilReport(scenario=run.scenario.run.name, bus=bus, speedup=opts.speedup,
+                       faults=opts.faults.describe())
+    tmp = None
+    work = opts.work_dir
+    if work is None:
+        tmp = tempfile.mkdtemp(prefix="roughlog-hil-")
+        work = Path(tmp)
+    work = Path(work)
+    work.mkdir(parents=True, exist_ok=True)
+    report.work_dir = str(work)
+    try:
+        try:
+            rig = open_rig(bus, fd=opts.fd)
+        except RigUnavailable as exc:
+            report.fail(f"bus {bus} is not available here: {exc}")
+            return report
+        with rig, PtyPair() as gps_pty:
+            _run_with(opts, run, rig, gps_pty, work, report, log)
+            report.rig = rig.counters()
+    finally:
+        report.wall_s = time.monotonic() - t_wall0
+        report.passed = not report.failures
+        if tmp is not None and not opts.keep and report.passed:
+            shutil.rmtree(tmp, ignore_errors=True)
+        elif tmp is not None:
+            report.notes.append(f"work directory kept: {tmp}")
+    return report
+
+
+def _run_with(opts: HilOptions, run: Any, rig, gps_pty: PtyPair, work: Path, report: HilReport, log: Log) -> None:
+    faults = opts.faults
+    cfg = daemon_config(run, rig, gps_pty.slave_path, work, faults)
+    cfg_path = work / "roughlog.toml"
+    cfg_path.write_text(to_toml(cfg))
+    problems = _validate_config(cfg)
+    expect_refusal = faults.daemon_rate_hz is not None and faults.daemon_rate_hz < _min_rate(cfg)
+    if problems and not expect_refusal:
+        report.fail("the daemon's configuration written by the harness is invalid: " + "; ".join(problems))
+        return
+    sock = work / "status.sock"
+    daemon = DaemonProcess(cfg_path, work / "daemon.log", wrap=rig.wrap, speedup=opts.speedup)
+    daemon.start()
+    report.daemon_starts = 1
+    if expect_refusal:
+        _check_refusal(daemon, report)
+        return
+    ok, why = _wait_ready(daemon, rig, sock, opts.ready_timeout_s)
+    if not ok:
+        report.fail(why)
+        daemon.terminate(10)
+        report.daemon_exit_codes = daemon.exit_codes
+        report.daemon_log_tail = daemon.log_tail()
+        return
+    log(f"daemon ready on {rig.name}; playing at speedup {opts.speedup:g}")
+    adc = EmulatedAdc.from_run(rig.adc_bus, run, clock=faults.clock, faults=faults.adc,
+                               speedup=opts.speedup, fd=opts.fd)
+    gps = EmulatedGps.from_run(gps_pty, run, faults=faults.gps, speedup=opts.speedup,
+                               rate_divisor=opts.gps_rate_divisor)
+    t0 = time.monotonic() + 0.2
+    gps.start(t0)
+    adc.start(t0)
+    kills = list(faults.kill_at_s)
+    down_intervals: list[tuple[float, float]] = []  # run-time spans with no daemon listening
+    try:
+        while not (adc.finished.is_set() and gps.finished.is_set()):
+            if kills and adc.run_time_now() >= kills[0]:
+                t_kill = adc.run_time_now()
+                kills.pop(0)
+                log(f"SIGKILL to the daemon at run time {t_kill:.2f} s")
+                daemon.kill()
+                rig.host_closed()
+                daemon.start()
+                report.daemon_starts += 1
+                ok, why = _wait_ready(daemon, rig, sock, opts.ready_timeout_s)
+                down_intervals.append((t_kill, adc.run_time_now()))
+                if not ok:
+                    report.fail(f"after SIGKILL at {t_kill:.2f} s: {why}")
+                    break
+            if not daemon.alive():
+                report.fail(f"the daemon died during the run (exit code {daemon.proc.returncode})")
+                break
+            time.sleep(0.05)
+    finally:
+        adc.stop()
+        gps.stop()
+        adc.join(5)
+        gps.join(5)
+    report.played_s = min(adc.duration_s, adc.run_time_now())
+    for name, emu in (("ADC", adc), ("GPS", gps)):
+        if emu.error is not None:
+            report.fail(f"the {name} emulator failed: {type(emu.error).__name__}: {emu.error}")
+    status = _drain(daemon, sock, opts.drain_s)
+    report.daemon_status = status or {}
+    if daemon.alive():
+        rc = daemon.terminate(30)
+        if rc != 0:
+            report.fail(f"the daemon exited with code {rc} on SIGTERM (expected 0)")
+    elif not report.failures:
+        report.fail(f"the daemon was not running at the end (exit code {daemon.exit_codes[-1:] or '?'})")
+    report.daemon_exit_codes = daemon.exit_codes
+    report.daemon_log_tail = daemon.log_tail()
+    report.adc = adc.counters.as_dict()
+    report.gps = gps.counters.as_dict()
+    report.samples_sent = adc.counters.samples_sent
+    report.samples_withheld = sum(n for _, n in adc.counters.samples_withheld)
+    _check_outputs(run, adc, gps, work / "data", report, rig, down_intervals, opts)
+
+
+def _min_rate(cfg: dict) -> float:
+    from edge.config import config_from_mapping
+
+    c = dict(cfg)
+    c["sources"] = json.loads(json.dumps(cfg["sources"]))
+    c["sources"]["adc"]["sample_rate_hz"] = 65535.0
+    try:
+        return config_from_mapping(c).min_sample_rate_hz
+    except Exception:  # noqa: BLE001 - fall back to the method's default rule
+        return 2 * 20.0 / 0.03
+
+
+def _check_refusal(daemon: DaemonProcess, report: HilReport) -> None:
+    """A daemon configured below the minimum rate must refuse to start, saying why."""
+    try:
+        rc = daemon.proc.wait(30)
+    except Exception:  # noqa: BLE001 - still running: that is the failure
+        rc = None
+    if rc is None:
+        report.fail("the daemon started although its sample rate is below the method's minimum")
+        daemon.terminate(10)
+    else:
+        daemon.exit_codes.append(rc)
+        daemon.proc = None
+    text = daemon.log_tail(80)
+    report.daemon_exit_codes = daemon.exit_codes
+    report.daemon_log_tail = text
+    if rc == 0:
+        report.fail("the daemon exited 0 for a configuration below the minimum rate (expected a refusal)")
+    if "sample_rate_hz" not in text:
+        report.fail("the daemon's refusal does not name sources.adc.sample_rate_hz")
+    else:
+        report.notes.append("the daemon refused the configuration: " +
+                            next((ln.strip() for ln in text.splitlines() if "sample_rate_hz" in ln), ""))
+
+
+def _drain(daemon: DaemonProcess, sock: Path, drain_s: float) -> dict | None:
+    """Wait until the daemon's counters stop moving (or `drain_s`); its last status."""
+    t_end = time.monotonic() + drain_s
+    last = None
+    stable_since = time.monotonic()
+    status = None
+    while time.monotonic() < t_end and daemon.alive():
+        s = _query(sock)
+        if s is not None:
+            status = s
+            key = json.dumps(_progress_key(s), sort_keys=True, default=str)
+            if key != last:
+                last = key
+                stable_since = time.monotonic()
+            elif time.monotonic() - stable_since > 2.0:
+                break
+        time.sleep(0.25)
+    return status
+
+
+def _progress_key(s: dict) -> Any:
+    """The parts of a status that move while the daemon still works on data."""
+    keys = ("sections_done", "sections", "samples", "samples_ok", "pending_blocks", "frames_in")
+    found = {}
+
+    def walk(prefix: str, d: Any) -> None:
+        if isinstance(d, dict):
+            for k, v in d.items():
+                if k in keys and isinstance(v, (int, float)):
+                    found[prefix + k] = v
+                walk(prefix + k + ".", v)
+
+    walk("", s)
+    return found
+
+
+# --------------------------------------------------------------------------- checks
+
+
+def read_summaries(data_dir: Path) -> tuple[list[dict], list[str]]:
+    """Every summary record the daemon wrote (all files), and the lines that did not parse."""
+    records, bad = [], []
+    for p in sorted((data_dir / "summaries").glob("*.jsonl")) if (data_dir / "summaries").exists() else []:
+        for i, line in enumerate(p.read_text(errors="replace").splitlines(), 1):
+            if not line.strip():
+                continue
+            try:
+                records.append(json.loads(line))
+            except json.JSONDecodeError:
+                bad.append(f"{p.name}:{i}")
+    return records, bad
+
+
+def read_raw(data_dir: Path, n_channels: int) -> tuple[dict[int, np.ndarray], int, list[str], int]:
+    """Samples in the daemon's raw MCAP files: counter -> counts row; NMEA lines; problems; duplicates."""
+    from edge import rawlog
+
+    samples: dict[int, np.ndarray] = {}
+    nmea = 0
+    problems: list[str] = []
+    dup = 0
+    raw_dir = data_dir / "raw"
+    files = sorted(raw_dir.glob("*.mcap")) if raw_dir.exists() else []
+    for p in files:
+        reader = rawlog.RawReader(p)
+        try:
+            for item in reader:
+                if isinstance(item, rawlog.AccelBlock):
+                    for i in range(item.n_samples):
+                        c = item.first_counter + i
+                        if c in samples:
+                            dup += 1
+                        samples[c] = item.counts[i]
+                elif isinstance(item, rawlog.NmeaMessage):
+                    nmea += 1
+        except rawlog.RawFormatError as exc:
+            problems.append(f"{p.name}: {exc}")
+        if reader.torn:
+            problems.append(f"{p.name}: torn ({reader.error})")
+    return samples, nmea, problems, dup
+
+
+def _check_outputs(run: Any, adc: EmulatedAdc, gps: EmulatedGps, data_dir: Path, report: HilReport, rig,
+                   down: list[tuple[float, float]], opts: HilOptions) -> None:
+    # 1. raw files: every delivered sample at its counter with its value
+    samples, nmea, problems, dup = read_raw(data_dir, adc.counts.shape[1])
+    report.nmea_in_raw = nmea
+    report.samples_in_raw = len(samples)
+    killed = bool(opts.faults.kill_at_s)
+    for p in problems:
+        # a file torn by our own SIGKILL is recovered by the daemon at its next start;
+        # after a clean stop none may be torn
+        report.fail(f"raw file problem: {p}")
+    if dup:
+        report.fail(f"{dup} samples appear twice in the raw files")
+    first = adc.first_counter
+    sent_counts = adc.counts
+    k = adc.encoder.k
+    n_frames_slots = (sent_counts.shape[0] // k) * k
+    withheld = np.zeros(n_frames_slots, bool)
+    for c0, n in adc.counters.samples_withheld:
+        withheld[c0 - first:c0 - first + n] = True
+    # slots sent while the daemon was down (SIGKILL → restart) never reached it
+    in_down = np.zeros(n_frames_slots, bool)
+    rate = adc.true_rate_hz
+    for a, b in down:
+        lo = max(0, int(a * rate) - 2 * k)
+        hi = min(n_frames_slots, int(math.ceil(b * rate)) + 2 * k)
+        in_down[lo:hi] = True
+    overrun = int(report.rig.get("adapter", {}).get("frames_overrun", 0)) if report.rig else 0
+    wrong = 0
+    missing = 0
+    for idx in range(n_frames_slots):
+        c = first + idx
+        row = samples.get(c)
+        if row is None:
+            if not withheld[idx] and not in_down[idx]:
+                missing += 1
+        elif not np.array_equal(row, sent_counts[idx]):
+            wrong += 1
+    report.samples_lost_unexpected = missing
+    report.samples_wrong = wrong
+    if wrong:
+        report.fail(f"{wrong} samples in the raw files differ from what the ADC sent")
+    if missing:
+        report.fail(f"{missing} samples that the harness did not withhold are missing from the raw files"
+                    + (f" (adapter overrun: {overrun} frames)" if overrun else ""))
+    extra = [c for c in samples if not (first <= c < first + n_frames_slots) or withheld[c - first]]
+    if extra:
+        report.fail(f"{len(extra)} samples in the raw files the ADC never sent (first counter {min(extra)})")
+    # 2. summaries: parse, no duplicates, compare with the truth
+    records, bad = read_summaries(data_dir)
+    if bad:
+        report.fail(f"summary lines that do not parse: {bad[:5]}")
+    keys = [(r.get("run_id"), r.get("channel"), r.get("section")) for r in records]
+    if len(set(keys)) != len(keys):
+        report.fail(f"{len(keys) - len(set(keys))} sections written more than once")
+    report.sections, report.discarded_total = _compare(records, run, opts.tolerance_db)
+    if killed:
+        # after a restart the daemon's run chainage starts again from where it was
+        # restarted: the truth is not at that chainage, so only completeness is checked
+        for s in report.sections:
+            s.checked = False
+    for s in report.sections:
+        if s.checked and s.worst_error_db is not None and abs(s.worst_error_db) > opts.tolerance_db:
+            report.fail(f"section {s.section} ch {s.channel}: a band is {s.worst_error_db:+.2f} dB off the truth "
+                        f"(tolerance ±{opts.tolerance_db:g} dB)")
+
+
+def _compare(records: list[dict], run: Any, tolerance_db: float, segment_length_m: float = 4.0,
+             overlap: float = 0.5) -> tuple[list[SectionReport], dict[str, int]]:
+    """Per section: the daemon's bands against the truth, by engineer R's comparison
+    (`edge.commands.compare.compare_records`: the truth profile through the same
+    segments and Welch average). A section is checked when it is comparable there
+    (the derivation used as many segments as the truth has in its span)."""
+    from edge.commands.compare import compare_records
+
+    out: list[SectionReport] = []
+    total: dict[str, int] = {}
+    usable = [r for r in records if all(k in r for k in ("section", "chainage_start_m", "chainage_end_m",
+                                                         "bands_m", "levels_db", "segments_used"))]
+    comps = compare_records(usable, run.truth_distance_m, run.truth_roughness_m, segment_length_m, overlap)
+    for rec, c in zip(usable, comps):
+        disc = {k: int(v) for k, v in (rec.get("segments_discarded") or {}).items() if v}
+        for k, v in disc.items():
+            total[k] = total.get(k, 0) + v
+        errs = c.error_db
+        fin = [e for e in errs if e is not None]
+        worst = max(fin, key=abs) if fin else None
+        out.append(SectionReport(
+            section=c.section, channel=c.channel, chainage_start_m=c.chainage_start_m,
+            chainage_end_m=c.chainage_end_m, bands_m=list(c.bands_m), levels_db=list(c.derived_db),
+            truth_db=list(c.actual_db), errors_db=list(errs), segments_used=c.segments_used,
+            segments_discarded=disc, quality=list(rec.get("quality") or []),
+            checked=bool(c.comparable and fin), worst_error_db=worst))
+    return out, total
+
+
+__all__ = ["HilOptions", "HilReport", "SectionReport", "run_hil", "daemon_config", "to_toml",
+           "read_summaries", "read_raw", "load_run_scenario"]
+
+
+# --------------------------------------------------------------------------- the fault matrix
+
+
+def find_values(status: Any, *names: str) -> list[Any]:
+    """Every value in the (nested) status whose key is one of `names`."""
+    found: list[Any] = []
+
+    def walk(d: Any) -> None:
+        if isinstance(d, dict):
+            for k, v in d.items():
+                if k in names and not isinstance(v, (dict, list)):
+                    found.append(v)
+                walk(v)
+        elif isinstance(d, list):
+            for v in d:
+                walk(v)
+
+    walk(status)
+    return found
+
+
+def _counter(status: dict, *names: str) -> int | None:
+    vals = [v for v in find_values(status, *names) if isinstance(v, (int, float)) and not isinstance(v, bool)]
+    return int(max(vals)) if vals else None
+
+
+def check_expectation(case: str, report: HilReport) -> None:
+    """Assert the expected outcome of fault-matrix case `case` on `report` (adds failures)."""
+    st = report.daemon_status
+    a = report.adc
+    g = report.gps
+    disc = report.discarded_total
+    checked = [s for s in report.sections if s.checked]
+    any_valid = [s for s in report.sections if any(v is not None for v in s.levels_db)]
+
+    def need(cond: bool, why: str) -> None:
+        if not cond:
+            report.fail(f"[{case}] expected: {why}")
+
+    def daemon_counter_equals(names: tuple[str, ...], want: int, what: str) -> None:
+        got = _counter(st, *names)
+        need(got is not None, f"the daemon's status reports {what} ({'/'.join(names)})")
+        if got is not None:
+            need(got == want, f"the daemon counts {want} {what}, it says {got}")
+
+    if case == "clean":
+        need(report.samples_withheld == 0 and report.samples_lost_unexpected == 0, "no sample lost")
+        need(bool(checked), "at least one section compared with the truth")
+    elif case == "frames-lost":
+        need(a.get("frames_dropped", 0) > 0, "the harness dropped frames")
+        daemon_counter_equals(("frames_lost",), int(a.get("frames_dropped", 0)), "frames lost")
+    elif case == "frames-duplicated":
+        need(a.get("frames_duplicated", 0) > 0, "the harness duplicated frames")
+        daemon_counter_equals(("frames_duplicated",), int(a.get("frames_duplicated", 0)), "duplicated frames")
+        need(report.samples_withheld == 0, "nothing withheld")
+        need(bool(checked), "sections compared with the truth")
+    elif case == "frames-reordered":
+        need(a.get("frames_reordered", 0) > 0, "the harness reordered frames")
+        daemon_counter_equals(("frames_reordered",), int(a.get("frames_reordered", 0)), "reordered frames")
+        lost = _counter(st, "frames_lost")
+        need(lost in (0, None), f"no frame lost to reordering (daemon says {lost})")
+        need(bool(checked), "sections compared with the truth")
+    elif case == "bus-off":
+        need(a.get("frames_bus_off", 0) > 0, "the ADC was bus-off for a while")
+        daemon_counter_equals(("frames_lost",), int(a.get("frames_bus_off", 0)), "frames lost in the bus-off")
+        need(disc.get("missing-samples", 0) > 0, "segments over the gap discarded 'missing-samples'")
+    elif case == "clock-200ppm":
+        ppm = [v for v in find_values(st, "rate_offset_ppm") if isinstance(v, (int, float))]
+        need(bool(ppm), "the daemon's status reports the ADC's rate offset (rate_offset_ppm)")
+        if ppm:
+            need(abs(ppm[-1] - 200.0) < 50.0, f"the daemon measures the ADC 200 ppm fast, it says {ppm[-1]:.1f} ppm")
+        need(bool(checked), "sections compared with the truth")
+    elif case == "adc-below-min-rate":
+        flagged = ("below-min-rate" in disc) or any("below-min-rate" in (s.quality or []) for s in report.sections) \
+            or any(v is True for v in find_values(st, "below_min_rate"))
+        need(flagged, "the low rate flagged 'below-min-rate' (status or sections)")
+        need(not any_valid, "no section with valid band levels from a rate below the minimum")
+    elif case == "daemon-configured-below-min-rate":
+        pass  # asserted by the refusal check in _run_with
+    elif case == "gps-outage":
+        need(g.get("sentences_void", 0) + g.get("sentences_silenced", 0) > 0, "the tunnel happened")
+        need(disc.get("gps-gap", 0) > 0, "segments in the tunnel discarded 'gps-gap'")
+    elif case == "bad-nmea-checksums":
+        need(g.get("bad_checksums", 0) > 0, "the harness sent bad checksums")
+        got = _counter(st, "checksum_errors", "bad_checksum", "checksum")
+        need(got is not None, "the daemon's status counts NMEA checksum errors")
+        if got is not None:
+            need(got == int(g.get("bad_checksums", 0)),
+                 f"the daemon counts {g.get('bad_checksums')} bad checksums, it says {got}")
+        need(bool(checked), "sections compared with the truth")
+    elif case == "daemon-killed-restarted":
+        need(report.daemon_starts >= 2, "the daemon was restarted")
+        need(bool(any_valid), "sections derived after the restart")
+    else:
+        raise ValueError(f"no expectation for fault case {case!r}")
+
+
+@dataclass
+class MatrixRow:
+    case: str
+    injected: str
+    expected: str
+    reported: dict
+    passed: bool
+    failures: list[str]
+
+
+def run_matrix(opts: HilOptions, short: bool = False, log: Log = lambda s: None,
+               only: Iterable[str] | None = None) -> tuple[list[MatrixRow], list[HilReport]]:
+    """Every fault of `hil.faults.fault_matrix` on one simulated run; rows and reports."""
+    from hil.faults import fault_matrix
+    from sim.run import simulate_scenario
+
+    sc = load_run_scenario(opts.scenario, opts.length_m)
+    log(f"simulating {sc.run.name} ({sc.run_length_m:g} m, {sc.duration_s:.1f} s) once for the matrix ...")
+    run = simulate_scenario(sc)
+    rows, reports = [], []
+    wanted = set(only) if only else None
+    for case in fault_matrix(sc.duration_s, short=short):
+        if wanted is not None and case.name not in wanted:
+            continue
+        log(f"fault case {case.name}: {case.faults.describe()}")
+        o = dataclasses.replace(opts, faults=case.faults,
+                                work_dir=None if opts.work_dir is None else Path(opts.work_dir) / case.name)
+        rep = run_hil(o, run=run, log=log)
+        if not any(f.startswith("bus ") for f in rep.failures):
+            check_expectation(case.name, rep)
+        rep.passed = not rep.failures
+        reports.append(rep)
+        rows.append(MatrixRow(case.name, case.faults.describe(), case.expect, _reported(rep), rep.passed,
+                              list(rep.failures)))
+    return rows, reports
+
+
+def _reported(rep: HilReport) -> dict:
+    st = rep.daemon_status
+    out = {
+        "frames_lost": _counter(st, "frames_lost"),
+        "frames_duplicated": _counter(st, "frames_duplicated"),
+        "frames_reordered": _counter(st, "frames_reordered"),
+        "nmea_checksum_errors": _counter(st, "checksum_errors", "bad_checksum", "checksum"),
+        "rate_offset_ppm": next(iter([round(v, 1) for v in find_values(st, "rate_offset_ppm")
+                                      if isinstance(v, (int, float))][-1:]), None),
+        "below_min_rate": any(v is True for v in find_values(st, "below_min_rate")),
+        "segments_discarded": rep.discarded_total,
+        "sections": len(rep.sections),
+        "daemon_exit_codes": rep.daemon_exit_codes,
+        "samples_lost_unexpectedly": rep.samples_lost_unexpected,
+    }
+    if rep.notes:
+        out["notes"] = rep.notes
+    return out
+
+
+def format_matrix(rows: list[MatrixRow]) -> str:
+    out = ["roughlog hil fault matrix"]
+    for r in rows:
+        out.append(f"{'PASS' if r.passed else 'FAIL'}  {r.case}")
+        out.append(f"      injected: {r.injected}")
+        out.append(f"      expected: {r.expected}")
+        rep = {k: v for k, v in r.reported.items() if v not in (None, {}, [], False)}
+        out.append(f"      daemon reported: {json.dumps(rep, default=str)}")
+        for f in r.failures:
+            out.append(f"      - {f}")
+    n_ok = sum(r.passed for r in rows)
+    out.append(f"{n_ok}/{len(rows)} fault cases passed")
+    return "\n".join(out)
+
+
+__all__ += ["check_expectation", "run_matrix", "format_matrix", "MatrixRow", "find_values"]
