@@ -103,10 +103,14 @@ class Pipeline:
         self._chainage = None
         if route is not None:
             from edge.route import RouteChainage
+            from edge.route_sections import RouteSectionDeriver
 
             self._chainage = RouteChainage(route)
-        # the deriver does its own sampling-rate check; the timeline's is the same rule
-        self.deriver = SectionDeriver(float(sample_rate_hz), self.config.derivation, self.n_channels)
+            # route chainage: either direction, anchored to the integrated speed, off-route
+            self.deriver = RouteSectionDeriver(float(sample_rate_hz), self.config.derivation, self.n_channels)
+        else:
+            # the deriver does its own sampling-rate check; the timeline's is the same rule
+            self.deriver = SectionDeriver(float(sample_rate_hz), self.config.derivation, self.n_channels)
         self.timeline = Timeline(self.config.timeline, float(sample_rate_hz), chainage_fn=self._chainage)
         self._parser = None
         self._pos_hist: collections.deque = collections.deque(maxlen=_POS_HISTORY)  # (position_m, utc_s)
@@ -166,7 +170,12 @@ class Pipeline:
                     self._pos_hist.append((float(pb.position_m[i]), float(pb.utc_s[i])))
             self._flags.update(pb.flags)
             accel = pb.block.samples.astype(np.float64) * pb.block.scale_mps2_per_count
-            out.extend(self._records(self.deriver.feed(accel, pos, valid=pb.block.valid, utc_s=pb.utc_s)))
+            if self._chainage is not None:
+                sections = self.deriver.feed(accel, pos, valid=pb.block.valid, utc_s=pb.utc_s,
+                                             speed_mps=pb.speed_mps, off_route=pb.off_route)
+            else:
+                sections = self.deriver.feed(accel, pos, valid=pb.block.valid, utc_s=pb.utc_s)
+            out.extend(self._records(sections))
             self.counts["samples"] += pb.block.n_samples
         return out
 
@@ -190,8 +199,10 @@ class Pipeline:
         out = []
         origin = self.config.section_origin_m
         ref = "route" if self._chainage is not None else "run"
-        direction = self._chainage.direction if self._chainage is not None else None
         for s in sections:
+            # with a route: edge.route_sections.RouteSection (a Section and its pass's direction)
+            direction = getattr(s, "direction", None)
+            s = getattr(s, "section", s)
             c = self.meta.channel(int(s.channel))
             start = float(s.chainage_start_m) + origin
             end = float(s.chainage_end_m) + origin

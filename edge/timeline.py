@@ -271,6 +271,10 @@ class PositionedBlock:
         Speed interpolated from the fixes, m/s (NaN where unpositioned or unknown).
     flags : tuple of str
         "below-min-rate" when the measured rate is below the minimum.
+    off_route : ndarray (n,) of bool, or None
+        With a `chainage_fn`: True where the position is NaN because a bracketing
+        fix was off the route (its chainage NaN), not because of a GPS gap; the
+        derivation reports those segments "off-route" (edge.route_sections).
     """
 
     block: SampleBlock
@@ -279,6 +283,7 @@ class PositionedBlock:
     utc_s: np.ndarray
     speed_mps: np.ndarray
     flags: tuple[str, ...] = ()
+    off_route: np.ndarray | None = None
 
     @property
     def accel_mps2(self) -> np.ndarray:
@@ -384,12 +389,13 @@ class Timeline:
     def _utc_offset(self) -> float:
         return max(self._offsets) if self._offsets else math.nan
 
-    def _positions(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _positions(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         n = t.size
         pos = np.full(n, np.nan)
         spd = np.full(n, np.nan)
+        off_route = np.zeros(n, bool) if self.chainage_fn is not None else None
         if len(self._fx) < 2:
-            return pos, spd
+            return pos, spd, off_route
         fx = np.array(self._fx)
         ft, fs, fv, fc = fx[:, 0], fx[:, 1], fx[:, 2], fx[:, 3]
         j = np.searchsorted(ft, t, side="right")   # ft[j-1] <= t < ft[j]
@@ -420,7 +426,10 @@ class Timeline:
         if at_last.any():
             pos[at_last] = fc[-1] if self.chainage_fn is not None else fs[-1]
             spd[at_last] = fv[-1]
-        return pos, spd
+        if off_route is not None:
+            # unpositioned because a bracketing fix was off the route, not a GPS gap
+            off_route[ok_idx] = ~(np.isfinite(fc[a_ok]) & np.isfinite(fc[b_ok]))
+        return pos, spd, off_route
 
     def _decided(self, t_last: float) -> bool:
         if self._fx and self._fx[-1][0] >= t_last:
@@ -444,11 +453,11 @@ class Timeline:
             if not (force or too_old or self._decided(float(t[-1]))):
                 break
             self._pending.popleft()
-            pos, spd = self._positions(t)
+            pos, spd, off_route = self._positions(t)
             utc = t + off
             if too_old and not self._decided(float(t[-1])):
                 self.counts["blocks_released_waiting"] += 1
-            out.append(PositionedBlock(blk, t, pos, utc, spd, flags))
+            out.append(PositionedBlock(blk, t, pos, utc, spd, flags, off_route))
             self.counts["samples_out"] += blk.n_samples
             self.counts["samples_unpositioned"] += int(np.count_nonzero(np.isnan(pos)))
         self._prune()
