@@ -18,8 +18,8 @@ Every ADC frame carries the ADC's sample counter of its first sample slot (the
 - a jump forward by more than `max_gap_slots` starts a new block at the new
   counter (the gap is not materialised, to keep memory fixed: consumers see
   ``block.first_counter > previous.end_counter``);
-- a jump backward by more than a quarter of the counter range (or
-  `restart_slots`) is an ADC restart: pending frames are emitted, the state is
+- a jump backward by more than `restart_slots` (default `max_gap_slots`; at most
+  a quarter of the counter range) is an ADC restart: pending frames are emitted, the state is
   reset and `counters.restarts` incremented; the next block's `first_counter`
   is then lower than the previous block's end.
 
@@ -64,8 +64,9 @@ class Sequencer:
         self.window = int(reorder_window_frames)
         self.hold_s = float(hold_s)
         self.max_gap_slots = int(max_gap_slots)
+        # a frame this far behind the newest is not a reordering: the ADC restarted
         self.restart_slots = int(restart_slots if restart_slots is not None
-                                 else self.modulus // 4)
+                                 else max_gap_slots)
         self.restart_slots = min(self.restart_slots, self.modulus // 4)
         self._hist = np.full(int(history), -1, dtype=np.int64)
         self._hist_pos = 0

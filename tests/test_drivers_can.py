@@ -1,0 +1,394 @@
+"""CAN ADC protocol and bus source: DBC agreement, gap/duplicate/reorder repair,
+property tests on random frames, real python-can buses (virtual, slcan on a pty)."""
+
+from __future__ import annotations
+
+import threading
+import time
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from drivers.can_adc import (CONFIG_ID, SAMPLE_ID_CLASSIC, SAMPLE_ID_FD, AdcDecoder, AdcEncoder,
+                             concat_blocks, decode_config_payload, encode_config_payload,
+                             slots_per_frame)
+from drivers.can_source import BusConfig, CanSource
+from drivers.types import AdcConfig, SampleBlock
+from tests.conftest import require_module
+
+DBC = Path(__file__).resolve().parents[1] / "docs" / "protocols" / "can-adc.dbc"
+
+
+def _counts(n, c, seed=0):
+    return np.random.default_rng(seed).integers(-32768, 32768, (n, c)).astype(np.int16)
+
+
+# ---------------------------------------------------------------- the DBC
+def test_dbc_loads_and_decodes_encoder_frames_identically():
+    """cantools is an independent reader of the layout: it must see what the encoder wrote."""
+    require_module("cantools")
+    import cantools
+    db = cantools.database.load_file(str(DBC))
+    fd = db.get_message_by_frame_id(SAMPLE_ID_FD)
+    cl = db.get_message_by_frame_id(SAMPLE_ID_CLASSIC)
+    cf = db.get_message_by_frame_id(CONFIG_ID)
+    assert (fd.length, fd.is_fd, cl.length, cl.is_fd, cf.length) == (64, True, 8, False, 8)
+    x = _counts(70, 4, 1)
+    enc = AdcEncoder(AdcConfig(0, 10000.0, 4, 0.00123), fd=True, first_counter=4_294_967_000)
+    msgs = enc.feed(x)
+    for i, m in enumerate(msgs):
+        d = db.decode_message(m.arbitration_id, m.data)
+        assert d["Counter"] == (4_294_967_000 + 7 * i) % 2**32
+        vals = [d[f"V{j}"] for j in range(30)]
+        assert vals[:28] == x[7 * i:7 * i + 7].ravel().tolist() and vals[28:] == [0, 0]
+    enc1 = AdcEncoder(AdcConfig(0, 5000.0, 1, 0.01), fd=False, first_counter=65534)
+    m = enc1.feed(x[:6, :1])
+    d = db.decode_message(m[1].arbitration_id, m[1].data)
+    assert d["Counter"] == (65534 + 3) % 65536 and [d["V0"], d["V1"], d["V2"]] == x[3:6, 0].tolist()
+    c = db.decode_message(CONFIG_ID, enc.config_message().data)
+    assert (c["NChannels"], c["Version"], c["AdcId"], c["SampleRate"]) == (4, 1, 0, 10000)
+    assert c["Scale"] == pytest.approx(0.00123, rel=1e-7)
+
+
+def test_slots_per_frame_and_refusals():
+    assert [slots_per_frame(c, True) for c in (1, 2, 3, 4, 8)] == [30, 15, 10, 7, 3]
+    assert [slots_per_frame(c, False) for c in (1, 2, 3)] == [3, 1, 1]
+    with pytest.raises(ValueError, match="4 channels do not fit a classic CAN"):
+        slots_per_frame(4, False)
+    with pytest.raises(ValueError, match="adc_id"):
+        AdcEncoder(AdcConfig(16, 1e4, 1, 0.1))
+    with pytest.raises(ValueError, match="int16"):
+        AdcEncoder(AdcConfig(0, 1e4, 2, 0.1)).feed(np.zeros((3, 2)))
+    with pytest.raises(ValueError, match="protocol version"):
+        decode_config_payload(b"\x24" + bytes(7))
+    with pytest.raises(ValueError, match="scale"):
+        decode_config_payload(encode_config_payload(AdcConfig(0, 1e4, 2, 0.1))[:4] + b"\0\0\xc0\x7f")
+
+
+# ---------------------------------------------------------------- the recorded stream
+def _damaged_order(nf, rng, lost_frac=0.01, dup_frac=0.005, n_swaps=6):
+    frames = list(range(nf))
+    lost = set(rng.choice(nf - 1, int(nf * lost_frac), replace=False).tolist())  # the last one arrives
+    order = [i for i in frames if i not in lost]
+    dups = rng.choice(order, int(nf * dup_frac), replace=False).tolist()
+    for d in dups:
+        order.insert(order.index(d) + 1 + int(rng.integers(0, 3)), d)
+    swapped = 0
+    while swapped < n_swaps:
+        j = int(rng.integers(0, len(order) - 4))
+        if order[j] != order[j + 3]:
+            order[j], order[j + 3] = order[j + 3], order[j]
+            swapped += 1
+    return order, lost, dups
+
+
+@pytest.mark.parametrize("fd,n_ch,first", [(True, 4, 2**32 - 5000), (False, 1, 65000), (False, 3, 0)])
+def test_recorded_stream_every_surviving_sample_at_its_index(fd, n_ch, first):
+    rng = np.random.default_rng(7)
+    enc = AdcEncoder(AdcConfig(2, 10000.0, n_ch, 0.002), fd=fd, first_counter=first)
+    k = enc.k
+    n = 60000 // k * k
+    x = _counts(n, n_ch, 3)
+    msgs = enc.feed(x)
+    nf = len(msgs)
+    order, lost, dups = _damaged_order(nf, rng)
+    stream = [enc.config_message()] + [msgs[i] for i in order]
+    rx = np.arange(len(stream)) * 1e-4
+    dec = AdcDecoder(2)
+    blocks: list[SampleBlock] = []
+    for a in range(0, len(stream), 37):          # batches as a bus reader hands them over
+        blocks += dec.decode_messages(stream[a:a + 37], rx[a:a + 37])
+    blocks += dec.flush()
+    cnt, s, v = concat_blocks(blocks)
+    assert np.all(np.diff(cnt) == 1) and cnt[0] == first and cnt[-1] == first + n - 1
+    expected_valid = np.ones(n, bool)
+    for f in lost:
+        expected_valid[f * k:(f + 1) * k] = False
+    assert np.array_equal(v, expected_valid)
+    assert np.array_equal(s[v], x[v])
+    assert not s[~v].any()
+    c = dec.counters
+    assert c.consistent()
+    assert (c.frames_ok, c.frames_lost, c.frames_duplicated) == (nf - len(lost), len(lost), len(dups))
+    assert c.frames_reordered >= 6 and c.samples_lost == len(lost) * k and c.frames_late == 0
+
+
+def test_unknown_id_wrong_length_error_frames_are_counted_and_skipped():
+    enc = AdcEncoder(AdcConfig(0, 10000.0, 2, 0.01), fd=True)
+    good = enc.feed(_counts(45, 2))
+    std = dict(is_extended_id=False)
+    junk = [can.Message(arbitration_id=0x123, data=bytes(8), **std),
+            can.Message(arbitration_id=SAMPLE_ID_FD, data=bytes(12), is_fd=True, **std),
+            can.Message(arbitration_id=SAMPLE_ID_FD, is_extended_id=True, data=bytes(64), is_fd=True),
+            can.Message(arbitration_id=0x4, is_error_frame=True),
+            can.Message(arbitration_id=CONFIG_ID, data=b"\x12\x05" + bytes(6), **std)]   # adc id 5 != 0
+    dec = AdcDecoder(0, AdcConfig(0, 10000.0, 2, 0.01))
+    blocks = dec.decode_messages(good[:1] + junk + good[1:], [0.0] * 8) + dec.flush()
+    c = dec.counters
+    assert (c.unknown_id, c.bad_length, c.bus_errors, c.bad_config, c.frames_ok) == (2, 1, 1, 1, 3)
+    assert c.consistent() and c.frames_in == 7
+    cnt, s, v = concat_blocks(blocks)
+    assert v.all() and cnt.size == 45
+
+
+def test_config_change_flushes_and_unconfigured_frames_are_counted():
+    enc = AdcEncoder(AdcConfig(0, 10000.0, 2, 0.01), fd=True)
+    dec = AdcDecoder(0)
+    early = enc.feed(_counts(30, 2))
+    assert dec.decode_messages(early, [0.0] * 2) == []
+    assert dec.counters.frames_unconfigured == 2
+    out = dec.decode_messages([enc.config_message()] + enc.feed(_counts(30, 2)), [0.1] * 3)
+    out += dec.flush()
+    assert sum(b.n_samples for b in out) == 30 and out[0].first_counter == 30
+    enc2 = AdcEncoder(AdcConfig(0, 5000.0, 3, 0.02), fd=True, first_counter=100)
+    out = dec.decode_messages([enc2.config_message()] + enc2.feed(_counts(20, 3)), [0.2] * 3) + dec.flush()
+    assert dec.counters.config_changes == 1 and out[-1].n_channels == 3 and out[-1].sample_rate_hz == 5000.0
+    assert dec.counters.consistent()
+
+
+def test_adc_restart_and_long_gap_do_not_materialise_huge_blocks():
+    enc = AdcEncoder(AdcConfig(0, 10000.0, 1, 0.01), fd=True, first_counter=5_000_000)
+    dec = AdcDecoder(0, AdcConfig(0, 10000.0, 1, 0.01))
+    a = enc.feed(_counts(300, 1))
+    enc.counter = 9_000_000                 # 400 s of silence: a new block, no 4e6 invalid rows
+    b = enc.feed(_counts(300, 1))
+    enc.counter = 0                          # the ADC rebooted
+    r = enc.feed(_counts(300, 1))
+    blocks = dec.decode_messages(a + b + r, np.arange(30) * 0.01) + dec.flush()
+    assert max(bl.n_samples for bl in blocks) <= 300
+    starts = [bl.first_counter for bl in blocks]
+    assert 5_000_000 in starts and 9_000_000 in starts and 0 in starts
+    assert dec.counters.restarts == 1 and dec.counters.samples_lost == 4_000_000 - 300
+    assert sum(int(bl.valid.sum()) for bl in blocks) == 900
+
+
+# ---------------------------------------------------------------- property tests
+frame_st = st.builds(
+    lambda aid, data, ext, fd: (aid, data, ext, fd),
+    st.one_of(st.sampled_from([SAMPLE_ID_FD, SAMPLE_ID_CLASSIC, CONFIG_ID, SAMPLE_ID_FD + 1]),
+              st.integers(0, 0x7FF)),
+    st.one_of(st.binary(min_size=0, max_size=64), st.binary(min_size=64, max_size=64),
+              st.binary(min_size=8, max_size=8)),
+    st.booleans(), st.booleans())
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.lists(frame_st, max_size=60), st.integers(1, 8))
+def test_random_frames_never_raise_and_counters_add_up(frames, n_ch):
+    dec = AdcDecoder(0, AdcConfig(0, 10000.0, n_ch, 0.01))
+    msgs = []
+    for aid, data, ext, fd in frames:
+        msgs.append(can.Message(arbitration_id=aid, data=data, is_extended_id=ext and aid > 0x7FF,
+                                is_fd=fd or len(data) > 8))
+    total = 0
+    for a in range(0, len(msgs), 7):
+        for b in dec.decode_messages(msgs[a:a + 7], np.full(len(msgs[a:a + 7]), a * 1e-3)):
+            total += b.n_samples
+            assert b.samples.shape == (b.n_samples, b.n_channels) and b.valid.shape == (b.n_samples,)
+    for b in dec.flush():
+        total += b.n_samples
+    c = dec.counters
+    assert c.consistent() and c.frames_in == len(msgs)
+    assert c.samples_ok <= total + 0 and c.samples_ok + c.samples_lost >= total
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.tuples(st.sampled_from(["keep", "drop", "dup", "swap"]), st.integers(0, 3)),
+                min_size=20, max_size=120), st.integers(0, 2**32 - 1))
+def test_mutated_streams_keep_every_surviving_sample_in_place(ops, first):
+    """Random loss/duplication/local reordering: every sample that arrives is at its counter."""
+    enc = AdcEncoder(AdcConfig(0, 10000.0, 2, 0.01), fd=True, first_counter=first)
+    x = _counts(15 * len(ops), 2, len(ops))
+    msgs = enc.feed(x)
+    order: list[int] = []
+    for i, (op, arg) in enumerate(ops):
+        if op == "drop":
+            continue
+        order.append(i)
+        if op == "dup":
+            order.append(i)
+        if op == "swap" and len(order) >= 2 and arg:
+            order[-1], order[-2] = order[-2], order[-1]
+    dec = AdcDecoder(0, AdcConfig(0, 10000.0, 2, 0.01), reorder_window_frames=4)
+    blocks = []
+    for a in range(0, len(order), 5):
+        blocks += dec.decode_messages([msgs[i] for i in order[a:a + 5]], [a * 1e-4] * len(order[a:a + 5]))
+    blocks += dec.flush()
+    assert dec.counters.consistent()
+    arrived = set(order)
+    for b in blocks:
+        rel = (b.counters - first) % 2**32
+        assert np.array_equal(b.samples[b.valid], x[rel[b.valid]])
+        assert set((rel[b.valid] // 15).tolist()) <= arrived
+
+
+# ---------------------------------------------------------------- real buses
+def _pump(src, dec, until_samples, timeout_s=5.0):
+    blocks, n, t_end = [], 0, time.monotonic() + timeout_s
+    while n < until_samples and time.monotonic() < t_end:
+        msgs, ts = src.get_batch(timeout_s=0.05)
+        new = dec.decode_messages(msgs, ts) if msgs else dec.poll(time.monotonic())
+        blocks += new
+        n += sum(b.n_samples for b in new)
+    return blocks + dec.flush()
+
+
+def test_virtual_bus_round_trip_through_can_source():
+    cfg = BusConfig.parse("virtual:rl-test-v1,receive_own_messages=false")
+    with CanSource(cfg) as src:
+        t_end = time.monotonic() + 2
+        while not src.is_open and time.monotonic() < t_end:
+            time.sleep(0.01)
+        tx = can.Bus(interface="virtual", channel="rl-test-v1")
+        try:
+            enc = AdcEncoder(AdcConfig(0, 10000.0, 4, 0.002), fd=True)
+            x = _counts(7000, 4, 5)
+            for m in [enc.config_message()] + enc.feed(x):
+                tx.send(m)
+            blocks = _pump(src, AdcDecoder(0), 7000)
+        finally:
+            tx.shutdown()
+    cnt, s, v = concat_blocks(blocks)
+    assert v.all() and np.array_equal(s, x) and cnt[0] == 0
+    assert src.counters.buffer_overflow == 0
+
+
+def test_bounded_buffer_counts_overflow_instead_of_growing():
+    cfg = BusConfig.parse("virtual:rl-test-v2")
+    src = CanSource(cfg, capacity_frames=50).start()
+    try:
+        t_end = time.monotonic() + 2
+        while not src.is_open and time.monotonic() < t_end:
+            time.sleep(0.01)
+        tx = can.Bus(interface="virtual", channel="rl-test-v2")
+        for i in range(300):
+            tx.send(can.Message(arbitration_id=SAMPLE_ID_FD, data=bytes(64), is_fd=True, is_extended_id=False))
+        t_end = time.monotonic() + 2
+        while src.frames_received < 300 and time.monotonic() < t_end:
+            time.sleep(0.01)
+        tx.shutdown()
+        assert src.buffered == 50 and src.counters.buffer_overflow == 250
+        msgs, ts = src.get_batch(max_frames=1000)
+        assert len(msgs) == 50 and all(b >= a for a, b in zip(ts, ts[1:]))
+    finally:
+        src.stop()
+
+
+def test_bus_config_parsing_and_refusals():
+    b = BusConfig.parse("slcan:/dev/ttyACM0,bitrate=1000000,fd=true,sleep_after_open=0.05")
+    assert b.interface == "slcan" and b.channel == "/dev/ttyACM0"
+    assert b.options == {"bitrate": 1000000, "fd": True, "sleep_after_open": 0.05}
+    assert BusConfig.from_mapping({"interface": "socketcan", "channel": "can0", "fd": True}).options == {"fd": True}
+    with pytest.raises(ValueError, match="INTERFACE:CHANNEL"):
+        BusConfig.parse("can0")
+    with pytest.raises(ValueError, match="unknown python-can interface 'socketkan'"):
+        BusConfig.parse("socketkan:can0")
+    with pytest.raises(ValueError, match="bus.channel is missing"):
+        BusConfig.from_mapping({"interface": "virtual"})
+
+
+def test_slcan_on_a_pty_round_trip_and_reopen_after_the_adapter_vanishes():
+    """python-can's real slcan driver on a pseudo-terminal, against engineer H's emulated adapter."""
+    from hil.slcan_adapter import SlcanAdapter
+    adapter = SlcanAdapter().start()
+    cfg = BusConfig("slcan", adapter.slave_path, {"bitrate": 1000000, "fd": True, "sleep_after_open": 0.02})
+    src = CanSource(cfg, backoff_s=(0.05, 0.2)).start()
+    try:
+        assert adapter.opened.wait(5), "the host never opened the adapter"
+        enc = AdcEncoder(AdcConfig(0, 10000.0, 4, 0.002), fd=True)
+        x = _counts(1400, 4, 9)
+        for m in [enc.config_message()] + enc.feed(x):
+            adapter.transmit(m)
+        dec = AdcDecoder(0)
+        blocks = _pump(src, dec, 1400)
+        cnt, s, v = concat_blocks(blocks)
+        assert cnt.size == 1400 and v.all() and np.array_equal(s, x)
+        # the adapter disappears (USB unplugged): the source reports it and keeps retrying
+        adapter.close()
+        t_end = time.monotonic() + 5
+        while src.counters.bus_errors == 0 and time.monotonic() < t_end:
+            time.sleep(0.02)
+        assert src.counters.bus_errors >= 1 and src.last_error
+        assert src._thread.is_alive()
+        # a new adapter: the source opens it again (the reader thread survived)
+        adapter2 = SlcanAdapter().start()
+        try:
+            src.config = BusConfig("slcan", adapter2.slave_path, dict(cfg.options))
+            assert adapter2.opened.wait(5)
+            t_end = time.monotonic() + 3
+            while not src.is_open and time.monotonic() < t_end:
+                time.sleep(0.02)
+            for m in enc.feed(x[:700]):
+                adapter2.transmit(m)
+            more = _pump(src, dec, 700)
+            assert sum(int(b.valid.sum()) for b in more) == 700
+            assert src.counters.reopens >= 1
+        finally:
+            src.stop()
+            adapter2.close()
+    finally:
+        src.stop()
+        adapter.close()
+
+
+def test_vcan0_socketcan_round_trip():
+    from hil.netns import vcan_status
+    ok, reason = vcan_status("vcan0")
+    if not ok:
+        pytest.skip(f"no vcan0 here: {reason} (this kernel has no SocketCAN; the slcan and virtual "
+                    f"tests cover the same path)")
+    cfg = BusConfig.parse("socketcan:vcan0,fd=true")
+    with CanSource(cfg) as src:
+        time.sleep(0.2)
+        tx = can.Bus(interface="socketcan", channel="vcan0", fd=True)
+        try:
+            enc = AdcEncoder(AdcConfig(0, 10000.0, 4, 0.002), fd=True)
+            x = _counts(700, 4)
+            for m in [enc.config_message()] + enc.feed(x):
+                tx.send(m)
+            cnt, s, v = concat_blocks(_pump(src, AdcDecoder(0), 700))
+        finally:
+            tx.shutdown()
+    assert np.array_equal(s, x)
+
+
+def test_adc_command_reports_rate_counters_and_config(capsys):
+    from edge.cli import main
+    stop = threading.Event()
+
+    def adc():
+        bus = can.Bus(interface="virtual", channel="rl-test-cmd")
+        enc = AdcEncoder(AdcConfig(0, 10000.0, 4, 0.002), fd=True)
+        t0, n = time.monotonic(), 0
+        try:
+            while not stop.is_set():
+                if n % 2800 == 0:
+                    bus.send(enc.config_message())
+                x = _counts(700, 4, n)
+                x[0, 2] = 32767
+                for i, m in enumerate(enc.feed(x)):
+                    if (n // 700 + i) % 50 != 7:        # 1 frame in 50 lost on the wire
+                        bus.send(m)
+                n += 700
+                time.sleep(max(0.0, t0 + n / 10000 - time.monotonic()))
+        finally:
+            bus.shutdown()
+
+    th = threading.Thread(target=adc, daemon=True)
+    th.start()
+    try:
+        rc = main(["adc", "--bus", "virtual:rl-test-cmd", "--duration", "1.6", "--interval", "0.8", "--json"])
+    finally:
+        stop.set()
+        th.join(2)
+    import json
+    reps = [json.loads(l) for l in capsys.readouterr().out.splitlines()]
+    final = reps[-1]
+    assert rc == 0 and final["final"]
+    assert final["config_frame"]["n_channels"] == 4 and final["config_frame"]["sample_rate_hz"] == 10000.0
+    assert final["counters"]["frames_lost"] >= 1 and final["clipped"][2] >= 1 and final["clipped"][0] == 0
+    assert 5000 < final["rate_hz"] < 15000 and final["below_min_rate"] is False
