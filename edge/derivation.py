@@ -389,8 +389,9 @@ class SectionDeriver:
         c = self.n_channels
         self._pos = np.zeros(cap)
         self._flags = np.zeros(cap, dtype=np.uint8)
-        self._raw = np.zeros((cap, c))
-        self._y = np.zeros((cap, c))
+        # channel-first: per-segment FFTs and statistics run along contiguous memory
+        self._raw = np.zeros((c, cap))
+        self._y = np.zeros((c, cap))
         self._utc = np.full(cap, np.nan)
         self._base = 0        # global index of buffer row 0
         self._n = 0           # rows filled (metadata)
@@ -403,6 +404,12 @@ class SectionDeriver:
         self._g_next: int | None = None
         self._acc: dict[int, _SectionAccumulator] = {}
         self._flushed = False
+        self._st_a = np.zeros((_CHUNK, c))
+        self._st_p = np.zeros(_CHUNK)
+        self._st_v = np.zeros(_CHUNK, dtype=bool)
+        self._st_u = np.full(_CHUNK, np.nan)
+        self._st_has_u = False
+        self._st_n = 0
 
     # ------------------------------------------------------------------ input
     def feed(self, accel_mps2, position_m, valid=None, utc_s=None) -> list[Section]:
@@ -430,7 +437,8 @@ class SectionDeriver:
         p = np.asarray(position_m, dtype=float)
         if p.shape != (n,):
             raise ValueError(f"position_m must have shape ({n},) to match accel_mps2, got {p.shape}")
-        if np.any(np.isinf(p)):
+        # one pass each (fmax ignores NaN, a NaN sum flags any non-finite value)
+        if n and np.fmax.reduce(np.abs(p)) == np.inf:
             raise ValueError(f"position_m is infinite at sample {int(np.nonzero(np.isinf(p))[0][0])} of the block")
         if valid is None:
             v = np.ones(n, dtype=bool)
@@ -439,8 +447,11 @@ class SectionDeriver:
             if v.shape != (n,):
                 raise ValueError(f"valid must have shape ({n},) to match accel_mps2, got {v.shape}")
             v = v.astype(bool)
-        bad = v & ~np.all(np.isfinite(a), axis=1)
-        if np.any(bad):
+        if n and not math.isfinite(float(a.sum())):
+            bad = v & ~np.all(np.isfinite(a), axis=1)
+        else:
+            bad = None
+        if bad is not None and np.any(bad):
             raise ValueError(f"accel_mps2 is not finite at sample {int(np.nonzero(bad)[0][0])} of the block "
                              f"(mark samples that did not arrive with valid=False)")
         if utc_s is None:
@@ -450,19 +461,39 @@ class SectionDeriver:
             if u.shape != (n,):
                 raise ValueError(f"utc_s must have shape ({n},) to match accel_mps2, got {u.shape}")
         out: list[Section] = []
-        for s in range(0, n, _CHUNK):
-            e = min(n, s + _CHUNK)
-            out.extend(self._ingest(a[s:e], p[s:e], v[s:e], None if u is None else u[s:e]))
+        # stage small blocks into chunks: the per-chunk cost is then amortised over many blocks
+        s = 0
+        while s < n:
+            take = min(n - s, _CHUNK - self._st_n)
+            sl = slice(self._st_n, self._st_n + take)
+            self._st_a[sl] = a[s:s + take]
+            self._st_p[sl] = p[s:s + take]
+            self._st_v[sl] = v[s:s + take]
+            self._st_u[sl] = np.nan if u is None else u[s:s + take]
+            if u is not None:
+                self._st_has_u = True
+            self._st_n += take
+            s += take
+            if self._st_n == _CHUNK:
+                out.extend(self._ingest_stage())
         return out
+
+    def _ingest_stage(self) -> list[Section]:
+        m = self._st_n
+        self._st_n = 0
+        if m == 0:
+            return []
+        u = self._st_u[:m].copy() if self._st_has_u else None
+        return self._ingest(self._st_a[:m].copy(), self._st_p[:m].copy(), self._st_v[:m].copy(), u)
 
     def flush(self) -> list[Section]:
         """End of the run: finish the pre-whitening, emit the sections still open."""
         if self._flushed:
             return []
         self._flushed = True
-        y = self._pw.flush()
-        self._store_y(y)
-        out = self._resolve_segments(final=True)
+        out = self._ingest_stage()
+        self._store_y(self._pw.flush_cf())
+        out.extend(self._resolve_segments(final=True))
         for idx in sorted(self._acc):
             out.extend(self._emit(self._acc.pop(idx), flushed=True))
         return out
@@ -488,23 +519,35 @@ class SectionDeriver:
         if np.any(v):
             self._last_valid = a[np.nonzero(v)[0][-1]].copy()
         # settling after the start and after every missing sample
-        bad_idx = np.where(~v, gidx, -1)
-        bad_idx = np.maximum(np.maximum.accumulate(bad_idx), self._last_bad)
-        flags = np.where(gidx - bad_idx <= self._settle, _F_MISSING, 0).astype(np.uint8)
+        if last_bad is None and self._last_bad + self._settle < g0:
+            flags = np.zeros(n, dtype=np.uint8)  # the common case: nothing missing lately
+        else:
+            bad_idx = np.where(~v, gidx, -1)
+            bad_idx = np.maximum(np.maximum.accumulate(bad_idx), self._last_bad)
+            flags = np.where(gidx - bad_idx <= self._settle, _F_MISSING, 0).astype(np.uint8)
         if last_bad is not None:
             self._last_bad = max(self._last_bad, last_bad)
         # positions: NaN -> held (gps-gap), backward jitter held, reversing flagged
-        finite = np.isfinite(p)
-        pf = np.where(finite, p, -np.inf)
-        run_max = np.maximum.accumulate(np.maximum(pf, self._hw))
-        prev_max = np.empty(n)
-        prev_max[0] = self._hw
-        prev_max[1:] = run_max[:-1]
-        flags |= np.where(~finite, _F_GPS, 0).astype(np.uint8)
-        flags |= np.where(finite & (pf < prev_max - self.config.position_jitter_m), _F_REVERSE, 0).astype(np.uint8)
-        pe = run_max
-        step = np.diff(np.r_[self._hw, pe])
-        jump = np.isfinite(step) & (step > self.config.position_jump_m) & np.isfinite(np.r_[self._hw, pe[:-1]])
+        d = np.diff(p)
+        if math.isfinite(self._hw) and p[0] >= self._hw and not np.any(d < 0) and math.isfinite(float(d.sum())):
+            pe = p  # the common case: finite and non-decreasing
+            step = np.empty(n)
+            step[0] = p[0] - self._hw
+            step[1:] = d
+            jump = step > self.config.position_jump_m
+        else:
+            finite = np.isfinite(p)
+            pf = np.where(finite, p, -np.inf)
+            run_max = np.maximum.accumulate(np.maximum(pf, self._hw))
+            prev_max = np.empty(n)
+            prev_max[0] = self._hw
+            prev_max[1:] = run_max[:-1]
+            flags |= np.where(~finite, _F_GPS, 0).astype(np.uint8)
+            flags |= np.where(finite & (pf < prev_max - self.config.position_jitter_m), _F_REVERSE, 0).astype(np.uint8)
+            pe = run_max
+            with np.errstate(invalid="ignore"):
+                step = np.diff(np.r_[self._hw, pe])
+            jump = np.isfinite(step) & (step > self.config.position_jump_m) & np.isfinite(np.r_[self._hw, pe[:-1]])
         if np.any(jump):
             flags |= np.where(jump, _F_GPS, 0).astype(np.uint8)
             jb = np.nonzero(jump)[0]
@@ -515,7 +558,7 @@ class SectionDeriver:
         self._hw = float(pe[-1]) if np.isfinite(pe[-1]) else self._hw
         self._in += n
         # pre-whiten (aligned output, with latency)
-        y = self._pw.process(a)
+        y = self._pw.process_cf(a.T)
         # store metadata for positioned samples (unpositioned samples before any fix are dropped)
         keep = np.isfinite(pe)
         if not np.all(keep):
@@ -533,14 +576,15 @@ class SectionDeriver:
             sl = slice(self._n, self._n + m)
             self._pos[sl] = pe
             self._flags[sl] = flags
-            self._raw[sl] = a
+            self._raw[:, sl] = a.T
             self._utc[sl] = np.nan if u is None else u
             self._n += m
         self._store_y(y)
         return self._resolve_segments(final=False)
 
     def _store_y(self, y) -> None:
-        m = y.shape[0]
+        """Put channel-first pre-whitened samples (C, m) into the rows they belong to."""
+        m = y.shape[1]
         if not m:
             return
         g_start = self._ny
@@ -551,7 +595,7 @@ class SectionDeriver:
         s0 = max(r0, 0)
         s1 = min(r1, self._n)
         if s1 > s0:
-            self._y[s0:s1] = y[s0 - r0: s1 - r0]
+            self._y[:, s0:s1] = y[:, s0 - r0: s1 - r0]
 
     def _make_room(self, m: int) -> None:
         if self._n + m <= self._cap:
@@ -567,8 +611,8 @@ class SectionDeriver:
         if keep:
             self._pos[:keep] = self._pos[row:self._n]
             self._flags[:keep] = self._flags[row:self._n]
-            self._raw[:keep] = self._raw[row:self._n]
-            self._y[:keep] = self._y[row:self._n]
+            self._raw[:, :keep] = self._raw[:, row:self._n]
+            self._y[:, :keep] = self._y[:, row:self._n]
             self._utc[:keep] = self._utc[row:self._n]
         self._n = keep
         self._base += row
@@ -576,7 +620,7 @@ class SectionDeriver:
     def _sections_of(self, g: int) -> range:
         lo = -((-(g - self._k + 1)) // self._q)  # ceil((g - K + 1) / Q)
         hi = g // self._q
-        return range(max(lo, hi - 10**9), hi + 1) if lo <= hi else range(0)
+        return range(lo, hi + 1)
 
     def _acc_for(self, i: int) -> _SectionAccumulator:
         acc = self._acc.get(i)
@@ -696,12 +740,15 @@ class SectionDeriver:
             reason = "gps-gap"
         if reason is not None:
             return self._add_discard(g, reason, kin)
-        y = self._y[i0:i1]
-        p, r, valid, _v = self._spectra.periodograms(y)
-        raw = self._raw[i0:i1]
-        ms = np.mean((raw - raw.mean(axis=0)) ** 2, axis=0)
+        sections = self._sections_of(g)
+        if len(sections) == 0:
+            return []  # a segment between sections (hop > section length)
+        p, r, valid, _v = self._spectra.periodograms(self._y[:, i0:i1])
+        raw = self._raw[:, i0:i1]
+        mean = raw.mean(axis=1)
+        ms = np.maximum(np.einsum("ij,ij->i", raw, raw) / nseg - mean * mean, 0.0)
         out: list[Section] = []
-        for i in self._sections_of(g):
+        for i in sections:
             acc = self._acc_for(i)
             acc.used += 1
             acc.sum_r += np.where(np.isfinite(r), r, 0.0)

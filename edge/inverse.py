@@ -10,8 +10,9 @@ into weak ones. The derivation then divides each segment's periodogram by the ex
 only smooth.
 
 G is the cascade of
-  * an IIR leaky double integrator G_1(s) = s^2 / (s + omega_c)^4 (bilinear transform):
-    1/s^2 above the corner f_c, zero gain at DC so a sensor offset does not integrate;
+  * an IIR leaky double integrator G_1(s) = 1 / (s + omega_c)^2 (one biquad, bilinear
+    transform): 1/s^2 above the corner f_c; a sensor offset c becomes the constant
+    c / omega_c^2, which each segment's mean removal takes out;
   * a linear-phase-delayed FIR G_2 ~ 1/Q(omega), Q = H / (-omega^2) = 1 / (1 - m_w omega^2
     (H_r + 1/k_H)), designed by frequency sampling of the complex 1/Q (magnitude clamped
     above f_top), delayed by D = (M-1)/2 samples and Tukey-windowed. 1/Q contains the rail
@@ -104,8 +105,8 @@ def design_prewhitening(sample_rate_hz: float, params: VehicleTrack = VehicleTra
     top_hz : float, optional
         Top of the band where G_2 follows 1/Q; above it |G_2| is held (default 0.45 f_s).
     corner_hz : float
-        Corner f_c of the leaky double integrator G_1 [Hz] (0.5 Hz: G_1 (2 pi f)^2 is
-        within 0.2 dB of 1 above 5 Hz, the 1 m band at 5 m/s).
+        Corner f_c of the leaky double integrator G_1 [Hz] (0.5 Hz: |G_1| (2 pi f)^2 is
+        within 0.05 dB of 1 above 5 Hz, the 1 m band at 5 m/s).
     fir_duration_s : float
         Length of G_2 [s] (M = odd number of taps nearest to it).
     settle_rel : float
@@ -124,7 +125,7 @@ def design_prewhitening(sample_rate_hz: float, params: VehicleTrack = VehicleTra
     if not (fir_duration_s > 0):
         raise ValueError(f"fir_duration_s must be > 0, got {fir_duration_s!r}")
     wc = 2 * np.pi * corner_hz
-    z, p, k = signal.bilinear_zpk([0.0, 0.0], [-wc] * 4, 1.0, fs)
+    z, p, k = signal.bilinear_zpk([], [-wc] * 2, 1.0, fs)
     sos = signal.zpk2sos(z, p, k)
 
     m = 2 * int(round(fir_duration_s * fs / 2)) + 1
@@ -172,30 +173,32 @@ def _q_magnitude_sq(fs: float, params: VehicleTrack) -> np.ndarray:
 
 
 def prewhiten(accel, design: Prewhitening) -> np.ndarray:
-    """One-shot reference: y = G a along axis 0, delay removed, history before a[0] held at a[0].
+    """One-shot reference: y = G a along axis 0, delay removed, the input held at both ends.
 
     The IIR starts in the steady state of a constant input a[0] (so an offset makes no
-    step); the FIR sees zeros before the start (the steady IIR output of a constant is
-    0, its DC gain) and after the end.
+    step); the FIR sees that steady output before the start and the last IIR output
+    held after the end.
     """
     a = np.asarray(accel, dtype=float)
     squeeze = a.ndim == 1
     if squeeze:
         a = a[:, None]
+    n = a.shape[0]
     zi = signal.sosfilt_zi(design.sos)[:, :, None] * a[0][None, None, :]
     u, _ = signal.sosfilt(design.sos, a, axis=0, zi=zi)
-    y = np.stack([np.convolve(u[:, c], design.taps)[design.delay_samples: design.delay_samples + a.shape[0]]
-                  for c in range(a.shape[1])], axis=1)
+    m, d = design.taps.size, design.delay_samples
+    up = np.concatenate([np.repeat(u[:1], m - 1, axis=0), u, np.repeat(u[-1:], d, axis=0)])
+    y = np.stack([np.convolve(up[:, c], design.taps)[m - 1 + d: m - 1 + d + n] for c in range(a.shape[1])], axis=1)
     return y[:, 0] if squeeze else y
 
 
 class StreamingPrewhitener:
     """Block-wise `prewhiten` in fixed memory: overlap-save FFT convolution after the IIR.
 
-    `process(block)` takes (n, C) samples and returns the output samples that are
-    complete so far (aligned with input samples emitted in order, i.e. output k is G a at
-    input k); the latency is D + up to one FFT block. `flush()` returns the rest, as if
-    zeros followed the last sample in the FIR stage (exactly as `prewhiten`).
+    `process(block)` takes (n, C) samples and returns the output samples complete so far,
+    in order (output k is G a at input k); the latency is D plus up to one FFT block.
+    `flush()` returns the rest, holding the last IIR output after the end (as `prewhiten`).
+    `process_cf` / `flush_cf` do the same on channel-first (C, n) arrays (no transposes).
     """
 
     def __init__(self, design: Prewhitening, n_channels: int):
@@ -203,82 +206,94 @@ class StreamingPrewhitener:
         self.n_channels = int(n_channels)
         m = design.taps.size
         self._m = m
-        self._nfft = 1 << int(math.ceil(math.log2(max(4 * m, 1024))))
+        # a long FFT block amortises the per-call cost (latency: one block, 1.5 s at 10 kHz)
+        self._nfft = 1 << int(math.ceil(math.log2(max(8 * m, 16384))))
         self._block = self._nfft - (m - 1)
-        self._taps_f = sfft.rfft(design.taps, self._nfft)[:, None]
+        self._taps_f = sfft.rfft(design.taps, self._nfft)[None, :]
         self._zi = None
-        # FIR input window: the last M-1 IIR outputs then up to `block` new ones
-        self._buf = np.zeros((self._nfft, self.n_channels))
+        # FIR input window (channel-first): the last M-1 IIR outputs, then up to `block` new ones
+        self._buf = np.zeros((self.n_channels, self._nfft))
         self._fill = m - 1
         self._skip = design.delay_samples
         self._identity = design.is_identity
+        self._received = 0
+        self._emitted = 0
+        self._last_u = None
 
-    def _iir(self, a: np.ndarray) -> np.ndarray:
+    def _iir(self, at: np.ndarray) -> np.ndarray:
         if self._zi is None:
-            self._zi = signal.sosfilt_zi(self.design.sos)[:, :, None] * a[0][None, None, :]
-        u, self._zi = signal.sosfilt(self.design.sos, a, axis=0, zi=self._zi)
+            self._zi = signal.sosfilt_zi(self.design.sos)[:, None, :] * at[:, 0][None, :, None]
+            u0, _ = signal.sosfilt(self.design.sos, at[:, :1], axis=-1, zi=self._zi)
+            self._buf[:, : self._m - 1] = u0[:, :1]  # steady history before the start
+        u, self._zi = signal.sosfilt(self.design.sos, at, axis=-1, zi=self._zi)
         return u
 
-    def _run_fir(self, n_new: int) -> np.ndarray:
-        spec = sfft.rfft(self._buf, axis=0) * self._taps_f
-        out = sfft.irfft(spec, self._nfft, axis=0)[self._m - 1: self._m - 1 + n_new]
-        # keep the last M-1 inputs as history
+    def _run_fir(self) -> np.ndarray:
+        spec = sfft.rfft(self._buf, axis=-1)
+        spec *= self._taps_f
+        n_new = self._fill - (self._m - 1)
+        out = sfft.irfft(spec, self._nfft, axis=-1)[:, self._m - 1: self._m - 1 + n_new]
         keep = self._m - 1
         if keep:
-            self._buf[:keep] = self._buf[self._fill - keep: self._fill]
-        self._buf[keep:] = 0.0
+            self._buf[:, :keep] = self._buf[:, self._fill - keep: self._fill]
         self._fill = keep
+        if self._skip:
+            cut = min(self._skip, out.shape[1])
+            self._skip -= cut
+            out = out[:, cut:]
         return out
 
-    def _emit(self, y: np.ndarray) -> np.ndarray:
-        if self._skip:
-            cut = min(self._skip, y.shape[0])
-            self._skip -= cut
-            y = y[cut:]
+    def _push(self, u: np.ndarray) -> list:
+        outs = []
+        pos = 0
+        n = u.shape[1]
+        while pos < n:
+            take = min(self._nfft - self._fill, n - pos)
+            self._buf[:, self._fill: self._fill + take] = u[:, pos: pos + take]
+            self._fill += take
+            pos += take
+            if self._fill == self._nfft:
+                outs.append(self._run_fir())
+        return outs
+
+    def _collect(self, outs: list, limit: int | None = None) -> np.ndarray:
+        y = np.concatenate(outs, axis=1) if outs else np.zeros((self.n_channels, 0))
+        if limit is not None:
+            y = y[:, : max(0, limit - self._emitted)]
+        self._emitted += y.shape[1]
         return y
+
+    def process_cf(self, block_cn: np.ndarray) -> np.ndarray:
+        """`process` on a channel-first (C, n) array; returns (C, m)."""
+        a = np.asarray(block_cn, dtype=float)
+        if a.ndim != 2 or a.shape[0] != self.n_channels:
+            raise ValueError(f"block must have shape ({self.n_channels}, n), got {a.shape}")
+        if a.shape[1] == 0:
+            return np.zeros((self.n_channels, 0))
+        self._received += a.shape[1]
+        if self._identity:
+            self._emitted += a.shape[1]
+            return a.copy()
+        u = self._iir(np.ascontiguousarray(a))
+        self._last_u = u[:, -1].copy()
+        return self._collect(self._push(u))
+
+    def flush_cf(self) -> np.ndarray:
+        """`flush` returning channel-first (C, m)."""
+        if self._identity or self._last_u is None:
+            return np.zeros((self.n_channels, 0))
+        hold = np.repeat(self._last_u[:, None], self.design.delay_samples, axis=1)
+        outs = self._push(hold)
+        if self._fill > self._m - 1:
+            outs.append(self._run_fir())
+        return self._collect(outs, limit=self._received)
 
     def process(self, block) -> np.ndarray:
         a = np.asarray(block, dtype=float)
         if a.ndim != 2 or a.shape[1] != self.n_channels:
             raise ValueError(f"block must have shape (n, {self.n_channels}), got {a.shape}")
-        if a.shape[0] == 0:
-            return np.zeros((0, self.n_channels))
-        if self._identity:
-            return a.copy()
-        u = self._iir(a)
-        outs = []
-        pos = 0
-        while pos < u.shape[0]:
-            take = min(self._nfft - self._fill, u.shape[0] - pos)
-            self._buf[self._fill: self._fill + take] = u[pos: pos + take]
-            self._fill += take
-            pos += take
-            if self._fill == self._nfft:
-                outs.append(self._emit(self._run_fir(self._block)))
-        if not outs:
-            return np.zeros((0, self.n_channels))
-        return np.concatenate(outs, axis=0)
+        return self.process_cf(a.T).T
 
     def flush(self) -> np.ndarray:
-        """The remaining outputs (the last D + pending), with zeros after the end."""
-        if self._identity:
-            return np.zeros((0, self.n_channels))
-        pending = self._fill - (self._m - 1)
-        n_out = pending + self.design.delay_samples
-        outs = []
-        if pending > 0 or self.design.delay_samples:
-            # zeros are already in the buffer beyond fill; one or two FIR runs cover n_out
-            remaining = n_out
-            while remaining > 0:
-                self._fill = self._nfft if remaining > self._block else self._fill
-                n_new = min(remaining, self._block)
-                fill_before = self._fill
-                out = self._run_fir(n_new)
-                outs.append(self._emit(out))
-                remaining -= n_new
-                if fill_before != self._nfft:
-                    break
-        if not outs:
-            return np.zeros((0, self.n_channels))
-        y = np.concatenate(outs, axis=0)
-        return y
+        """The remaining outputs (the last D + pending), the last IIR output held after the end."""
+        return self.flush_cf().T

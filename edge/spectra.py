@@ -82,7 +82,8 @@ class SegmentSpectra:
         gh2[sel] = self.pw.gh_magnitude_sq(f[sel])
         conv = np.zeros(k_max)
         conv[sel] = v / gh2[sel]
-        entry = (w, scale, k_max, valid, conv, v)
+        wf = np.fft.rfft(w)[:2]
+        entry = (w, wf, scale, k_max, valid, conv, v)
         self._cache[n] = entry
         if len(self._cache) > self._CACHE:
             self._cache.popitem(last=False)
@@ -93,8 +94,8 @@ class SegmentSpectra:
 
         Parameters
         ----------
-        y : ndarray, shape (N, C)
-            The (pre-whitened) samples of the segment.
+        y : ndarray, shape (C, N)
+            The (pre-whitened) samples of the segment, one row per channel.
 
         Returns
         -------
@@ -106,14 +107,17 @@ class SegmentSpectra:
         v_mps : float
             The grid speed l_s f_s / N.
         """
-        n = y.shape[0]
-        w, scale, k_max, valid, conv, v = self._for_length(n)
-        yd = y - y.mean(axis=0, keepdims=True)
-        spec = sfft.rfft(yd * w[:, None], axis=0)[:k_max]
-        pk = (spec.real ** 2 + spec.imag ** 2) * scale[:, None]
-        c = y.shape[1]
+        c, n = y.shape
+        w, wf, scale, k_max, valid, conv, v = self._for_length(n)
+        # mean removal after the FFT: the periodic Hann's transform has only lines 0 and 1,
+        # so rfft((y - mu) w) = rfft(y w) - mu W on those two lines and is unchanged elsewhere
+        mu = y.mean(axis=1)
+        spec = sfft.rfft(y * w, axis=-1)[:, :k_max]
+        spec[:, :2] -= mu[:, None] * wf[None, :min(2, k_max)]
+        pk = (spec.real ** 2 + spec.imag ** 2) * scale
         p = np.full((c, self.n_lines), np.nan)
-        p[:, :k_max] = pk.T
+        p[:, :k_max] = pk
         r = np.full((c, self.n_lines), np.nan)
-        r[:, valid] = (pk.T * conv[None, :])[:, valid[:k_max]]
+        vk = valid[:k_max]
+        r[:, :k_max][:, vk] = (pk * conv)[:, vk]
         return p, r, valid, v
