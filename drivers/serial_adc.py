@@ -112,6 +112,7 @@ class SerialAdcDecoder:
         self.config = config
         self.last_config_frame: AdcConfig | None = None
         self.counters = DriverCounters()
+        self._last_rx = 0.0
         self._seq = Sequencer(32, self.counters, reorder_window_frames=reorder_window_frames,
                               hold_s=hold_s, max_gap_slots=max_gap_slots)
         self._buf = bytearray()
@@ -123,10 +124,14 @@ class SerialAdcDecoder:
 
     def feed(self, data: bytes, rx_s: float) -> list[SampleBlock]:
         """Append received bytes; return the blocks that are complete."""
+        self.counters.bytes_in += len(data)
+        self._buf += data
+        self._last_rx = rx_s
+        return self._parse(rx_s, final=False)
+
+    def _parse(self, rx_s: float, final: bool) -> list[SampleBlock]:
         c = self.counters
-        c.bytes_in += len(data)
         buf = self._buf
-        buf += data
         wire, lens, vals, ts = [], [], [], []
         out: list[SampleBlock] = []
         pos = 0
@@ -135,13 +140,16 @@ class SerialAdcDecoder:
             j = buf.find(SYNC, pos)
             if j < 0:
                 # keep a possible first sync byte at the very end
-                keep = 1 if nbuf > pos and buf[-1] == SYNC[0] else 0
+                keep = 1 if not final and nbuf > pos and buf[-1] == SYNC[0] else 0
                 c.bytes_discarded += nbuf - pos - keep
                 pos = nbuf - keep
                 break
             c.bytes_discarded += j - pos
             pos = j
             if nbuf - pos < 4:
+                if final:
+                    c.bytes_discarded += nbuf - pos
+                    pos = nbuf
                 break
             (blen,) = _LEN.unpack_from(buf, pos + 2)
             if blen < HEADER_LEN or blen > MAX_BODY:
@@ -153,7 +161,15 @@ class SerialAdcDecoder:
                 continue
             end = pos + 4 + blen + 4
             if end > nbuf:
-                break  # torn so far: wait for the rest
+                if not final:
+                    break  # torn so far: wait for the rest
+                # end of stream: a torn frame; look for frames inside it
+                c.frames_in += 1
+                c.bad_length += 1
+                c.resyncs += 1
+                c.bytes_discarded += 1
+                pos += 1
+                continue
             c.frames_in += 1
             (crc,) = _CRC.unpack_from(buf, end - 4)
             if zlib.crc32(memoryview(buf)[pos + 2:end - 4]) != crc:
@@ -230,9 +246,12 @@ class SerialAdcDecoder:
         return out
 
     def flush(self) -> list[SampleBlock]:
+        """End of stream: a torn last frame is counted, frames inside it recovered,
+        everything held emitted."""
+        out = self._parse(self._last_rx, final=True)
         if self.config is None:
-            return []
-        return self._seq.flush(self.config.n_channels, self._meta())
+            return out
+        return out + self._seq.flush(self.config.n_channels, self._meta())
 
 
 class SerialAdcReader:
