@@ -56,7 +56,7 @@ import time
 import urllib.parse
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any, Callable, Iterable
+from typing import Any, Iterable
 
 from edge.params import ParameterError
 
@@ -862,21 +862,24 @@ class Uploader:
     # -- one file ---------------------------------------------------------------
     def upload_entry(self, e: Entry, stop: threading.Event | None = None) -> None:
         """PUT ``e`` and verify it; raise `TransportError` / `FileRejected` on failure."""
+        # Local problems (gone, unreadable) are this file's, not the depot's.
         try:
             st = os.stat(e.path)
-        except FileNotFoundError:
-            raise FileRejected(f"{e.path}: vanished before upload") from None
-        if st.st_size != e.size or st.st_mtime_ns != e.mtime_ns:
-            LOG.warning("upload: %s changed after it was queued; hashing it again", e.path)
-            e = self.outbox.rehash(e)
+            if st.st_size != e.size or st.st_mtime_ns != e.mtime_ns:
+                LOG.warning("upload: %s changed after it was queued; hashing it again", e.path)
+                e = self.outbox.rehash(e)
+            source = open(e.path, "rb", buffering=0)
+        except OSError as exc:
+            raise FileRejected(f"{e.path}: cannot read ({_describe(exc)})") from None
         path = self.remote_path(e)
         where = self._where(e)
         t0 = time.monotonic()
         conn = None
         try:
             try:
-                conn = self._connect(self.config.io_timeout_s)
-                status, reason = self._put(conn, path, e, stop)
+                with source:
+                    conn = self._connect(self.config.io_timeout_s)
+                    status, reason = self._put(conn, path, e, source, stop)
             except (OSError, http.client.HTTPException) as exc:
                 raise TransportError(f"PUT {where}: {_describe(exc)}") from None
             if status not in (200, 201, 204):
@@ -892,7 +895,7 @@ class Uploader:
         t2 = time.monotonic()
         self.last_transfer = {"bytes": float(e.size), "put_s": t1 - t0, "verify_s": t2 - t1}
 
-    def _put(self, conn: http.client.HTTPConnection, path: str, e: Entry,
+    def _put(self, conn: http.client.HTTPConnection, path: str, e: Entry, f: Any,
              stop: threading.Event | None) -> tuple[int, str]:
         digest_b64 = base64.b64encode(bytes.fromhex(e.sha256)).decode()
         conn.putrequest("PUT", path, skip_accept_encoding=True)
@@ -908,15 +911,14 @@ class Uploader:
         view = memoryview(buf)
         sent = 0
         try:
-            with open(e.path, "rb", buffering=0) as f:
-                while sent < e.size:
-                    n = f.readinto(buf)
-                    if not n:
-                        break
-                    n = min(n, e.size - sent)  # never send more than announced
-                    conn.sock.sendall(view[:n])
-                    sent += n
-                    throttle.account(n)
+            while sent < e.size:
+                n = f.readinto(buf)
+                if not n:
+                    break
+                n = min(n, e.size - sent)  # never send more than announced
+                conn.sock.sendall(view[:n])
+                sent += n
+                throttle.account(n)
         except (BrokenPipeError, ConnectionResetError):
             # The server may have answered early (e.g. 507, 413) and closed: report that.
             try:
@@ -1040,8 +1042,8 @@ class Uploader:
             self.outbox.changed.clear()
             try:
                 r = self.run_pass(stop)
-            except OSError as exc:  # the state directory itself failed: keep trying
-                LOG.error("upload: outbox error: %s", exc)
+            except Exception as exc:  # noqa: BLE001 - the uploader thread must not die (e.g. state disk full)
+                LOG.exception("upload: pass failed: %s", exc)
                 r = PassResult(reachable=False, transport_error=True, remaining=1)
             if r.remaining == 0 and until_empty:
                 return True

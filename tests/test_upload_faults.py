@@ -205,9 +205,13 @@ def test_uploader_killed_mid_transfer_and_restarted(tmp_path):
         proc = subprocess.Popen(cmd + ["--bwlimit", "1000000"], cwd=REPO, stdout=subprocess.DEVNULL,
                                 stderr=subprocess.PIPE)
         try:
-            assert wait_for(ng.body_in_progress, 20), "no transfer seen"
+            seen = wait_for(lambda: ng.body_in_progress() or proc.poll() is not None, 20)
+            assert seen and proc.poll() is None, f"no transfer seen: {proc.stderr.read().decode()[-2000:]}" \
+                if proc.poll() is not None else "no transfer seen"
             proc.send_signal(signal.SIGKILL)
         finally:
+            if proc.poll() is None:
+                proc.kill()
             proc.wait(10)
             proc.stderr.close()
         assert proc.returncode == -signal.SIGKILL
