@@ -11,7 +11,7 @@ simulated by `sim.model.simulate` from a warm-up point `warmup_s` before it (the
 model starts at rest; the start transient has died out long before the chunk
 begins — see tests/test_runs_sim.py for the stitching error) and only the
 chunk's own samples are kept. Sample k is at t_k = k / f_true on the run's clock
-(t = 0 at simulation.start_m), f_true = f_s (1 + clock_error_ppm 1e-6): the ADC's
+(t = 0 at the start of the run: the lead-in, then simulation.start_m), f_true = f_s (1 + clock_error_ppm 1e-6): the ADC's
 crystal is off by that much, while the recording states the nominal f_s.
 
 Host clocks of the simulated vehicle computer: UTC = run.start_utc + t (perfect
@@ -85,7 +85,7 @@ class SimChunk:
     accel_mps2: np.ndarray  # true axle-box acceleration before the sensor (n,)
     counts: np.ndarray  # (n, C) int16
     clipped: np.ndarray  # (C,)
-    position_m: np.ndarray  # distance travelled from simulation.start_m (n,)
+    position_m: np.ndarray  # distance travelled from the start of the run (n,)
     speed_mps: np.ndarray
 
 
@@ -99,10 +99,11 @@ class SimRun:
         sample_rate_hz: nominal rate (as recorded); true_sample_rate_hz the ADC's actual one.
         first_counter: the ADC sample counter of row 0 (row i: first_counter + i).
         time_s, position_m, speed_mps, accel_mps2: per sample, the truth (run clock,
-            distance from simulation.start_m, speed, acceleration before the sensor).
+            distance from the start of the run, speed, acceleration before the sensor).
         gps: fixes and NMEA lines (with receive times on the run clock).
         truth_distance_m, truth_roughness_m: the roughness under the wheel (at the
-            contact) on the profile's grid, distance from simulation.start_m.
+            contact) on the profile's grid, distance from the start of the run.
+        lead_in_m: run distance where simulation.start_m of the roughness is (the lead-in).
         start_utc_ns: UTC of t = 0.
     """
 
@@ -121,20 +122,21 @@ class SimRun:
     truth_distance_m: np.ndarray
     truth_roughness_m: np.ndarray
     start_utc_ns: int
+    lead_in_m: float = 0.0
 
     def metadata(self) -> rawlog.RunMetadata:
-        return run_metadata(self.scenario, self.scale_mps2_per_count)
+        return run_metadata(self.scenario, self.scale_mps2_per_count, self.lead_in_m)
 
     def write_mcap(self, path: str | os.PathLike) -> None:
         """Write as raw MCAP v1 (the same writer the daemon uses)."""
         chunk = SimChunk(0, self.time_s, self.accel_mps2, self.counts, self.clipped, self.position_m, self.speed_mps)
-        _write_stream(path, self.scenario, self.scale_mps2_per_count, iter([chunk]), self.gps, self.start_utc_ns)
+        _write_stream(path, self.metadata(), self.scenario, iter([chunk]), self.gps, self.start_utc_ns)
 
     def write_truth_csv(self, path: str | os.PathLike) -> None:
         write_truth_csv(path, self.truth_distance_m, self.truth_roughness_m)
 
 
-def run_metadata(scenario: Scenario, scale: float) -> rawlog.RunMetadata:
+def run_metadata(scenario: Scenario, scale: float, lead_in_m: float = 0.0) -> rawlog.RunMetadata:
     acq = scenario.acquisition
     return rawlog.RunMetadata(
         sample_rate_hz=acq.sample_rate_hz,
@@ -147,7 +149,8 @@ def run_metadata(scenario: Scenario, scale: float) -> rawlog.RunMetadata:
         adc_range_mps2=acq.adc_range_mps2,
         channels=tuple(rawlog.ChannelInfo(i, c.axle_box, c.rail, c.name) for i, c in enumerate(acq.channels)),
         start_utc=scenario.run.start_utc,
-        extra={"scenario": scenario.to_mapping()},
+        # lead_in_m: where (run distance) the roughness profile's simulation.start_m is
+        extra={"scenario": scenario.to_mapping(), "lead_in_m": float(lead_in_m)},
     )
 
 
@@ -196,23 +199,59 @@ class ScenarioRun:
         self.start_m = scenario.simulation.start_m
         self.end_m = scenario.end_m
         self.t_start = float(self.speed.time_to_distance(self.start_m))
-        self.duration_s = float(self.speed.time_to_distance(self.end_m)) - self.t_start
-        self.n_samples = int(math.floor(self.duration_s * self.true_rate_hz + 1e-9)) + 1
+        self.model_duration_s = float(self.speed.time_to_distance(self.end_m)) - self.t_start
+        self.n_model = int(math.floor(self.model_duration_s * self.true_rate_hz + 1e-9)) + 1
+        # lead-in: the vehicle at its start speed on smooth rail (zero response of the linear
+        # model) for a whole number of samples before the roughness begins
+        self.n_lead = int(round(scenario.simulation.lead_in_s * self.true_rate_hz))
+        self.lead_s = self.n_lead / self.true_rate_hz
+        self.v_start = float(self.speed.state(np.asarray(self.t_start))[1])
+        self.lead_m = self.v_start * self.lead_s
+        self.n_samples = self.n_lead + self.n_model
+        self.duration_s = self.lead_s + self.model_duration_s
         self.start_utc_ns = scenario.run.start_utc_ns
-        self.route = build_route(scenario.route, scenario.run_length_m)
-        shifted = _ShiftedSpeed(self.speed, self.t_start)
-        self.gps = synthesize_gps(scenario.gps, self.route, shifted, self.duration_s, self.start_utc_ns,
+        self.route = build_route(scenario.route, self.lead_m + scenario.run_length_m)
+        self.run_speed = _RunSpeed(self.speed, self.t_start, self.lead_s, self.v_start)
+        self.gps = synthesize_gps(scenario.gps, self.route, self.run_speed, self.duration_s, self.start_utc_ns,
                                   altitude_m=scenario.route.altitude_m, seed=seed)
         self.sensor = SensorModel(acq, seed=seed)
 
     def truth(self) -> tuple[np.ndarray, np.ndarray]:
+        """(distance from the run's start [m], roughness at the contact [m]) on the profile's grid.
+
+        With a lead-in, the smooth rail before the profile is zeros on the same grid.
+        """
         x = np.asarray(self.profile.distance_m)
         sel = (x >= self.start_m - 1e-12) & (x <= self.end_m + 1e-12)
         xs = x[sel]
-        return xs - self.start_m, np.asarray(self.profile.contact_at(xs))
+        d = xs - self.start_m + self.lead_m
+        r = np.asarray(self.profile.contact_at(xs))
+        if self.lead_m > 0:
+            dx = float(x[1] - x[0])
+            n0 = int(math.floor(self.lead_m / dx + 1e-9))
+            d = np.concatenate([d[0] - dx * np.arange(n0, 0, -1), d])
+            r = np.concatenate([np.zeros(n0), r])
+        return d, r
 
     def chunks(self, chunk_s: float = CHUNK_S, warmup_s: float = WARMUP_S,
                progress: Callable[[float], None] | None = None) -> Iterator[SimChunk]:
+        """The run's samples in chunks of about chunk_s: the lead-in, then the model's."""
+        fs = self.true_rate_hz
+        per = max(1, int(round(chunk_s * fs)))
+        for k in range(0, self.n_lead, per):
+            k_end = min(self.n_lead, k + per)
+            n = k_end - k
+            out = self.sensor.process(np.zeros(n))
+            t = np.arange(k, k_end) / fs
+            yield SimChunk(k, t, np.zeros(n), out.counts, out.clipped, self.v_start * t, np.full(n, self.v_start))
+            if progress is not None:
+                progress(n / fs)
+        for c in self._model_chunks(chunk_s, warmup_s, progress):
+            yield SimChunk(c.first_index + self.n_lead, c.time_s + self.lead_s, c.accel_mps2, c.counts, c.clipped,
+                           c.position_m + self.lead_m, c.speed_mps)
+
+    def _model_chunks(self, chunk_s: float, warmup_s: float,
+                      progress: Callable[[float], None] | None) -> Iterator[SimChunk]:
         from sim.model import simulate
 
         fs = self.true_rate_hz
@@ -220,15 +259,15 @@ class ScenarioRun:
         warm = int(round(warmup_s * fs))
         params = self.scenario.vehicle_track
         k = 0
-        while k < self.n_samples:
-            k_end = min(self.n_samples, k + per)
+        while k < self.n_model:
+            k_end = min(self.n_model, k + per)
             k_w = max(0, k - warm)
             t_w = self.t_start + k_w / fs
             start = self.start_m if k_w == 0 else float(self.speed.state(t_w)[0])
             # past the chunk's end by TAIL_SAMPLES, so the model's decimation filter sees the
             # samples after the chunk's last one (its edge effect falls in the discarded tail)
             k_tail = k_end + TAIL_SAMPLES
-            if k_tail >= self.n_samples:
+            if k_tail >= self.n_model:
                 end = self.end_m
             else:
                 end = float(self.speed.state(self.t_start + k_tail / fs)[0])
@@ -241,7 +280,7 @@ class ScenarioRun:
                 raise ScenarioError("speed: a simulation chunk starts inside a standstill (time is ambiguous)")
             lo, hi = k - k_w, k_end - k_w
             if len(res.accel_mps2) < hi:
-                if k_end == self.n_samples and len(res.accel_mps2) >= hi - 1:
+                if k_end == self.n_model and len(res.accel_mps2) >= hi - 1:
                     hi = len(res.accel_mps2)  # float rounding at the very end
                     k_end = k_w + hi
                 else:
@@ -256,16 +295,28 @@ class ScenarioRun:
 
 
 @dataclass(frozen=True)
-class _ShiftedSpeed:
-    """The speed profile on the run's clock (t = 0 at simulation.start_m) and distance from there."""
+class _RunSpeed:
+    """The speed profile on the run's clock: t = 0 at the start of the lead-in, distance from there.
+
+    During the lead-in (t < lead_s) the vehicle runs at v_start; then the scenario's
+    profile from simulation.start_m on.
+    """
 
     base: object
     t0: float
+    lead_s: float
+    v_start: float
 
     def state(self, t_s):
-        s, v, a = self.base.state(np.asarray(t_s, float) + self.t0)
-        s0 = self.base.state(np.asarray(self.t0))[0]
-        return np.asarray(s) - s0, v, a
+        t = np.asarray(t_s, float)
+        s0 = float(np.asarray(self.base.state(np.asarray(self.t0))[0]))
+        tb = np.maximum(t - self.lead_s, 0.0) + self.t0
+        s, v, a = (np.asarray(x, float) for x in self.base.state(tb))
+        lead = t < self.lead_s
+        s = np.where(lead, self.v_start * t, self.v_start * self.lead_s + s - s0)
+        v = np.where(lead, self.v_start, v)
+        a = np.where(lead, 0.0, a)
+        return s, v, a
 
 
 def iter_scenario(scenario: Scenario, progress: Callable[[float], None] | None = None,
@@ -298,6 +349,7 @@ def simulate_scenario(scenario: Scenario, progress: Callable[[float], None] | No
         truth_distance_m=dist,
         truth_roughness_m=rough,
         start_utc_ns=setup.start_utc_ns,
+        lead_in_m=setup.lead_m,
     )
 
 
@@ -322,18 +374,19 @@ def write_scenario(scenario: Scenario, out_dir: str | os.PathLike,
             n += len(c.counts)
             yield c
 
-    _write_stream(raw, scenario, setup.sensor.scale_mps2_per_count, counting(), setup.gps, setup.start_utc_ns)
+    meta = run_metadata(scenario, setup.sensor.scale_mps2_per_count, setup.lead_m)
+    _write_stream(raw, meta, scenario, counting(), setup.gps, setup.start_utc_ns)
     truth = os.path.join(out_dir, "truth.csv")
     write_truth_csv(truth, *setup.truth())
     route = os.path.join(out_dir, "route.geojson")
     with open(route, "w", encoding="utf-8") as f:
         json.dump(setup.route.to_geojson(), f)
     return {"raw": raw, "truth": truth, "route": route, "samples": n, "duration_s": setup.duration_s,
-            "length_m": scenario.run_length_m, "clipped": clipped.tolist(),
+            "length_m": setup.lead_m + scenario.run_length_m, "lead_in_m": setup.lead_m, "clipped": clipped.tolist(),
             "fixes": sum(1 for fx in setup.gps.fixes if fx.valid), "nmea_lines": len(setup.gps.lines)}
 
 
-def _write_stream(path, scenario: Scenario, scale: float, chunks: Iterator[SimChunk], gps: GpsTrack,
+def _write_stream(path, meta: rawlog.RunMetadata, scenario: Scenario, chunks: Iterator[SimChunk], gps: GpsTrack,
                   start_utc_ns: int) -> None:
     """Write accel blocks and GPS in reception order, as the daemon would have received them."""
     acq = scenario.acquisition
@@ -344,7 +397,7 @@ def _write_stream(path, scenario: Scenario, scale: float, chunks: Iterator[SimCh
     li = 0
     mono0_ns = int(MONOTONIC_BASE_S * 1e9)
     to_ns = lambda t: int(round(t * 1e9))  # noqa: E731
-    with rawlog.RawWriter(path, run_metadata(scenario, scale), flush_interval_s=None) as w:
+    with rawlog.RawWriter(path, meta, flush_interval_s=None) as w:
 
         def write_lines_until(t_s: float) -> None:
             nonlocal li

@@ -332,9 +332,11 @@ class SimulationConfig:
     start_m: float = 0.0
     end_m: float | None = None
     contact: str = "linear"
+    lead_in_s: float = 0.0
 
     def _validate(self, where: str) -> None:
         _positive(where, "start_m", self.start_m, allow_zero=True)
+        _positive(where, "lead_in_s", self.lead_in_s, allow_zero=True)
         if self.end_m is not None and self.end_m <= self.start_m:
             raise ScenarioError(f"{where}.end_m ({self.end_m}) must be > {where}.start_m ({self.start_m})")
         if self.contact not in ("linear", "hertz"):
@@ -557,13 +559,12 @@ class Scenario:
             raise ScenarioError(
                 f"simulation.end_m ({end}) is beyond the roughness (roughness.length_m = {self.roughness.length_m})"
             )
-        profile = self.speed.build()
         try:
-            duration = float(profile.time_to_distance(end - self.simulation.start_m))
+            duration = self.duration_s
         except ValueError as exc:
-            raise ScenarioError(f"speed: the profile never reaches the end of the run ({end - self.simulation.start_m} m): {exc}") from None
+            raise ScenarioError(f"speed: the profile never reaches simulation.end_m ({end} m): {exc}") from None
         if not math.isfinite(duration):
-            raise ScenarioError(f"speed: the profile never reaches the end of the run ({end - self.simulation.start_m} m)")
+            raise ScenarioError(f"speed: the profile never reaches simulation.end_m ({end} m)")
         for i, (a, _b) in enumerate(self.gps.outages):
             if a >= duration:
                 raise ScenarioError(f"gps.outages[{i}] starts at {a} s, after the run ends ({duration:.3f} s)")
@@ -579,8 +580,10 @@ class Scenario:
 
     @property
     def duration_s(self) -> float:
-        """Time to run from simulation.start_m to the end [s]."""
-        return float(self.speed.build().time_to_distance(self.run_length_m))
+        """Length of the run in time [s]: the lead-in plus simulation.start_m to the end."""
+        profile = self.speed.build()
+        return self.simulation.lead_in_s + float(profile.time_to_distance(self.end_m)) - float(
+            profile.time_to_distance(self.simulation.start_m))
 
     @property
     def seed(self) -> int:

@@ -57,5 +57,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"{scenario.run.name}: {report['length_m']:.2f} m in {report['duration_s']:.3f} s, "
               f"{report['samples']} samples x {scenario.acquisition.n_channels} ch, "
               f"{report['fixes']} GPS fixes, clipped {report['clipped']}")
+        if report["lead_in_m"]:
+            print(f"lead-in {report['lead_in_m']:.3f} m: the roughness starts at run distance {report['lead_in_m']:.3f} m")
         print(f"wrote {report['raw']}, {report['truth']}, {report['route']}")
     return 0
