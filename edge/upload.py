@@ -994,13 +994,18 @@ class Uploader:
             return PassResult(reachable=False, remaining=len(pending))
         self._warn_security()
         result = PassResult(reachable=True)
-        now = time.monotonic()
-        for e in pending:
-            if stop is not None and stop.is_set():
+        tried: set[str] = set()
+        while stop is None or not stop.is_set():
+            # Re-read the queue after every file: a summary closed during a long raw
+            # transfer goes next, not after the remaining raw files.
+            now = time.monotonic()
+            due = [x for x in self.outbox.pending(cfg.send_raw, cfg.raw_order)
+                   if x.entry_id not in tried and self._backoff.get(x.entry_id, (0, 0.0))[1] <= now]
+            if not due:
                 break
-            fails, not_before = self._backoff.get(e.entry_id, (0, 0.0))
-            if not_before > now:
-                continue
+            e = due[0]
+            tried.add(e.entry_id)
+            fails = self._backoff.get(e.entry_id, (0, 0.0))[0]
             self._state = "sending"
             try:
                 self.upload_entry(e, stop)

@@ -15,8 +15,8 @@ from pathlib import Path
 import pytest
 
 from conftest import require_tool
-from upload_helpers import Nginx, expected_remote, free_port, make_files, make_test_ca
-from edge.upload import FileRejected, Outbox, UploadConfig, Uploader
+from upload_helpers import Nginx, expected_remote, free_port, make_files, make_test_ca, wait_for
+from edge.upload import Outbox, UploadConfig, Uploader
 
 VEHICLE = "tram07"
 FAST = dict(backoff_initial_s=0.05, backoff_max_s=0.2, probe_timeout_s=1.0, io_timeout_s=5.0)
@@ -337,3 +337,24 @@ def test_the_documented_depot_nginx_block_works(tmp_path, test_ca):
                      headers={"Authorization": f"Bearer {token}"})
         assert conn.getresponse().status == 403  # vehicles never delete
         conn.close()
+
+
+def test_summary_closed_during_a_raw_transfer_goes_next(tmp_path, nginx):
+    make_files(tmp_path / "data", raw_sizes=(1_000_000, 1_000_000), n_summaries=0)
+    with Outbox(tmp_path / "ob") as ob:
+        ob.scan([tmp_path / "data"])
+        up = Uploader(UploadConfig(base_url=nginx.url, bandwidth_bytes_per_s=2_000_000, **FAST), ob, VEHICLE)
+        stop = threading.Event()
+        t = threading.Thread(target=up.run, args=(stop,), kwargs={"until_empty": True, "max_time_s": 30})
+        t.start()
+        try:
+            assert wait_for(nginx.body_in_progress, 10)
+            late = tmp_path / "data" / "summaries" / "summaries-2026-12-11T090000Z.jsonl"
+            late.write_text('{"section": 1}\n')
+            ob.add(late)
+        finally:
+            t.join(30)
+            stop.set()
+        assert not ob.pending()
+    assert _put_order(nginx) == ["raw-2026-12-11T080100Z.mcap", "summaries-2026-12-11T090000Z.jsonl",
+                                 "raw-2026-12-11T080000Z.mcap"]
