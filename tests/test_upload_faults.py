@@ -22,7 +22,7 @@ from typing import Callable
 
 import pytest
 
-from conftest import require_root, require_tool
+from conftest import missing, require_root, require_tool
 from upload_helpers import (HashCorruptingFakeServer, LossWatch, Nginx, VethNamespace, expected_remote, make_files,
                             wait_for)
 from edge.upload import Outbox, UploadConfig, Uploader
@@ -161,7 +161,10 @@ def test_full_server_disk_then_space_freed(tmp_path, run_box):
     require_tool("nginx")
     disk = tmp_path / "disk"
     disk.mkdir()
-    subprocess.run(["mount", "-t", "tmpfs", "-o", "size=4m", "tmpfs", str(disk)], check=True)
+    mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=4m", "tmpfs", str(disk)], capture_output=True,
+                             text=True)
+    if mounted.returncode != 0:
+        missing(f"cannot mount a tmpfs for the full-disk test: {mounted.stderr.strip()}")
     try:
         (disk / "root").mkdir()
         (disk / "tmp").mkdir()

@@ -221,13 +221,17 @@ class VethNamespace:
     def open(self) -> "VethNamespace":
         subprocess.run(["ip", "netns", "add", self.name], check=True, capture_output=True)
         self._up = True
-        self._ip("link", "add", self.host_if, "type", "veth", "peer", "name", self.ns_if)
-        self._ip("link", "set", self.ns_if, "netns", self.name)
-        self._ip("addr", "add", f"{self.host_ip}/30", "dev", self.host_if)
-        self._ip("link", "set", self.host_if, "up")
-        self._ip("addr", "add", f"{self.ns_ip}/30", "dev", self.ns_if, ns=True)
-        self._ip("link", "set", self.ns_if, "up", ns=True)
-        self._ip("link", "set", "lo", "up", ns=True)
+        try:
+            self._ip("link", "add", self.host_if, "type", "veth", "peer", "name", self.ns_if)
+            self._ip("link", "set", self.ns_if, "netns", self.name)
+            self._ip("addr", "add", f"{self.host_ip}/30", "dev", self.host_if)
+            self._ip("link", "set", self.host_if, "up")
+            self._ip("addr", "add", f"{self.ns_ip}/30", "dev", self.ns_if, ns=True)
+            self._ip("link", "set", self.ns_if, "up", ns=True)
+            self._ip("link", "set", "lo", "up", ns=True)
+        except BaseException:
+            self.close()  # never leave a half-made namespace or veth behind
+            raise
         return self
 
     def link(self, up: bool) -> None:
