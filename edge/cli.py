@@ -26,6 +26,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "hil": ("edge.commands.hil", "hardware in the loop: play a simulated run over CAN + a GPS pty to the real daemon, check it, report"),
     "sim": ("edge.commands.sim", "simulate a run from a scenario: DIR/raw.mcap (as the daemon writes) + DIR/truth.csv"),
     "upload": ("edge.commands.upload", "send closed summaries/raw files to the depot server (verified, exactly once)"),
+    "run": ("edge.commands.run", "the daemon (the systemd service); --simulate: the same daemon on the simulated tram"),
+    "status": ("edge.commands.status", "the running daemon's live state: sources, rate, GPS, sections, disk, upload, errors"),
+    "check": ("edge.commands.check", "self-test before leaving the vehicle: config, sources at rate, GPS fix, clock, disk"),
 }
 
 

@@ -72,6 +72,7 @@ class SerialAdcConfig:
 class AdcConfig:
     kind: str = "can"  # "can" | "serial"
     sample_rate_hz: float = 10000.0
+    adc_id: int = 0
     can: CanAdcConfig = field(default_factory=CanAdcConfig)
     serial: SerialAdcConfig = field(default_factory=SerialAdcConfig)
 
@@ -292,12 +293,13 @@ def _dataclass_from_table(checker: _Checker, where: str, values: Any, build: Cal
             ok = False
             continue
         good[key] = value
-    if not ok:
-        return None
+    # Built from the good keys even when some were bad, so that the cross-checks
+    # (sample rate against v_max / lambda_min) still run and report in the same pass.
     try:
         return build(**extra, **good)
     except (ValueError, TypeError) as exc:  # a combination of keys (e.g. min > max)
-        checker.problem(f"{where}: {exc}")
+        if ok:
+            checker.problem(f"{where}: {exc}")
         return None
 
 
@@ -318,7 +320,8 @@ def config_from_mapping(mapping: dict, source: str = "configuration") -> DaemonC
     sources = top.table("sources")
     adc_t = sources.table("adc")
     kind = adc_t.string("kind", "can", choices=("can", "serial"))
-    sample_rate_hz = adc_t.number("sample_rate_hz", AdcConfig.sample_rate_hz, lo=1.0, hi=1.0e6, unit="Hz")
+    sample_rate_hz = adc_t.number("sample_rate_hz", AdcConfig.sample_rate_hz, lo=1.0, hi=65535.0, unit="Hz")
+    adc_id = adc_t.integer("adc_id", AdcConfig.adc_id, lo=0, hi=15 if kind == "can" else 255)
     can_t = adc_t.table("can")
     can_options = can_t.raw("options", {})
     if not isinstance(can_options, dict):
@@ -339,7 +342,7 @@ def config_from_mapping(mapping: dict, source: str = "configuration") -> DaemonC
     )
     ser_t.finish()
     adc_t.finish()
-    adc = AdcConfig(kind=kind, sample_rate_hz=sample_rate_hz, can=can, serial=serial)
+    adc = AdcConfig(kind=kind, sample_rate_hz=sample_rate_hz, adc_id=adc_id, can=can, serial=serial)
 
     gps_t = sources.table("gps")
     gps = GpsConfig(
@@ -386,7 +389,7 @@ def config_from_mapping(mapping: dict, source: str = "configuration") -> DaemonC
                                           vt_known)
     d_known = {f.name for f in dataclasses.fields(DerivationConfig)}
     derivation = _dataclass_from_table(checker, "derivation", top.raw("derivation", {}), DerivationConfig, d_known,
-                                       skip={"vehicle_track"},
+                                       skip={"vehicle_track", "sample_rate_hz"},
                                        extra={"vehicle_track": vehicle_track or VehicleTrack()})
 
     # [storage]

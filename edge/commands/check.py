@@ -1,0 +1,225 @@
+"""`roughlog check`: the self-test a field engineer runs before leaving the vehicle.
+
+One PASS/FAIL line per check, exit status 1 if any check fails:
+
+- config: the configuration is valid (every problem listed);
+- disk: the data directory is writable (a probe file written, fsynced, removed)
+  and the filesystem has more free space than the reserve;
+- clock: the host's UTC is plausible, and within 2 s of the GPS's when a fix has a date;
+- adc: the ADC is present and its measured sample rate is at least the method's
+  minimum and within 5 % of its nominal rate;
+- gps: a valid fix (satellites, HDOP shown).
+
+Sources: when the daemon is running (its status socket answers) the ADC and GPS
+checks use what it measures live, since it holds the devices; otherwise the
+devices are opened here for ``--duration`` seconds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+CLOCK_MIN_YEAR = 2024
+CLOCK_MAX_DIFF_S = 2.0
+RATE_TOLERANCE = 0.05
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.epilog = "exit status: 0 every check passed, 1 a check failed"
+    parser.add_argument("--config", metavar="FILE", help="the daemon's TOML (default /etc/roughlog/roughlog.toml)")
+    parser.add_argument("--config-only", action="store_true", help="only check the configuration")
+    parser.add_argument("--socket", metavar="PATH", help="the running daemon's status socket (default: the config's)")
+    parser.add_argument("--data-dir", metavar="DIR", help="data directory to check (default: the config's)")
+    parser.add_argument("--duration", type=float, default=5.0,
+                        help="seconds to listen to the ADC and GPS when the daemon is not running (default 5)")
+
+
+class Report:
+    def __init__(self, out=sys.stdout) -> None:
+        self.out = out
+        self.failed = 0
+
+    def line(self, ok: bool | None, name: str, text: str) -> None:
+        tag = {True: "PASS", False: "FAIL", None: "SKIP"}[ok]
+        if ok is False:
+            self.failed += 1
+        print(f"{tag} {name}: {text}", file=self.out, flush=True)
+
+
+def run(args: argparse.Namespace) -> int:
+    from edge.config import ConfigError, config_from_mapping, load_config
+
+    rep = Report()
+    try:
+        cfg = load_config(args.config)
+        rep.line(True, "config", f"{cfg.source} is valid (vehicle {cfg.vehicle_id or '-'}, ADC {cfg.adc.kind} "
+                                 f"{cfg.adc.sample_rate_hz:g} Hz >= minimum {cfg.min_sample_rate_hz:.1f} Hz, "
+                                 f"{len(cfg.channels)} channels)")
+    except ConfigError as exc:
+        rep.line(False, "config", f"{len(exc.problems)} problem(s)")
+        for p in exc.problems:
+            print(f"     - {p}", flush=True)
+        cfg = None
+    if args.config_only:
+        return 1 if rep.failed else 0
+    if cfg is None:
+        cfg = config_from_mapping({})  # the remaining checks on the defaults
+    data_dir = Path(args.data_dir) if args.data_dir else cfg.storage.data_dir
+    check_disk(rep, data_dir, cfg.storage.reserve_bytes)
+    live = None
+    socket = Path(args.socket) if args.socket else cfg.status.socket
+    try:
+        from edge.status import query_status
+
+        live = query_status(socket, timeout_s=2.0)
+    except (OSError, ValueError):
+        live = None
+    if live is not None:
+        gps_utc = check_sources_live(rep, live, cfg)
+    else:
+        gps_utc = check_sources_direct(rep, cfg, args.duration)
+    check_clock(rep, gps_utc)
+    return 1 if rep.failed else 0
+
+
+def check_disk(rep: Report, data_dir: Path, reserve_bytes: int) -> None:
+    import shutil
+
+    probe = data_dir / f".roughlog-check-{os.getpid()}"
+    try:
+        data_dir.mkdir(parents=True, exist_ok=True)
+        with open(probe, "wb") as f:
+            f.write(b"roughlog check\n" * 64)
+            f.flush()
+            os.fsync(f.fileno())
+        probe.unlink()
+        free = shutil.disk_usage(data_dir).free
+    except OSError as exc:
+        rep.line(False, "disk", f"{data_dir} is not writable: {exc.strerror or exc}")
+        return
+    ok = free > reserve_bytes
+    rep.line(ok, "disk", f"{data_dir} writable, {free / 2**20:.0f} MiB free "
+                         f"({'above' if ok else 'BELOW'} the reserve of {reserve_bytes / 2**20:.0f} MiB)")
+
+
+def check_clock(rep: Report, gps_utc_s: float | None) -> None:
+    now = time.time()
+    year = time.gmtime(now).tm_year
+    if not (CLOCK_MIN_YEAR <= year < 2100):
+        rep.line(False, "clock", f"host UTC {time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime(now))} is not plausible "
+                                 f"(no RTC battery / NTP?)")
+        return
+    if gps_utc_s is None:
+        rep.line(True, "clock", f"host UTC {time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime(now))} plausible "
+                                f"(no GPS time to compare with)")
+        return
+    diff = now - gps_utc_s
+    rep.line(abs(diff) <= CLOCK_MAX_DIFF_S, "clock",
+             f"host UTC is {diff:+.2f} s from the GPS's (allowed ±{CLOCK_MAX_DIFF_S:g} s)")
+
+
+def _rate_verdict(rate, nominal, minimum) -> tuple[bool, str]:
+    if rate is None:
+        return False, "no samples received"
+    ok = rate >= minimum and abs(rate - nominal) <= RATE_TOLERANCE * nominal
+    return ok, (f"measured {rate:.1f} Hz (nominal {nominal:g} Hz, minimum {minimum:.1f} Hz, "
+                f"tolerance {RATE_TOLERANCE * 100:g} %)")
+
+
+def _gps_line(rep: Report, fix: bool, sats, hdop, speed, where: str) -> None:
+    rep.line(bool(fix), "gps", f"{'valid fix' if fix else 'NO valid fix'} ({where}): satellites "
+                               f"{sats if sats is not None else '-'}, HDOP {hdop if hdop is not None else '-'}, "
+                               f"speed {f'{speed:.1f} m/s' if speed is not None else '-'}")
+
+
+def check_sources_live(rep: Report, live: dict, cfg) -> float | None:
+    speed = live.get("speedup") or 1.0
+    for src in live.get("sources", []):
+        if src.get("name") == "adc":
+            rate = src.get("rate_hz")
+            ok, text = _rate_verdict(rate, src.get("nominal_rate_hz") or cfg.adc.sample_rate_hz,
+                                     src.get("min_rate_hz") or cfg.min_sample_rate_hz)
+            ok = ok and src.get("state") == "open"
+            rep.line(ok, "adc", f"{src.get('device')} {src.get('state')} (from the running daemon, pid "
+                                f"{live.get('pid')}): {text}, frames lost {src.get('frames_lost')}")
+    gps = live.get("gps") or {}
+    if not gps.get("enabled", True):
+        rep.line(None, "gps", "disabled in the configuration")
+        return None
+    _gps_line(rep, gps.get("fix"), gps.get("satellites"), gps.get("hdop"), gps.get("speed_mps"),
+              "from the running daemon")
+    utc = gps.get("utc")
+    if utc and speed == 1.0:
+        import datetime as _dt
+
+        return _dt.datetime.fromisoformat(utc.replace("Z", "+00:00")).timestamp()
+    return None
+
+
+def check_sources_direct(rep: Report, cfg, duration_s: float) -> float | None:
+    """Open the ADC and the GPS here (the daemon is not running) and listen for `duration_s`."""
+    from edge.daemon import AdcInput, GpsInput, TimeScale
+
+    ts = TimeScale(1.0)
+    adc = gps = None
+    try:
+        adc = AdcInput(cfg, ts)
+    except Exception as exc:  # noqa: BLE001 - a missing device is a FAIL line, not a traceback
+        rep.line(False, "adc", f"cannot open {cfg.adc.kind} ADC: {type(exc).__name__}: {exc}")
+    try:
+        gps = GpsInput(cfg, ts) if cfg.gps.enabled else None
+    except Exception as exc:  # noqa: BLE001
+        rep.line(False, "gps", f"cannot open {cfg.gps.port}: {type(exc).__name__}: {exc}")
+    t_end = time.monotonic() + duration_s
+    first_t = last_t = None
+    n_valid = 0
+    fix = None
+    try:
+        while time.monotonic() < t_end:
+            if adc is not None:
+                for b in adc.read(0.05):
+                    import numpy as np
+
+                    if first_t is None:
+                        first_t = b.receive_monotonic_s
+                    else:
+                        n_valid += int(np.count_nonzero(b.valid))
+                    last_t = b.receive_monotonic_s
+            else:
+                time.sleep(0.05)
+            if gps is not None:
+                fixes, _ = gps.read()
+                for f in fixes:
+                    if fix is None or f.valid or not fix.valid:
+                        fix = f
+    finally:
+        if adc is not None:
+            lost = adc.counters.frames_lost
+            adc.close()
+        if gps is not None:
+            gps.close()
+    if adc is not None:
+        rate = n_valid / (last_t - first_t) if first_t is not None and last_t > first_t else None
+        acfg = adc.adc_config
+        ok, text = _rate_verdict(rate, float(acfg.sample_rate_hz), cfg.min_sample_rate_hz)
+        rep.line(ok, "adc",
+                 f"{adc.description} (listened {duration_s:g} s): {text}, frames lost {lost}"
+                 + (f", last error: {adc.last_error}" if adc.last_error else ""))
+    if gps is not None:
+        if fix is None:
+            rep.line(False, "gps", f"{cfg.gps.port}: no NMEA fix in {duration_s:g} s"
+                                   + (f" ({gps.last_error})" if gps.last_error else ""))
+            return None
+        import math
+
+        _gps_line(rep, fix.valid, fix.sats if fix.sats >= 0 else None,
+                  fix.hdop if math.isfinite(fix.hdop) else None,
+                  fix.speed_mps if math.isfinite(fix.speed_mps) else None, cfg.gps.port)
+        return fix.utc_s if fix.valid and math.isfinite(fix.utc_s) else None
+    elif not cfg.gps.enabled:
+        rep.line(None, "gps", "disabled in the configuration")
+    return None
