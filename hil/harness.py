@@ -47,7 +47,7 @@ import numpy as np
 from hil.emulators import EmulatedAdc, EmulatedGps
 from hil.faults import HilFaults
 from hil.ptypair import PtyPair
-from hil.rigs import DaemonProcess, RigUnavailable, best_bus, open_rig
+from hil.rigs import DaemonProcess, NotifyListener, RigUnavailable, best_bus, open_rig
 
 Log = Callable[[str], None]
 
@@ -336,26 +336,42 @@ def _query(sock: Path) -> dict | None:
         return None
 
 
-def _wait_ready(daemon: DaemonProcess, rig, sock: Path, timeout_s: float) -> tuple[bool, str]:
+def _wait_ready(daemon: DaemonProcess, rig, sock: Path, timeout_s: float,
+                notify: "NotifyListener | None" = None) -> tuple[bool, str]:
+    """Ready = READY=1 on the notify socket (as systemd sees it) and the bus opened by
+    the daemon where the rig can tell; the status socket, when it answers, must
+    also say both sources are open."""
     t_end = time.monotonic() + timeout_s
     while time.monotonic() < t_end:
         if not daemon.alive():
             return False, f"the daemon exited with code {daemon.proc.returncode if daemon.proc else '?'} before it was ready"
-        st = _query(sock)
-        if st is not None and rig.wait_host_ready(0.05) and _sources_open(st):
-            return True, ""
+        if (notify is None or notify.ready.is_set()) and rig.wait_host_ready(0.05):
+            st = _query(sock)
+            if st is None and notify is not None:
+                return True, ""
+            if st is not None and _sources_open(st):
+                return True, ""
         time.sleep(0.1)
-    return False, f"the daemon was not ready within {timeout_s:g} s"
+    return False, f"the daemon was not ready within {timeout_s:g} s" + (
+        f" (last STATUS= {notify.last_status!r})" if notify is not None and notify.last_status else "")
 
 
 def _sources_open(status: dict) -> bool:
-    """True when the status says the ADC source is open (tolerant of how it is spelled)."""
-    src = status.get("sources") or {}
-    adc = src.get("adc") if isinstance(src, dict) else None
-    if isinstance(adc, dict):
-        state = str(adc.get("state", adc.get("is_open", ""))).lower()
-        return state in ("open", "running", "ok", "true", "receiving", "waiting")
-    return True
+    """True when the daemon's status says its ADC and GPS sources are open
+    (docs/operations.md: ``sources`` is a list of {"name", "state", ...})."""
+    srcs = status.get("sources")
+    if isinstance(srcs, list):
+        states = {str(x.get("name")): str(x.get("state")) for x in srcs if isinstance(x, dict)}
+        return bool(states) and all(v == "open" for v in states.values())
+    return False
+
+
+def source_status(status: dict, name: str) -> dict:
+    """The entry of source `name` ("adc", "gps") in a daemon status, {} if absent."""
+    for x in status.get("sources") or []:
+        if isinstance(x, dict) and x.get("name") == name:
+            return x
+    return {}
 
 
 def run_hil(opts: HilOptions, run: Any = None, log: Log = lambda s: None) -> HilReport:
@@ -408,13 +424,24 @@ def _run_with(opts: HilOptions, run: Any, rig, gps_pty: PtyPair, work: Path, rep
         report.fail("the daemon's configuration written by the harness is invalid: " + "; ".join(problems))
         return
     sock = work / "status.sock"
-    daemon = DaemonProcess(cfg_path, work / "daemon.log", wrap=rig.wrap, speedup=opts.speedup)
+    notify = NotifyListener(work / "notify.sock")
+    try:
+        _play(opts, run, rig, gps_pty, work, report, log, cfg_path, sock, notify, expect_refusal)
+    finally:
+        notify.close()
+
+
+def _play(opts: HilOptions, run: Any, rig, gps_pty: PtyPair, work: Path, report: HilReport, log: Log,
+          cfg_path: Path, sock: Path, notify: NotifyListener, expect_refusal: bool) -> None:
+    faults = opts.faults
+    daemon = DaemonProcess(cfg_path, work / "daemon.log", wrap=rig.wrap, speedup=opts.speedup,
+                           notify_socket=notify.path)
     daemon.start()
     report.daemon_starts = 1
     if expect_refusal:
         _check_refusal(daemon, report)
         return
-    ok, why = _wait_ready(daemon, rig, sock, opts.ready_timeout_s)
+    ok, why = _wait_ready(daemon, rig, sock, opts.ready_timeout_s, notify)
     if not ok:
         report.fail(why)
         daemon.terminate(10)
@@ -439,9 +466,10 @@ def _run_with(opts: HilOptions, run: Any, rig, gps_pty: PtyPair, work: Path, rep
                 log(f"SIGKILL to the daemon at run time {t_kill:.2f} s")
                 daemon.kill()
                 rig.host_closed()
+                notify.expect_restart()
                 daemon.start()
                 report.daemon_starts += 1
-                ok, why = _wait_ready(daemon, rig, sock, opts.ready_timeout_s)
+                ok, why = _wait_ready(daemon, rig, sock, opts.ready_timeout_s, notify)
                 down_intervals.append((t_kill, adc.run_time_now()))
                 if not ok:
                     report.fail(f"after SIGKILL at {t_kill:.2f} s: {why}")
@@ -655,6 +683,9 @@ def _check_outputs(run: Any, adc: EmulatedAdc, gps: EmulatedGps, data_dir: Path,
         # restarted: the truth is not at that chainage, so only completeness is checked
         for s in report.sections:
             s.checked = False
+    if opts.faults.none and not any(s.checked for s in report.sections):
+        report.fail("no section of the clean run could be compared with the truth (none used every "
+                    "segment the truth has in its span)")
     for s in report.sections:
         if s.checked and s.worst_error_db is not None and abs(s.worst_error_db) > opts.tolerance_db:
             report.fail(f"section {s.section} ch {s.channel}: a band is {s.worst_error_db:+.2f} dB off the truth "
@@ -747,14 +778,15 @@ def check_expectation(case: str, report: HilReport) -> None:
         daemon_counter_equals(("frames_lost",), int(a.get("frames_dropped", 0)), "frames lost")
     elif case == "frames-duplicated":
         need(a.get("frames_duplicated", 0) > 0, "the harness duplicated frames")
-        daemon_counter_equals(("frames_duplicated",), int(a.get("frames_duplicated", 0)), "duplicated frames")
-        need(report.samples_withheld == 0, "nothing withheld")
+        # the daemon's status has no duplicate counter: the effect is checked instead
+        # (no sample twice in the raw files, none lost, frames_lost 0)
+        daemon_counter_equals(("frames_lost",), 0, "frames lost")
+        need(report.samples_withheld == 0 and report.samples_lost_unexpected == 0, "nothing lost")
         need(bool(checked), "sections compared with the truth")
     elif case == "frames-reordered":
         need(a.get("frames_reordered", 0) > 0, "the harness reordered frames")
-        daemon_counter_equals(("frames_reordered",), int(a.get("frames_reordered", 0)), "reordered frames")
-        lost = _counter(st, "frames_lost")
-        need(lost in (0, None), f"no frame lost to reordering (daemon says {lost})")
+        daemon_counter_equals(("frames_lost",), 0, "frames lost (every swap repaired)")
+        need(report.samples_lost_unexpected == 0, "nothing lost")
         need(bool(checked), "sections compared with the truth")
     elif case == "bus-off":
         need(a.get("frames_bus_off", 0) > 0, "the ADC was bus-off for a while")
@@ -778,11 +810,11 @@ def check_expectation(case: str, report: HilReport) -> None:
         need(disc.get("gps-gap", 0) > 0, "segments in the tunnel discarded 'gps-gap'")
     elif case == "bad-nmea-checksums":
         need(g.get("bad_checksums", 0) > 0, "the harness sent bad checksums")
-        got = _counter(st, "checksum_errors", "bad_checksum", "checksum")
-        need(got is not None, "the daemon's status counts NMEA checksum errors")
+        got = source_status(st, "gps").get("malformed")
+        need(got is not None, "the daemon's status counts malformed NMEA sentences")
         if got is not None:
-            need(got == int(g.get("bad_checksums", 0)),
-                 f"the daemon counts {g.get('bad_checksums')} bad checksums, it says {got}")
+            need(int(got) == int(g.get("bad_checksums", 0)),
+                 f"the daemon counts {g.get('bad_checksums')} malformed sentences (the bad checksums), it says {got}")
         need(bool(checked), "sections compared with the truth")
     elif case == "daemon-killed-restarted":
         need(report.daemon_starts >= 2, "the daemon was restarted")
@@ -834,7 +866,8 @@ def _reported(rep: HilReport) -> dict:
         "frames_lost": _counter(st, "frames_lost"),
         "frames_duplicated": _counter(st, "frames_duplicated"),
         "frames_reordered": _counter(st, "frames_reordered"),
-        "nmea_checksum_errors": _counter(st, "checksum_errors", "bad_checksum", "checksum"),
+        "gps_malformed": source_status(st, "gps").get("malformed"),
+        "gps_valid_fixes": source_status(st, "gps").get("valid_fixes"),
         "rate_offset_ppm": next(iter([round(v, 1) for v in find_values(st, "rate_offset_ppm")
                                       if isinstance(v, (int, float))][-1:]), None),
         "below_min_rate": any(v is True for v in find_values(st, "below_min_rate")),

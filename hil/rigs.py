@@ -192,6 +192,63 @@ def open_rig(name: str, fd: bool = True) -> Rig:
 # ---------------------------------------------------------------------------- the daemon
 
 
+class NotifyListener:
+    """A service manager's end of sd_notify(3): a datagram socket at `path` that the
+    daemon finds in ``NOTIFY_SOCKET``; collects READY=1 / STATUS= / STOPPING=1 as systemd would."""
+
+    def __init__(self, path: Path) -> None:
+        import socket
+        import threading
+
+        self.path = Path(path)
+        try:
+            self.path.unlink()
+        except FileNotFoundError:
+            pass
+        self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self._sock.bind(str(self.path))
+        self._sock.settimeout(0.2)
+        self.ready = threading.Event()
+        self.stopping = threading.Event()
+        self.ready_count = 0
+        self.last_status: str | None = None
+        self.watchdogs = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._serve, name="hil-notify", daemon=True)
+        self._thread.start()
+
+    def _serve(self) -> None:
+        while not self._stop.is_set():
+            try:
+                data = self._sock.recv(65536)
+            except OSError:
+                continue
+            for line in data.decode("utf-8", "replace").splitlines():
+                key, _, value = line.partition("=")
+                if key == "READY" and value == "1":
+                    self.ready_count += 1
+                    self.ready.set()
+                elif key == "STATUS":
+                    self.last_status = value
+                elif key == "STOPPING":
+                    self.stopping.set()
+                elif key == "WATCHDOG":
+                    self.watchdogs += 1
+
+    def expect_restart(self) -> None:
+        self.ready.clear()
+        self.stopping.clear()
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(1.0)
+        self._sock.close()
+        try:
+            self.path.unlink()
+        except OSError:
+            pass
+
+
 class DaemonProcess:
     """The real `roughlog run --config FILE` in a process of its own.
 
@@ -201,8 +258,10 @@ class DaemonProcess:
     """
 
     def __init__(self, config_path: Path, log_path: Path, wrap=lambda argv: list(argv),
-                 extra_args: Sequence[str] = (), speedup: float = 1.0) -> None:
+                 extra_args: Sequence[str] = (), speedup: float = 1.0,
+                 notify_socket: Path | None = None) -> None:
         self.speedup = float(speedup)
+        self.notify_socket = notify_socket
         self.config_path = Path(config_path)
         self.log_path = Path(log_path)
         self.wrap = wrap
@@ -220,6 +279,8 @@ class DaemonProcess:
     def start(self) -> None:
         env = dict(os.environ)
         env.setdefault("PYTHONUNBUFFERED", "1")
+        if self.notify_socket is not None:
+            env["NOTIFY_SOCKET"] = str(self.notify_socket)
         log = open(self.log_path, "ab")
         try:
             self.proc = subprocess.Popen(self.argv, stdout=log, stderr=subprocess.STDOUT, env=env,
@@ -268,4 +329,4 @@ class DaemonProcess:
 
 
 __all__ = ["BUS_NAMES", "Rig", "SlcanRig", "UdpMulticastRig", "VcanRig", "RigUnavailable", "open_rig",
-           "best_bus", "bus_availability", "DaemonProcess"]
+           "best_bus", "bus_availability", "DaemonProcess", "NotifyListener"]

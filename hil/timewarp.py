@@ -28,19 +28,24 @@ def install(speedup: float) -> None:
     """Scale this process's ``time.monotonic`` by `speedup` from now on."""
     if not (speedup > 0):
         raise ValueError(f"speedup must be > 0, got {speedup!r}")
-    real = time.monotonic
-    real_ns = time.monotonic_ns
-    t0 = real()
-    t0_ns = real_ns()
+    # Callable objects, not functions: a function stored as a class attribute (pyserial's
+    # ``Timeout.TIME = time.monotonic``) would become a bound method and get `self`.
+    time.monotonic = _Scaled(time.monotonic, speedup)
+    time.monotonic_ns = _Scaled(time.monotonic_ns, speedup, integer=True)
 
-    def monotonic() -> float:
-        return t0 + (real() - t0) * speedup
 
-    def monotonic_ns() -> int:
-        return t0_ns + int((real_ns() - t0_ns) * speedup)
+class _Scaled:
+    """``t0 + speedup (clock() - t0)``, t0 = the clock when installed."""
 
-    time.monotonic = monotonic
-    time.monotonic_ns = monotonic_ns
+    def __init__(self, clock, speedup: float, integer: bool = False) -> None:
+        self._clock = clock
+        self._speedup = float(speedup)
+        self._t0 = clock()
+        self._integer = integer
+
+    def __call__(self):
+        t = self._t0 + (self._clock() - self._t0) * self._speedup
+        return int(t) if self._integer else t
 
 
 def main(argv: list[str] | None = None) -> int:
