@@ -30,6 +30,7 @@ __all__ = [
     "plot_spectrum",
     "plot_track",
     "plot_compare",
+    "compare_records_with_truth",
 ]
 
 # Sizes: a figure readable on a laptop screen and in a report at 100 dpi.
@@ -304,7 +305,11 @@ def plot_track(records: Sequence[dict], out: str | Path, band_m: float | None = 
     fig, axes = _new_figure()
     ax = axes[0]
     limit_db = None
-    for (period_start, period, rail, direction), rs in sorted(groups.items(), key=lambda kv: str(kv[0])):
+    # distinct markers and dashes too: days with the same levels must not hide each other
+    styles = [("o", "-"), ("s", "--"), ("^", "-."), ("D", ":"), ("v", "-"), ("P", "--")]
+    for n_line, ((period_start, period, rail, direction), rs) in enumerate(
+            sorted(groups.items(), key=lambda kv: str(kv[0]))):
+        marker, dashes = styles[n_line % len(styles)]
         rs = sorted(rs, key=lambda r: (r["chainage_start_m"], r["chainage_end_m"]))
         x = np.array([0.5 * (r["chainage_start_m"] + r["chainage_end_m"]) for r in rs])
         if rms:
@@ -322,7 +327,8 @@ def plot_track(records: Sequence[dict], out: str | Path, band_m: float | None = 
         label = period
         if len(variants) > 1:
             label += "".join(f", {v}" for v in (f"{rail} rail" if rail else None, direction) if v)
-        ax.plot(x, y, marker="." if x.size > 60 else "o", markersize=4,
+        ax.plot(x, y, marker=marker, markersize=4 if x.size > 60 else 5, linestyle=dashes,
+                markerfacecolor="none" if n_line % 2 else None,
                 drawstyle="steps-mid" if rms else "default", label=label)
     if not rms:
         bands_present = sorted({b for r in recs for b in (r.get("bands_m") or [])}, reverse=True)
@@ -424,3 +430,45 @@ def plot_compare(records: Sequence[dict], actual_levels_db: Sequence[Sequence[fl
         title += f"\n|derived − actual| ≤ 1 dB in {np.mean(np.abs(finite) <= 1.0) * 100:.0f} % of valid bands"
     ax.set_title(title, fontsize=11)
     return _save(fig, out, title, axes)
+
+
+def compare_records_with_truth(records: Sequence[dict], truth, channel: int | None = None,
+                               offset_m: float = 0.0, segment_length_m: float = 4.0,
+                               overlap: float = 0.5) -> tuple[list[dict], list[list[float | None]]]:
+    """The comparable records of one channel and the actual levels over their sections.
+
+    The actual levels come from `roughlog compare`'s own computation
+    (`edge.commands.compare.compare_records`: the truth profile through the same
+    segments, window and bands); "comparable" is its definition too (the truth
+    has as many whole segments in the section as the derivation used).
+
+    Parameters
+    ----------
+    records : summary records.
+    truth : path of a truth CSV (distance_m, roughness_m), or a (distance_m, roughness_m) pair.
+    channel : the channel to compare (default: the lowest present).
+    offset_m : truth distance = chainage + offset_m.
+    """
+    from edge.commands.compare import compare_records  # noqa: PLC0415 - R's compare logic
+
+    if isinstance(truth, (str, Path)):
+        from sim.run import read_truth_csv  # noqa: PLC0415
+
+        dist, rough = read_truth_csv(truth)
+    else:
+        dist, rough = (np.asarray(a, float) for a in truth)
+    recs = [r for r in records if "levels_db" in r and "section" in r]
+    if not recs:
+        raise PlotError("no summary records to compare")
+    chans = sorted({int(r.get("channel", 0)) for r in recs})
+    ch = chans[0] if channel is None else int(channel)
+    if ch not in chans:
+        raise PlotError(f"no records of channel {ch} (channels present: {', '.join(map(str, chans))})")
+    recs = sorted((r for r in recs if int(r.get("channel", 0)) == ch and int(r.get("segments_used", 0)) > 0),
+                  key=lambda r: (r["chainage_start_m"], r["section"]))
+    comps = compare_records(recs, dist, rough, segment_length_m, overlap, offset_m)
+    keep = [(r, c) for r, c in zip(recs, comps) if c.comparable]
+    if not keep:
+        raise PlotError("no section is comparable with the truth (the truth does not cover the sections "
+                        "with the segments the derivation used; check --offset-m)")
+    return [r for r, _ in keep], [c.actual_db for _, c in keep]

@@ -38,6 +38,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     cp.add_argument("summaries", metavar="SUMMARIES", help="summary JSON Lines file of the run")
     cp.add_argument("truth", metavar="TRUTH.csv", help="true roughness profile (distance_m, roughness_m)")
     cp.add_argument("--channel", type=int, default=None, help="channel to compare (default: the first present)")
+    cp.add_argument("--offset-m", type=float, default=0.0, help="truth distance = chainage + offset (default 0)")
     cp.add_argument("--out", metavar="FILE", help="output file (default compare.png)")
 
 
@@ -61,7 +62,8 @@ def run(args: argparse.Namespace) -> int:
         else:
             records = read_summaries([args.summaries])
             out = args.out or "compare.png"
-            recs, actual = plots.compare_records_with_truth(records, args.truth, channel=args.channel)
+            recs, actual = plots.compare_records_with_truth(records, args.truth, channel=args.channel,
+                                                            offset_m=args.offset_m)
             result = plots.plot_compare(recs, actual, out)
     except ImportError as exc:
         print(f"roughlog plot: {exc}", file=sys.stderr)
