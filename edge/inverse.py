@@ -77,17 +77,21 @@ class Prewhitening:
     def gh_magnitude_sq(self, freq_hz) -> np.ndarray:
         """|G(f) H(f)|^2 [dimensionless when G ~ 1/H] at frequencies 0 <= f <= f_s/2.
 
-        |G_1|^2 omega^4 is evaluated exactly; |G_2 Q|^2 = |G_2 H|^2 / omega^4 (-> 1 at low
-        frequency, smooth on the scale of f_s / M and of the 44 Hz resonance) by linear
-        interpolation in a table of spacing f_s / 2^17 (relative error below 1e-5).
+        |G_1|^2 is evaluated exactly; |G_2 Q|^2 = |G_2 H|^2 / omega^4 (-> 1 at low frequency,
+        smooth: G_2 ~ 1/Q) by linear interpolation in a table of spacing f_s / 2^17
+        (relative error below 1e-5). Without an FIR (no pre-whitening), |H|^2 is exact.
         """
         f = np.asarray(freq_hz, dtype=float)
         f1 = np.atleast_1d(f)
         g1 = signal.sosfreqz(self.sos, worN=f1, fs=self.sample_rate_hz)[1]
-        df = self.sample_rate_hz / _TABLE_POINTS
-        t = np.interp(f1 / df, np.arange(self._table.size), self._table)
-        w2 = (2 * np.pi * f1) ** 2
-        out = (g1.real ** 2 + g1.imag ** 2) * (w2 * w2) * t
+        g1sq = g1.real ** 2 + g1.imag ** 2
+        if self.taps.size == 1:
+            h = transfer(2 * np.pi * f1, self.params)
+            out = g1sq * (h.real ** 2 + h.imag ** 2) * self.taps[0] ** 2
+        else:
+            df = self.sample_rate_hz / _TABLE_POINTS
+            w2 = (2 * np.pi * f1) ** 2
+            out = g1sq * (w2 * w2) * np.interp(f1 / df, np.arange(self._table.size), self._table)
         return out.reshape(f.shape)
 
 
@@ -149,9 +153,13 @@ def design_prewhitening(sample_rate_hz: float, params: VehicleTrack = VehicleTra
     above = np.nonzero(env > settle_rel * env.max())[0]
     settle = int(above[-1] + 1) + m
 
-    # table of |G_2 Q|^2, Q = H / (-omega^2) (magnitude is delay independent)
+    # table of |G_2 Q|^2, Q = H / (-omega^2), Q(0) = 1 (the magnitude does not depend on the delay)
     g2 = np.fft.rfft(taps, _TABLE_POINTS)
-    table = (np.abs(g2) ** 2) * _q_magnitude_sq(fs, params)
+    ft = np.arange(_TABLE_POINTS // 2 + 1) * fs / _TABLE_POINTS
+    q2 = np.ones(ft.size)
+    hq = transfer(2 * np.pi * ft[1:], params)
+    q2[1:] = (hq.real ** 2 + hq.imag ** 2) / (2 * np.pi * ft[1:]) ** 4
+    table = (g2.real ** 2 + g2.imag ** 2) * q2
     return Prewhitening(fs, sos, taps, d, settle, float(corner_hz), float(top_hz), params, table)
 
 
@@ -159,33 +167,24 @@ def identity_prewhitening(sample_rate_hz: float, params: VehicleTrack = VehicleT
     """No pre-whitening (the paper's procedure exactly): G = 1, |G H|^2 = |H|^2."""
     fs = float(sample_rate_hz)
     return Prewhitening(fs, np.array([[1.0, 0, 0, 1.0, 0, 0]]), np.array([1.0]), 0, 0, 0.0, fs / 2,
-                        params, _q_magnitude_sq(fs, params))
-
-
-def _q_magnitude_sq(fs: float, params: VehicleTrack) -> np.ndarray:
-    """|Q|^2 = |H|^2 / omega^4 on the table grid (Q(0) = 1: the wheel follows the roughness)."""
-    ft = np.arange(_TABLE_POINTS // 2 + 1) * fs / _TABLE_POINTS
-    w = 2 * np.pi * ft
-    q2 = np.ones(ft.size)
-    h = transfer(w[1:], params)
-    q2[1:] = (h.real ** 2 + h.imag ** 2) / w[1:] ** 4
-    return q2
+                        params, np.ones(1))
 
 
 def prewhiten(accel, design: Prewhitening) -> np.ndarray:
     """One-shot reference: y = G a along axis 0, delay removed, the input held at both ends.
 
-    The IIR starts in the steady state of a constant input a[0] (so an offset makes no
-    step); the FIR sees that steady output before the start and the last IIR output
-    held after the end.
+    The first sample a[0] is subtracted first (a sensor offset then makes neither a step
+    nor a large constant whose rounding would swamp the weak lines; the difference,
+    the constant G(0) a[0], is removed with each segment's mean), the input before the
+    start is taken as a[0] (zero state), and the last IIR output is held after the end.
     """
     a = np.asarray(accel, dtype=float)
     squeeze = a.ndim == 1
     if squeeze:
         a = a[:, None]
     n = a.shape[0]
-    zi = signal.sosfilt_zi(design.sos)[:, :, None] * a[0][None, None, :]
-    u, _ = signal.sosfilt(design.sos, a, axis=0, zi=zi)
+    a = a - a[0][None, :]  # G(a - a0) = G a - G(0) a0: a constant, removed with each segment's mean
+    u = signal.sosfilt(design.sos, a, axis=0)
     m, d = design.taps.size, design.delay_samples
     up = np.concatenate([np.repeat(u[:1], m - 1, axis=0), u, np.repeat(u[-1:], d, axis=0)])
     y = np.stack([np.convolve(up[:, c], design.taps)[m - 1 + d: m - 1 + d + n] for c in range(a.shape[1])], axis=1)
@@ -222,10 +221,9 @@ class StreamingPrewhitener:
 
     def _iir(self, at: np.ndarray) -> np.ndarray:
         if self._zi is None:
-            self._zi = signal.sosfilt_zi(self.design.sos)[:, None, :] * at[:, 0][None, :, None]
-            u0, _ = signal.sosfilt(self.design.sos, at[:, :1], axis=-1, zi=self._zi)
-            self._buf[:, : self._m - 1] = u0[:, :1]  # steady history before the start
-        u, self._zi = signal.sosfilt(self.design.sos, at, axis=-1, zi=self._zi)
+            self._a0 = at[:, :1].copy()
+            self._zi = np.zeros((self.design.sos.shape[0], self.n_channels, 2))
+        u, self._zi = signal.sosfilt(self.design.sos, at - self._a0, axis=-1, zi=self._zi)
         return u
 
     def _run_fir(self) -> np.ndarray:

@@ -82,8 +82,7 @@ class SegmentSpectra:
         gh2[sel] = self.pw.gh_magnitude_sq(f[sel])
         conv = np.zeros(k_max)
         conv[sel] = v / gh2[sel]
-        wf = np.fft.rfft(w)[:2]
-        entry = (w, wf, scale, k_max, valid, conv, v)
+        entry = (w, scale, k_max, valid, conv, v)
         self._cache[n] = entry
         if len(self._cache) > self._CACHE:
             self._cache.popitem(last=False)
@@ -108,12 +107,13 @@ class SegmentSpectra:
             The grid speed l_s f_s / N.
         """
         c, n = y.shape
-        w, wf, scale, k_max, valid, conv, v = self._for_length(n)
-        # mean removal after the FFT: the periodic Hann's transform has only lines 0 and 1,
-        # so rfft((y - mu) w) = rfft(y w) - mu W on those two lines and is unchanged elsewhere
-        mu = y.mean(axis=1)
-        spec = sfft.rfft(y * w, axis=-1)[:, :k_max]
-        spec[:, :2] -= mu[:, None] * wf[None, :min(2, k_max)]
+        w, scale, k_max, valid, conv, v = self._for_length(n)
+        # the mean is removed before the FFT (as scipy's detrend="constant"): an offset (the
+        # leaky integrator turns a sensor offset into a large constant) would otherwise leave
+        # its rounding error on the weak lines
+        yd = y - y.mean(axis=1, keepdims=True)
+        yd *= w
+        spec = sfft.rfft(yd, axis=-1)[:, :k_max]
         pk = (spec.real ** 2 + spec.imag ** 2) * scale
         p = np.full((c, self.n_lines), np.nan)
         p[:, :k_max] = pk

@@ -90,7 +90,7 @@ def random_profile(length_m: float = 200.0, dx_m: float = 0.001, lambda_min_m: f
 
 def constant_speed_record(distance_m, roughness_m, speed_mps: float, sample_rate_hz: float,
                           params: VehicleTrack = VehicleTrack(), pad_m: float = 0.0,
-                          n_channels: int = 1) -> SyntheticRecord:
+                          n_channels: int = 1, drop_above_nyquist: bool = False) -> SyntheticRecord:
     """Acceleration at constant speed from a roughness profile, synthesised in the frequency domain.
 
     Parameters
@@ -103,9 +103,13 @@ def constant_speed_record(distance_m, roughness_m, speed_mps: float, sample_rate
     params : VehicleTrack
         Vehicle-track parameters of H(omega) (method eq. 3).
     pad_m : float
-        Zeros appended to the profile before it is treated as periodic [m].
+        At least this many metres of zeros are appended before the profile is treated
+        as periodic (a few grid points more make the period a whole number of samples).
     n_channels : int
         Columns of the returned acceleration (identical copies) when > 1.
+    drop_above_nyquist : bool
+        Remove profile content above f_s / (2 v) (an ideal anti-alias filter) instead of
+        refusing it.
 
     Returns
     -------
@@ -120,18 +124,25 @@ def constant_speed_record(distance_m, roughness_m, speed_mps: float, sample_rate
     if not (math.isfinite(sample_rate_hz) and sample_rate_hz > 0):
         raise ValueError(f"sample_rate_hz must be > 0, got {sample_rate_hz!r}")
     dx = (x[-1] - x[0]) / (x.size - 1)
+    # pad with at least pad_m of zeros, and as many more grid points as make the period a
+    # whole number of time samples (so the time grid is one exact period)
     n_pad = int(round(pad_m / dx))
+    for extra in range(0, 100000):
+        nt_f = (x.size + n_pad + extra) * dx * sample_rate_hz / speed_mps
+        if abs(nt_f - round(nt_f)) <= 1e-6 * max(1.0, nt_f) * 1e-3:
+            n_pad += extra
+            break
+    else:
+        raise ValueError(f"no padding makes the period a whole number of samples (dx {dx} m, "
+                         f"f_s {sample_rate_hz} Hz, v {speed_mps} m/s)")
     prof = np.concatenate([r, np.zeros(n_pad)])
     period_m = prof.size * dx
-    nt_f = period_m * sample_rate_hz / speed_mps
-    nt = int(round(nt_f))
-    if abs(nt - nt_f) > 1e-6:
-        raise ValueError(f"(length + pad) f_s / v = {nt_f} must be a whole number of samples")
+    nt = int(round(period_m * sample_rate_hz / speed_mps))
     spec = np.fft.rfft(prof) / prof.size          # Fourier-series coefficients per line j / period
     nyq_t = nt // 2
     if spec.size - 1 > nyq_t:
         tail = spec[nyq_t + 1:]
-        if np.max(np.abs(tail), initial=0.0) > 1e-9 * np.max(np.abs(spec)):
+        if not drop_above_nyquist and np.max(np.abs(tail), initial=0.0) > 1e-6 * np.max(np.abs(spec)):
             raise ValueError("the profile has content above f_s / (2 v): raise the sample rate")
         spec = spec[: nyq_t + 1]
     tspec = np.zeros(nyq_t + 1, dtype=complex)
@@ -149,3 +160,12 @@ def constant_speed_record(distance_m, roughness_m, speed_mps: float, sample_rate
     return SyntheticRecord(time_s=t, position_m=x[0] + speed_mps * t, accel_mps2=accel,
                            roughness_m=rough_t, speed_mps=float(speed_mps),
                            sample_rate_hz=float(sample_rate_hz))
+
+
+def profile_record(profile, speed_mps: float, sample_rate_hz: float, params: VehicleTrack = VehicleTrack(),
+                   pad_m: float = 20.0, n_channels: int = 1, drop_above_nyquist: bool = False) -> SyntheticRecord:
+    """`constant_speed_record` of a profile object with distance_m and roughness_m
+    (e.g. sim.roughness.Profile)."""
+    return constant_speed_record(profile.distance_m, profile.roughness_m, speed_mps, sample_rate_hz,
+                                 params=params, pad_m=pad_m, n_channels=n_channels,
+                                 drop_above_nyquist=drop_above_nyquist)
