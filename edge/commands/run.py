@@ -299,7 +299,8 @@ def run_simulated(scenario_name: str, data_dir: Path, speedup: float = DEFAULT_S
         print(f"roughlog run: scenario {scenario_name!r}: {exc}", file=sys.stderr)
         return 2
     data_dir.mkdir(parents=True, exist_ok=True)
-    run = load_simulated_run(scenario, data_dir / ".simcache")
+    # ROUGHLOG_SIM_CACHE: where simulated runs are kept (tests share one); default DATA_DIR/.simcache
+    run = load_simulated_run(scenario, Path(os.environ.get("ROUGHLOG_SIM_CACHE") or data_dir / ".simcache"))
     truth = data_dir / "truth" / f"{scenario.run.name}.csv"
     truth.parent.mkdir(exist_ok=True)
     write_truth_csv(truth, run.truth_distance_m, run.truth_roughness_m)
