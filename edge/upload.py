@@ -874,6 +874,7 @@ class Uploader:
         path = self.remote_path(e)
         where = self._where(e)
         t0 = time.monotonic()
+        c0 = time.thread_time()
         conn = None
         try:
             try:
@@ -885,6 +886,7 @@ class Uploader:
             if status not in (200, 201, 204):
                 _raise_for_status("PUT", where, status, reason)
             t1 = time.monotonic()
+            c1 = time.thread_time()
             try:
                 self._verify(conn, path, e, where, stop)
             except (OSError, http.client.HTTPException) as exc:
@@ -893,7 +895,9 @@ class Uploader:
             if conn is not None:
                 conn.close()
         t2 = time.monotonic()
-        self.last_transfer = {"bytes": float(e.size), "put_s": t1 - t0, "verify_s": t2 - t1}
+        # Wall and CPU (this thread) seconds of the last verified file: for bench/upload.py.
+        self.last_transfer = {"bytes": float(e.size), "put_s": t1 - t0, "verify_s": t2 - t1,
+                              "put_cpu_s": c1 - c0, "verify_cpu_s": time.thread_time() - c1}
 
     def _put(self, conn: http.client.HTTPConnection, path: str, e: Entry, f: Any,
              stop: threading.Event | None) -> tuple[int, str]:
