@@ -104,7 +104,7 @@ class OutboxLocked(RuntimeError):
 # Configuration
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, repr=False)
 class UploadConfig:
     """The ``[upload]`` table: where and how closed files go to the depot.
 
@@ -185,6 +185,12 @@ class UploadConfig:
     def depot(self) -> str:
         """`base_url` with credentials and query removed: what logs and status show."""
         return redact_url(self.base_url)
+
+    def __repr__(self) -> str:
+        # A logged configuration must not carry the password of a user:pass@ URL.
+        items = ", ".join(f"{f.name}={(self.depot if f.name == 'base_url' else getattr(self, f.name))!r}"
+                          for f in fields(self))
+        return f"UploadConfig({items})"
 
 
 def _config_problems(c: UploadConfig) -> list[str]:

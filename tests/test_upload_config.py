@@ -75,6 +75,7 @@ def test_credentials_never_in_errors_or_redacted_urls():
         UploadConfig.from_mapping({"base_url": "https://fleet:s3cr3t@depot.example/x?sig=zz"})
     assert "s3cr3t" not in str(info.value) and "zz" not in str(info.value)
     assert "s3cr3t" not in UploadConfig(base_url=url).depot
+    assert "s3cr3t" not in repr(UploadConfig(base_url=url)) and "depot.example:8443" in repr(UploadConfig(base_url=url))
 
 
 def _token(tmp_path, mode, text="abc.DEF-123_456"):
