@@ -35,7 +35,9 @@ chainage carries the receiver's position error (metres, correlated over seconds)
 4. **Off-route.** Samples the timeline left unpositioned because their fixes were
    off the route (its `off_route` mask) are NaN to the deriver, like a GPS gap; the
    segments of each section that overlap an off-route stretch are then reported as
-   discarded "off-route" instead of "gps-gap".
+   discarded "off-route" instead of "gps-gap". (As after a long GPS gap, a section
+   lying wholly inside an off-route stretch gets no record: the deriver never
+   opens it.)
 
 Fixed memory: a few floats, one SectionDeriver, and the off-route stretches of the
 sections still open.
@@ -287,13 +289,18 @@ class RouteSectionDeriver:
     def _convert(self, sec: Section) -> RouteSection:
         discarded = dict(sec.segments_discarded)
         gaps = discarded.get("gps-gap", 0)
-        if gaps and self._off_spans:
+        spans = list(self._off_spans)
+        if self._off_since_u is not None:
+            # still off the route: the deriver gives up on a segment whose position
+            # stands still for too long, before the stretch has ended
+            spans.append((self._off_since_u, math.inf))
+        if gaps and spans:
             base = sec.index * self._hop
             n_off = 0
             for m in range(self._k):
                 x0 = base + m * self._seg_step
                 x1 = x0 + self._seg_len
-                if any(x0 < hi and x1 > lo for lo, hi in self._off_spans):
+                if any(x0 < hi and x1 > lo for lo, hi in spans):
                     n_off += 1
             moved = min(n_off, gaps)
             if moved:
