@@ -206,3 +206,49 @@ def test_plots_from_the_runs(days, tmp_path):
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     assert (tmp_path / "c.png").stat().st_size > 20_000
+
+
+def test_replay_with_a_route_then_aggregate_and_plot_from_the_command_line(tmp_path):
+    """The files way: raw MCAP -> roughlog replay --route -> roughlog aggregate -> roughlog plot."""
+    from edge.rawlog import ChannelInfo, RawWriter, RunMetadata
+    from tests.across_days import SCALE_MPS2_PER_COUNT
+
+    route = build_route()
+    route_file = tmp_path / "route.geojson"
+    route_file.write_text(json.dumps(route.to_geojson()))
+    x, rough, _ = rail_profiles()
+    summaries = []
+    for k, (direction, speed) in enumerate((("increasing", 12.5), ("decreasing", 10.0))):
+        p = make_pass(route, x, rough, direction, speed, utc_s(DAYS[0], 8 + k), seed=k)
+        run_id = f"run-{direction}"
+        meta = RunMetadata(SAMPLE_RATE_HZ, (SCALE_MPS2_PER_COUNT,), vehicle_id="T7", sensor_id="acc-1",
+                           run_id=run_id, source="sim", channels=(ChannelInfo(0, "1L", "left"),))
+        raw = tmp_path / f"{run_id}.mcap"
+        items = sorted([(b.receive_monotonic_s, 0, b) for b in p.blocks]
+                       + [(rx, 1, text) for rx, text in p.nmea_lines], key=lambda t: (t[0], t[1]))
+        with RawWriter(raw, meta) as w:
+            for rx, kind, item in items:
+                t_ns = int(round(rx * 1e9))
+                if kind == 0:
+                    w.write_sample_block(item, t_ns)
+                else:
+                    w.write_nmea(item, t_ns, t_ns)
+        out = tmp_path / run_id
+        proc = subprocess.run([sys.executable, "-m", "edge.cli", "replay", str(raw), "--out", str(out),
+                               "--route", str(route_file), "--no-progress"],
+                              capture_output=True, text=True, timeout=300)
+        assert proc.returncode == 0, proc.stderr
+        recs = [json.loads(line) for line in (out / "summaries.jsonl").read_text().splitlines()]
+        assert {r["chainage_ref"] for r in recs} == {"route"} and {r["direction"] for r in recs} == {direction}
+        assert sum(r["segments_used"] == 10 for r in recs) >= 18
+        summaries.append(out / "summaries.jsonl")
+    agg = tmp_path / "agg.jsonl"
+    proc = subprocess.run([sys.executable, "-m", "edge.cli", "aggregate", *map(str, summaries),
+                           "--split-direction", "--out", str(agg)], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    recs = [r for r in read_aggregate(agg) if r["kind"] == "section"]
+    assert {r["direction"] for r in recs} == {"increasing", "decreasing"}
+    proc = subprocess.run([sys.executable, "-m", "edge.cli", "plot", "track", str(agg), "--band", "0.1",
+                           "--out", str(tmp_path / "t.png")], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert (tmp_path / "t.png").stat().st_size > 20_000
