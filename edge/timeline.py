@@ -29,9 +29,9 @@ Three estimates, all streaming with fixed memory:
    exact for constant acceleration, with s_b − s_a = (v_a + v_b) Δt / 2 (the
    trapezoid integral of the fixes' speed). Without speeds (GGA-only receivers)
    s is linear between fixes over their geodesic distance. The geodesic distance
-   between fixes (haversine on the WGS84 mean radius) checks the integral: a
-   disagreement beyond ``distance_check_abs_m + distance_check_rel × distance`` is
-   counted (`status()['distance_mismatches']`). Samples between fixes further apart
+   between fixes (haversine on the WGS84 mean radius) checks the integral: summed
+   over `distance_check_s`, a disagreement beyond ``distance_check_abs_m +
+   distance_check_rel × distance`` is counted (`status()['distance_mismatches']`). Samples between fixes further apart
    than `max_fix_gap_s` (tunnels; invalid fixes count as absent), or before the
    first fix, get position NaN ("unpositioned": the derivation discards their
    segments as "gps-gap"); across such a gap s continues by the geodesic distance.
@@ -151,9 +151,11 @@ class ClockFit:
                 self._bins.append(self._cur)
             self._cur_bin = b
             self._cur = (r, int(counter), float(t_rx_s))
+            self._dirty = True      # refit once per bin: the fit is a few hundred points
         elif r < self._cur[0]:
             self._cur = (r, int(counter), float(t_rx_s))
-        self._dirty = True
+            if len(self._bins) < 3:
+                self._dirty = True
 
     def _points(self) -> tuple[np.ndarray, np.ndarray]:
         pts = list(self._bins) + ([self._cur] if self._cur is not None else [])
@@ -232,6 +234,12 @@ class TimelineConfig:
         Tolerance of the integrated-speed vs geodesic-distance check.
     utc_window : int
         Fixes over which the UTC offset is taken.
+    gps_latency_s : float
+        The receiver's known constant output latency (fix epoch to first byte of
+        its sentence), s, subtracted; it cannot be measured from the stream (see
+        the module docstring), 0 unless the receiver's data sheet gives it.
+    distance_check_s : float
+        Interval over which integrated speed and geodesic distance are compared, s.
     """
 
     max_fix_gap_s: float = 3.0
@@ -243,6 +251,8 @@ class TimelineConfig:
     distance_check_abs_m: float = 3.0
     distance_check_rel: float = 0.2
     utc_window: int = 64
+    gps_latency_s: float = 0.0
+    distance_check_s: float = 5.0
 
     def __post_init__(self) -> None:
         for k in ("max_fix_gap_s", "fix_wait_s", "min_rate_hz", "clock_window_s", "clock_bin_s",
@@ -324,6 +334,9 @@ class Timeline:
         # (receive time, valid samples, samples) of the last blocks, for the effective rate
         self._valid_hist: collections.deque = collections.deque(maxlen=1024)
         self._last_end_counter: int | None = None
+        self._fx_arr: np.ndarray | None = None     # self._fx as an array, rebuilt on change
+        self._check_speed_m = self._check_geo_m = self._check_t_s = 0.0
+        self._valid_sum = 0
         self.counts = collections.Counter()
 
     # ------------------------------------------------------------------ input
@@ -334,10 +347,14 @@ class Timeline:
         if self._last_end_counter is not None and block.first_counter < self._last_end_counter:
             self.counts["adc_restarts"] += 1
             self._valid_hist.clear()
+            self._valid_sum = 0
         self._last_end_counter = block.end_counter
         self.clock.add(block.end_counter - 1, block.receive_monotonic_s)
-        self._valid_hist.append((block.receive_monotonic_s, int(np.count_nonzero(block.valid)),
-                                 block.n_samples))
+        if len(self._valid_hist) == self._valid_hist.maxlen:
+            self._valid_sum -= self._valid_hist[0][1]
+        nv = int(np.count_nonzero(block.valid))
+        self._valid_hist.append((block.receive_monotonic_s, nv, block.n_samples))
+        self._valid_sum += nv
         self._latest_s = max(self._latest_s, block.receive_monotonic_s)
         self._pending.append(block)
         self.counts["blocks_in"] += 1
@@ -352,9 +369,9 @@ class Timeline:
             self.counts["fixes_invalid"] += 1
             return
         if math.isfinite(fix.utc_s) and self._offsets:
-            t = fix.utc_s - max(self._offsets)
+            t = fix.utc_s - self._utc_offset()
         else:
-            t = fix.receive_monotonic_s
+            t = fix.receive_monotonic_s - self.config.gps_latency_s
         v = fix.speed_mps if (math.isfinite(fix.speed_mps) and fix.speed_mps >= 0) else math.nan
         ch = math.nan
         if self.chainage_fn is not None:
@@ -371,11 +388,18 @@ class Timeline:
             geo = float(haversine_m(la0, lo0, fix.lat_deg, fix.lon_deg))
             if dt <= self.config.max_fix_gap_s and math.isfinite(v0) and math.isfinite(v):
                 ds = 0.5 * (v0 + v) * dt
-                if abs(ds - geo) > self.config.distance_check_abs_m + self.config.distance_check_rel * max(ds, geo):
-                    self.counts["distance_mismatches"] += 1
+                self._check_speed_m += ds
+                self._check_geo_m += geo
+                self._check_t_s += dt
+                if self._check_t_s >= self.config.distance_check_s:
+                    a, b = self._check_speed_m, self._check_geo_m
+                    if abs(a - b) > self.config.distance_check_abs_m + self.config.distance_check_rel * max(a, b):
+                        self.counts["distance_mismatches"] += 1
+                    self._check_speed_m = self._check_geo_m = self._check_t_s = 0.0
             else:
                 if dt > self.config.max_fix_gap_s:
                     self.counts["fix_gaps"] += 1
+                self._check_speed_m = self._check_geo_m = self._check_t_s = 0.0
                 ds = geo
             s = s0 + ds
         else:
@@ -384,10 +408,12 @@ class Timeline:
         self.counts["fixes_used"] += 1
         if len(self._fx) > self._MAX_FIXES:
             del self._fx[: len(self._fx) - self._MAX_FIXES]
+        self._fx_arr = None
 
     # ------------------------------------------------------------------ output
     def _utc_offset(self) -> float:
-        return max(self._offsets) if self._offsets else math.nan
+        """UTC minus monotonic time, s (the least-delayed sentence, less the known latency)."""
+        return (max(self._offsets) + self.config.gps_latency_s) if self._offsets else math.nan
 
     def _positions(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         n = t.size
@@ -396,7 +422,9 @@ class Timeline:
         off_route = np.zeros(n, bool) if self.chainage_fn is not None else None
         if len(self._fx) < 2:
             return pos, spd, off_route
-        fx = np.array(self._fx)
+        if self._fx_arr is None:
+            self._fx_arr = np.array(self._fx)
+        fx = self._fx_arr
         ft, fs, fv, fc = fx[:, 0], fx[:, 1], fx[:, 2], fx[:, 3]
         j = np.searchsorted(ft, t, side="right")   # ft[j-1] <= t < ft[j]
         a = j - 1
@@ -476,6 +504,7 @@ class Timeline:
         i = int(np.searchsorted(ft, t0, side="right")) - 1
         if i > 0:
             del self._fx[:i]
+            self._fx_arr = None
 
     # ------------------------------------------------------------------ status
     @property
@@ -488,7 +517,8 @@ class Timeline:
         h = self._valid_hist
         if len(h) < 2 or h[-1][0] <= h[0][0]:
             return math.nan
-        return sum(x[1] for x in list(h)[1:]) / (h[-1][0] - h[0][0])
+        # samples after the first block's receive time, over the time since it
+        return (self._valid_sum - h[0][1]) / (h[-1][0] - h[0][0])
 
     @property
     def below_min_rate(self) -> bool:
