@@ -805,7 +805,7 @@ class Daemon:
         return {
             "state": self.state, "pid": os.getpid(), "vehicle_id": cfg.vehicle_id, "run_id": self.run_id,
             "uptime_s": time.monotonic() - self.started_monotonic_s, "config": cfg.source,
-            "speedup": self.timescale.speedup,
+            "speedup": self.timescale.speedup, "simulated": self._source_label == "sim",
             "sources": sources, "gps": gps,
             "chainage_m": pipeline_status.get("position_m", self._chainage_m),
             "sections_done": self.sections_done, "records_written": self.records_written,

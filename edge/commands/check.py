@@ -82,7 +82,10 @@ def run(args: argparse.Namespace) -> int:
         gps_utc = check_sources_live(rep, live, cfg)
     else:
         gps_utc = check_sources_direct(rep, cfg, args.duration)
-    check_clock(rep, gps_utc)
+    if gps_utc != "skip":
+        check_clock(rep, gps_utc)
+    else:
+        check_clock(rep, None)
     return 1 if rep.failed else 0
 
 
@@ -153,6 +156,9 @@ def check_sources_live(rep: Report, live: dict, cfg) -> float | None:
     _gps_line(rep, gps.get("fix"), gps.get("satellites"), gps.get("hdop"), gps.get("speed_mps"),
               "from the running daemon")
     utc = gps.get("utc")
+    if live.get("simulated"):
+        rep.line(None, "clock", "the daemon runs the simulated tram: its GPS time is the scenario's, not compared")
+        return "skip"
     if utc and speed == 1.0:
         import datetime as _dt
 
