@@ -24,7 +24,7 @@ import pytest
 
 from conftest import missing, require_root, require_tool
 from upload_helpers import (HashCorruptingFakeServer, LossWatch, Nginx, VethNamespace, expected_remote, make_files,
-                            wait_for)
+                            make_test_ca, wait_for)
 from edge.upload import Outbox, UploadConfig, Uploader
 
 VEHICLE = "tram07"
@@ -92,12 +92,23 @@ def _some_not_on_server(run: Run, server_files: dict[str, str]) -> bool:
     return any(rel not in server_files for rel in run.expected)
 
 
-def test_server_stopped_mid_transfer_and_restarted(tmp_path, run_box):
+@pytest.fixture(scope="module")
+def test_ca(tmp_path_factory):
+    require_tool("openssl")
+    return make_test_ca(tmp_path_factory.mktemp("ca"))
+
+
+@pytest.mark.parametrize("scheme", ["http", "https"])
+def test_server_stopped_mid_transfer_and_restarted(tmp_path, run_box, scheme, request):
     require_tool("nginx")
-    with Nginx(tmp_path / "nginx") as ng:
+    tls, extra = None, {}
+    if scheme == "https":
+        ca = request.getfixturevalue("test_ca")
+        tls, extra = (ca["cert"], ca["key"]), {"ca_bundle": str(ca["ca"])}
+    with Nginx(tmp_path / "nginx", tls=tls) as ng:
         run = Run(tmp_path, ng.root)
         run_box.append(run)
-        run.start(UploadConfig(base_url=ng.url, bandwidth_bytes_per_s=2_000_000, **FAST))
+        run.start(UploadConfig(base_url=ng.url, bandwidth_bytes_per_s=2_000_000, **FAST, **extra))
         assert wait_for(ng.body_in_progress, 15), "no transfer seen"
         ng.stop()
         assert wait_for(lambda: "PUT" in run.errors() or "verify" in run.errors(), 10)
@@ -145,14 +156,18 @@ def test_random_packet_drop(tmp_path, run_box):
         assert dropped > 20  # the fault really happened
 
 
-def test_wrong_hash_from_the_server(tmp_path, run_box):
-    with HashCorruptingFakeServer(tmp_path / "fake-root", corrupt_reads=3) as fake:
+@pytest.mark.parametrize("hash_header", [None, "x-content-sha256", "repr-digest"])
+def test_wrong_hash_from_the_server(tmp_path, run_box, hash_header):
+    """None: read back by GET and hashed (as with nginx); otherwise the server's own
+    hash in the HEAD answer is used and no GET is made."""
+    with HashCorruptingFakeServer(tmp_path / "fake-root", corrupt_reads=3, hash_header=hash_header) as fake:
         run = Run(tmp_path, fake.root, raw_sizes=(500_000, 300_000))
         run_box.append(run)
         run.start(UploadConfig(base_url=fake.url, **FAST))
         run.finish(fake.files)
         assert fake.corrupt_left == 0
         assert fake.puts == len(run.files) + 3  # each corrupted read-back led to exactly one re-send
+        assert fake.gets == (0 if hash_header else len(run.files) + 3)
         assert "SHA-256 on the server" in run.errors()
 
 

@@ -248,11 +248,23 @@ def test_tls_verification_off_works_and_warns_every_pass(tmp_path, test_ca, capl
 
 
 def _roughlog(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
+    """`roughlog upload ARGS` as a real process."""
     return subprocess.run([sys.executable, "-m", "edge.cli", "upload", *args], capture_output=True, text=True,
                           timeout=timeout, cwd=Path(__file__).resolve().parents[1])
 
 
-def test_command_uploads_a_directory(tmp_path, nginx):
+def _cli(capsys, *args: str) -> subprocess.CompletedProcess:
+    """`roughlog upload ARGS` through edge.cli.main in this process (the same code, no
+    interpreter start: the suite runs on 2 shared cores)."""
+    from edge.cli import main
+
+    capsys.readouterr()
+    rc = main(["upload", *args])
+    out = capsys.readouterr()
+    return subprocess.CompletedProcess(args, rc, out.out, out.err)
+
+
+def test_command_uploads_a_directory(tmp_path, nginx, capsys):
     files = make_files(tmp_path / "data")
     tok = tmp_path / "token"
     tok.write_text("t0ken-xyz\n")
@@ -261,23 +273,30 @@ def test_command_uploads_a_directory(tmp_path, nginx):
     p = _roughlog(*common, "--token-file", str(tok))
     assert p.returncode == 2 and "chmod 600" in p.stderr and "t0ken" not in p.stderr + p.stdout
     os.chmod(tok, 0o600)
-    p = _roughlog(*common, "--token-file", str(tok), "--no-raw", "--status")
+    p = _cli(capsys, *common, "--token-file", str(tok), "--no-raw", "--status")
     assert p.returncode == 0 and json.loads(p.stdout)["queue_files"] == 0  # status only: nothing queued yet
-    p = _roughlog(*common, "--token-file", str(tok), "--no-raw", "--once")
+    p = _cli(capsys, *common, "--token-file", str(tok), "--no-raw", "--once")
     assert p.returncode == 0, p.stderr
     assert json.loads(p.stdout)["raw_not_sent_files"] == 0  # --no-raw: raw never queued
     assert set(nginx.files()) == {k for k in expected_remote(files, VEHICLE) if "summaries" in k}
-    p = _roughlog(*common, "--token-file", str(tok), "--retention", "delete", "--set", "backoff_initial_s=0.1")
+    p = _cli(capsys, *common, "--token-file", str(tok), "--retention", "delete", "--set", "backoff_initial_s=0.1")
     assert p.returncode == 0, p.stderr
     assert nginx.files() == expected_remote(files, VEHICLE)
     assert not any(p.exists() for p in files if p.suffix == ".mcap")
     assert all(p.exists() for p in files if p.suffix == ".jsonl")  # sent earlier with retention keep
-    p = _roughlog("--url", "http://127.0.0.1:1", "--vehicle", VEHICLE, "--dir", str(tmp_path / "data"),
-                  "--set", "no_such_key=1")
+    p = _cli(capsys, "--url", "http://127.0.0.1:1", "--vehicle", VEHICLE, "--dir", str(tmp_path / "data"),
+             "--set", "no_such_key=1")
     assert p.returncode == 2 and "upload.no_such_key" in p.stderr
+    # Depot unreachable: one pass, exit 1, the queue reported, nothing touched.
+    other = make_files(tmp_path / "other", raw_sizes=(1000,), n_summaries=1)
+    p = _cli(capsys, "--url", f"http://127.0.0.1:{free_port()}", "--vehicle", VEHICLE,
+             "--dir", str(tmp_path / "other"), "--once", "--retention", "delete")
+    st = json.loads(p.stdout)
+    assert p.returncode == 1 and st["state"] == "unreachable" and st["queue_files"] == 2
+    assert st["oldest"].endswith("Z") and all(x.exists() for x in other)
 
 
-def test_command_with_daemon_config(tmp_path, nginx):
+def test_command_with_daemon_config(tmp_path, nginx, capsys):
     pytest.importorskip("edge.config")
     pytest.importorskip("edge.derivation", reason="edge.config composes edge.derivation (engineer D)")
     data = tmp_path / "var"
@@ -291,7 +310,7 @@ def test_command_with_daemon_config(tmp_path, nginx):
     assert (data / "outbox" / "entries").is_dir()
     # While another process holds the outbox (the daemon), the command refuses.
     with Outbox(data / "outbox"):
-        p = _roughlog("--config", str(cfg))
+        p = _cli(capsys, "--config", str(cfg))
     assert p.returncode == 3 and "in use" in p.stderr
 
 

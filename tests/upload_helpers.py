@@ -257,14 +257,21 @@ class VethNamespace:
 
 class HashCorruptingFakeServer:
     """A FAKE depot (http.server, not nginx) that stores PUTs faithfully but, for the
-    first ``corrupt_reads`` GETs, returns the content with one byte flipped: what a
-    server with a bad disk or a broken proxy does. Used to test the hash check."""
+    first ``corrupt_reads`` read-backs, reports the content with one byte flipped: what
+    a server with a bad disk or a broken proxy does. Used to test the hash check.
 
-    def __init__(self, root: Path, corrupt_reads: int) -> None:
+    ``hash_header``: None (like nginx: no hash, the client must GET), or
+    "x-content-sha256" / "repr-digest": HEAD answers with the SHA-256 of what the
+    server holds (of the flipped content while corrupting) in that header.
+    """
+
+    def __init__(self, root: Path, corrupt_reads: int, hash_header: str | None = None) -> None:
         self.root = Path(root)
         self.root.mkdir(parents=True, exist_ok=True)
         self.corrupt_left = corrupt_reads
+        self.hash_header = hash_header
         self.puts = 0
+        self.gets = 0
         self.lock = threading.Lock()
         outer = self
 
@@ -280,11 +287,30 @@ class HashCorruptingFakeServer:
                 assert str(p).startswith(str(outer.root.resolve()))
                 return p
 
+            def _take_corruption(self, data: bytes) -> bytes:
+                with outer.lock:
+                    corrupt = outer.corrupt_left > 0 and len(data) > 0
+                    if corrupt:
+                        outer.corrupt_left -= 1
+                if not corrupt:
+                    return data
+                flipped = bytearray(data)
+                flipped[len(flipped) // 2] ^= 0x01
+                return bytes(flipped)
+
             def do_HEAD(self) -> None:  # noqa: N802
                 p = self._file()
                 if p.is_file():
                     self.send_response(200)
                     self.send_header("Content-Length", str(p.stat().st_size))
+                    if outer.hash_header:
+                        digest = hashlib.sha256(self._take_corruption(p.read_bytes())).digest()
+                        if outer.hash_header == "repr-digest":
+                            import base64
+
+                            self.send_header("Repr-Digest", f"sha-256=:{base64.b64encode(digest).decode()}:")
+                        else:
+                            self.send_header("X-Content-SHA256", digest.hex())
                 else:
                     self.send_response(404)
                     self.send_header("Content-Length", "0")
@@ -297,17 +323,13 @@ class HashCorruptingFakeServer:
                     self.send_header("Content-Length", "0")
                     self.end_headers()
                     return
-                data = bytearray(p.read_bytes())
                 with outer.lock:
-                    corrupt = outer.corrupt_left > 0 and len(data) > 0
-                    if corrupt:
-                        outer.corrupt_left -= 1
-                if corrupt:
-                    data[len(data) // 2] ^= 0x01
+                    outer.gets += 1
+                data = p.read_bytes() if outer.hash_header else self._take_corruption(p.read_bytes())
                 self.send_response(200)
                 self.send_header("Content-Length", str(len(data)))
                 self.end_headers()
-                self.wfile.write(bytes(data))
+                self.wfile.write(data)
 
             def do_PUT(self) -> None:  # noqa: N802
                 n = int(self.headers["Content-Length"])
