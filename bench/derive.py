@@ -30,10 +30,12 @@ def _blocks(seconds: float, fs: float, n_ch: int, speed_mps: float, block_s: flo
 
 
 def run(seconds: float, fs: float, n_ch: int, speed_mps: float, config: DerivationConfig, trace: bool):
-    d = SectionDeriver(fs, config, n_ch)
-    n_sections = 0
     if trace:
         tracemalloc.start()
+    d = SectionDeriver(fs, config, n_ch)
+    if trace:
+        tracemalloc.reset_peak()  # the design's temporaries are gone; keep what the deriver holds
+    n_sections = 0
     t0 = time.process_time()
     for a, pos in _blocks(seconds, fs, n_ch, speed_mps, 0.1):
         n_sections += len(d.feed(a, pos))
