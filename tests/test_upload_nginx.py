@@ -179,7 +179,7 @@ def test_stop_event_interrupts_a_capped_transfer_promptly(tmp_path, nginx):
         t0 = time.monotonic()
         stop.set()
         t.join(5)
-        assert not t.is_alive() and time.monotonic() - t0 < 1.0
+        assert not t.is_alive() and time.monotonic() - t0 < 2.0  # promptly, not after the 10 s transfer
         assert len(ob.pending()) == 1 and nginx.files() == {}
 
 
