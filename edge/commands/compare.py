@@ -152,10 +152,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("summaries", metavar="SUMMARIES", help="summary records (JSON Lines)")
     parser.add_argument("truth", metavar="TRUTH.csv", help="truth profile (distance_m,roughness_m)")
     parser.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    parser.add_argument("--markdown", action="store_true", help="print Markdown tables (for docs)")
     parser.add_argument("--segment-length-m", type=float, default=4.0, help="derivation segment length (4)")
     parser.add_argument("--overlap", type=float, default=0.5, help="segment overlap (0.5)")
     parser.add_argument("--offset-m", type=float, default=0.0, help="truth distance = chainage + offset (0)")
     parser.add_argument("--channel", type=int, default=None, help="only this channel")
+    parser.add_argument("--section", type=int, default=None, help="only this section index")
     parser.add_argument("--min-segments", type=int, default=1, metavar="K",
                         help="only sections whose derivation used at least K segments (default 1)")
 
@@ -177,6 +179,8 @@ def run(args: argparse.Namespace) -> int:
         return 2
     if args.channel is not None:
         records = [r for r in records if int(r.get("channel", 0)) == args.channel]
+    if args.section is not None:
+        records = [r for r in records if int(r["section"]) == args.section]
     records = [r for r in records if int(r["segments_used"]) >= args.min_segments]
     comps = compare_records(records, dist, rough, args.segment_length_m, args.overlap, args.offset_m)
     ok = [c for c in comps if c.comparable and c.worst_abs_error_db is not None]
@@ -190,6 +194,23 @@ def run(args: argparse.Namespace) -> int:
             "worst_channel": worst.channel if worst else None,
             "worst_band_m": worst.worst_band_m if worst else None,
         }, indent=1))
+    elif args.markdown:
+        for c in comps:
+            sp = ""
+            if c.speed_min_mps is not None and c.speed_max_mps is not None:
+                sp = f", {c.speed_min_mps:.2f}→{c.speed_max_mps:.2f} m/s"
+            state = "" if c.comparable else f" — not comparable (derived used {c.segments_used}, truth has {c.truth_segments} segments)"
+            print(f"Section {c.section} (channel {c.channel}): {c.chainage_start_m:.2f}–{c.chainage_end_m:.2f} m{sp}, "
+                  f"{c.segments_used} segments{state}\n")
+            print("| band (m) | derived (dB) | actual (dB) | error (dB) |")
+            print("|---|---|---|---|")
+            for b, d, a, e in zip(c.bands_m, c.derived_db, c.actual_db, c.error_db):
+                print(f"| {b:g} | {_fmt(d).strip()} | {_fmt(a).strip()} | {_fmt(e).strip()} |")
+            if c.worst_abs_error_db is not None:
+                print(f"\nworst \\|error\\| {c.worst_abs_error_db:.2f} dB at {c.worst_band_m:g} m\n")
+        if worst:
+            print(f"worst \\|error\\| over {len(ok)} comparable section(s): {worst.worst_abs_error_db:.2f} dB "
+                  f"(section {worst.section}, channel {worst.channel}, {worst.worst_band_m:g} m)")
     else:
         for c in comps:
             sp = ""
