@@ -149,6 +149,7 @@ class FaultCase:
     name: str
     faults: HilFaults
     expect: str  # the expected outcome in words (printed; the checks are in hil.harness)
+    max_speedup: float | None = None  # cases that need time after an event (a restart) play slower
 
 
 def fault_matrix(duration_s: float, short: bool = False) -> list[FaultCase]:
@@ -156,7 +157,6 @@ def fault_matrix(duration_s: float, short: bool = False) -> list[FaultCase]:
 
     `short`: the suite's version (the same faults, milder where it saves time).
     """
-    mid = 0.5 * duration_s
     q = 0.3 * duration_s
     cases = [
         FaultCase("clean", HilFaults(), "every frame arrives; bands within tolerance"),
@@ -178,8 +178,9 @@ def fault_matrix(duration_s: float, short: bool = False) -> list[FaultCase]:
                   "segments in the tunnel discarded 'gps-gap'; no position guessed; no crash"),
         FaultCase("bad-nmea-checksums", HilFaults(gps=GpsFaults(bad_checksum_prob=0.05, seed=12)),
                   "daemon counts the bad checksums and uses the good sentences; bands within tolerance"),
-        FaultCase("daemon-killed-restarted", HilFaults(kill_at_s=(mid,)),
-                  "daemon restarts; every file readable; no section twice; only sections in flight missing"),
+        FaultCase("daemon-killed-restarted", HilFaults(kill_at_s=(0.25 * duration_s,)),
+                  "daemon restarts; every file readable; no section twice; only what was in flight "
+                  "(at most the fsync interval) lost", max_speedup=1.0),
     ]
     return cases
 

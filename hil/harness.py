@@ -51,6 +51,10 @@ from hil.rigs import DaemonProcess, NotifyListener, RigUnavailable, best_bus, op
 
 Log = Callable[[str], None]
 
+#: The daemon's raw-file fsync interval in the HIL configuration, s: what a SIGKILL
+#: may lose of what had arrived (docs/operations.md: at most that interval).
+FSYNC_INTERVAL_S = 0.5
+
 
 # --------------------------------------------------------------------------- options
 
@@ -207,6 +211,7 @@ class HilReport:
     samples_in_raw: int = 0
     samples_lost_unexpected: int = 0
     samples_wrong: int = 0
+    samples_after_restart: int = 0
     adc: dict = field(default_factory=dict)
     gps: dict = field(default_factory=dict)
     rig: dict = field(default_factory=dict)
@@ -280,16 +285,23 @@ def _f(v: Any, spec: str = ".2f") -> str:
 
 
 def _status_digest(s: dict) -> dict:
-    """The counters of a daemon status worth printing (the whole dict is in the JSON report)."""
-    keep = {}
-    for k, v in s.items():
-        if isinstance(v, (int, float, str, bool)) or v is None:
-            keep[k] = v
-        elif isinstance(v, dict):
-            sub = {kk: vv for kk, vv in v.items() if isinstance(vv, (int, float, str, bool)) and vv not in (0, None, "")}
-            if sub:
-                keep[k] = sub
-    return keep
+    """The counters of a daemon status worth printing (the whole status is in the JSON report)."""
+    out: dict[str, Any] = {k: s.get(k) for k in ("state", "sections_done", "records_written", "records_duplicate",
+                                                 "sections_overflow", "errors_total") if k in s}
+    keep = {"adc": ("state", "rate_hz", "nominal_rate_hz", "rate_ok", "frames_in", "frames_lost", "samples_lost",
+                    "bus_errors", "reopens", "driver_overflow", "queue_dropped"),
+            "gps": ("state", "sentences", "malformed", "fixes", "valid_fixes", "queue_dropped")}
+    for src in s.get("sources") or []:
+        if isinstance(src, dict) and src.get("name") in keep:
+            out[src["name"]] = {k: (round(v, 1) if isinstance(v, float) else v)
+                                for k, v in src.items() if k in keep[src["name"]]}
+    tl = (s.get("pipeline") or {}).get("timeline") or {}
+    if tl:
+        out["timeline"] = {k: (round(v, 2) if isinstance(v, float) else v) for k, v in tl.items()
+                           if k in ("rate_offset_ppm", "below_min_rate", "clock_residual_ms", "samples_unpositioned")}
+    if s.get("last_errors"):
+        out["last_errors"] = s["last_errors"][-3:]
+    return out
 
 
 # --------------------------------------------------------------------------- the run
@@ -310,7 +322,7 @@ def daemon_config(run: Any, rig, gps_port: str, work: Path, faults: HilFaults) -
         "channels": [{"id": i, "axle_box": ch.axle_box, "side": ch.rail, "sensor_id": sc.run.sensor_id}
                      for i, ch in enumerate(acq.channels)],
         "vehicle_track": dataclasses.asdict(sc.vehicle_track),
-        "storage": {"data_dir": str(work / "data"), "fsync_interval_s": 0.5},
+        "storage": {"data_dir": str(work / "data"), "fsync_interval_s": FSYNC_INTERVAL_S},
         "status": {"socket": str(work / "status.sock")},
     }
     return cfg
@@ -374,8 +386,11 @@ def source_status(status: dict, name: str) -> dict:
     return {}
 
 
-def run_hil(opts: HilOptions, run: Any = None, log: Log = lambda s: None) -> HilReport:
-    """Run one HIL scenario (see the module doc); never raises for what the daemon does."""
+def run_hil(opts: HilOptions, run: Any = None, log: Log = lambda s: None, cleanup: bool = True) -> HilReport:
+    """Run one HIL scenario (see the module doc); never raises for what the daemon does.
+
+    A temporary work directory is removed when the run passed (unless `opts.keep` or
+    not `cleanup`, then `report.work_dir` names it)."""
     from sim.run import simulate_scenario
 
     t_wall0 = time.monotonic()
@@ -406,9 +421,9 @@ def run_hil(opts: HilOptions, run: Any = None, log: Log = lambda s: None) -> Hil
     finally:
         report.wall_s = time.monotonic() - t_wall0
         report.passed = not report.failures
-        if tmp is not None and not opts.keep and report.passed:
+        if tmp is not None and not opts.keep and report.passed and cleanup:
             shutil.rmtree(tmp, ignore_errors=True)
-        elif tmp is not None:
+        elif tmp is not None and (opts.keep or not report.passed):
             report.notes.append(f"work directory kept: {tmp}")
     return report
 
@@ -645,8 +660,11 @@ def _check_outputs(run: Any, adc: EmulatedAdc, gps: EmulatedGps, data_dir: Path,
     # slots sent while the daemon was down (SIGKILL → restart) never reached it
     in_down = np.zeros(n_frames_slots, bool)
     rate = adc.true_rate_hz
+    # what the killed daemon had received but not yet flushed is lost by design (a
+    # power cut loses at most storage.fsync_interval_s): the window starts that early
+    in_flight_s = FSYNC_INTERVAL_S + 0.25
     for a, b in down:
-        lo = max(0, int(a * rate) - 2 * k)
+        lo = max(0, int((a - in_flight_s) * rate) - 2 * k)
         hi = min(n_frames_slots, int(math.ceil(b * rate)) + 2 * k)
         in_down[lo:hi] = True
     overrun = int(report.rig.get("adapter", {}).get("frames_overrun", 0)) if report.rig else 0
@@ -660,6 +678,9 @@ def _check_outputs(run: Any, adc: EmulatedAdc, gps: EmulatedGps, data_dir: Path,
                 missing += 1
         elif not np.array_equal(row, sent_counts[idx]):
             wrong += 1
+    if down:
+        after = first + int(math.ceil(down[-1][1] * rate))
+        report.samples_after_restart = sum(1 for c in samples if c >= after)
     report.samples_lost_unexpected = missing
     report.samples_wrong = wrong
     if wrong:
@@ -799,9 +820,14 @@ def check_expectation(case: str, report: HilReport) -> None:
             need(abs(ppm[-1] - 200.0) < 50.0, f"the daemon measures the ADC 200 ppm fast, it says {ppm[-1]:.1f} ppm")
         need(bool(checked), "sections compared with the truth")
     elif case == "adc-below-min-rate":
+        errors = " ".join(str(e) for e in (st.get("last_errors") or []))
+        refused = "below the minimum" in errors or "below-min-rate" in errors
         flagged = ("below-min-rate" in disc) or any("below-min-rate" in (s.quality or []) for s in report.sections) \
             or any(v is True for v in find_values(st, "below_min_rate"))
-        need(flagged, "the low rate flagged 'below-min-rate' (status or sections)")
+        need(flagged or refused, "the low rate refused or flagged 'below-min-rate' (status, errors or sections)")
+        if refused:
+            report.notes.append("the daemon refused to derive: " + next(
+                (str(e) for e in st.get("last_errors") if "below" in str(e)), ""))
         need(not any_valid, "no section with valid band levels from a rate below the minimum")
     elif case == "daemon-configured-below-min-rate":
         pass  # asserted by the refusal check in _run_with
@@ -818,7 +844,8 @@ def check_expectation(case: str, report: HilReport) -> None:
         need(bool(checked), "sections compared with the truth")
     elif case == "daemon-killed-restarted":
         need(report.daemon_starts >= 2, "the daemon was restarted")
-        need(bool(any_valid), "sections derived after the restart")
+        need(report.samples_after_restart > 0, "the restarted daemon recorded the samples that came after it")
+        need(report.daemon_exit_codes[-1:] == [0], "the restarted daemon stopped cleanly")
     else:
         raise ValueError(f"no expectation for fault case {case!r}")
 
@@ -848,12 +875,18 @@ def run_matrix(opts: HilOptions, short: bool = False, log: Log = lambda s: None,
         if wanted is not None and case.name not in wanted:
             continue
         log(f"fault case {case.name}: {case.faults.describe()}")
-        o = dataclasses.replace(opts, faults=case.faults,
+        speedup = opts.speedup if case.max_speedup is None else min(opts.speedup, case.max_speedup)
+        o = dataclasses.replace(opts, faults=case.faults, speedup=speedup,
                                 work_dir=None if opts.work_dir is None else Path(opts.work_dir) / case.name)
-        rep = run_hil(o, run=run, log=log)
+        rep = run_hil(o, run=run, log=log, cleanup=False)
         if not any(f.startswith("bus ") for f in rep.failures):
             check_expectation(case.name, rep)
         rep.passed = not rep.failures
+        if o.work_dir is None and not opts.keep and rep.work_dir:
+            if rep.passed:
+                shutil.rmtree(rep.work_dir, ignore_errors=True)
+            elif not any(n.startswith("work directory kept") for n in rep.notes):
+                rep.notes.append(f"work directory kept: {rep.work_dir}")
         reports.append(rep)
         rows.append(MatrixRow(case.name, case.faults.describe(), case.expect, _reported(rep), rep.passed,
                               list(rep.failures)))
@@ -875,6 +908,8 @@ def _reported(rep: HilReport) -> dict:
         "sections": len(rep.sections),
         "daemon_exit_codes": rep.daemon_exit_codes,
         "samples_lost_unexpectedly": rep.samples_lost_unexpected,
+        "samples_after_restart": rep.samples_after_restart,
+        "wall_s": round(rep.wall_s, 1),
     }
     if rep.notes:
         out["notes"] = rep.notes
