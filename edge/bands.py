@@ -48,7 +48,8 @@ def nominal_wavelength_of_index(k) -> np.ndarray:
     decade = -((-k) // 10)  # ceil(k/10)
     mant_idx = 10 * decade - k  # 0..9
     mant = np.asarray(_R10)[mant_idx]
-    return mant * 10.0 ** (-decade.astype(float))
+    # round away the binary residue of mantissa x 10^-d (1.6 x 0.1 = 0.16000000000000003)
+    return np.round(mant * 10.0 ** (-decade.astype(float)), 12)
 
 
 def nominal_wavelengths_m(lambda_min_m: float = 0.02, lambda_max_m: float = 1.0) -> np.ndarray:

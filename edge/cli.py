@@ -28,6 +28,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "upload": ("edge.commands.upload", "send closed summaries/raw files to the depot server (verified, exactly once)"),
     "run": ("edge.commands.run", "the daemon (the systemd service); --simulate: the same daemon on the simulated tram"),
     "status": ("edge.commands.status", "the running daemon's live state: sources, rate, GPS, sections, disk, upload, errors"),
+    "derive-demo": ("edge.commands.derive_demo", "derive section spectra from a built-in synthetic tram signal (ISO 3095 + 0.1 m corrugation, 10 m/s) and print them"),
     "check": ("edge.commands.check", "self-test before leaving the vehicle: config, sources at rate, GPS fix, clock, disk"),
 }
 
