@@ -92,6 +92,10 @@ class FileRejected(UploadError):
     """This one file failed (4xx, size or hash mismatch): back it off, go on with the next."""
 
 
+class HashMismatch(FileRejected):
+    """What the server holds has another SHA-256 than the file (sent again later)."""
+
+
 class CredentialError(ParameterError):
     """The token file is missing, empty, malformed or readable by others."""
 
@@ -897,6 +901,19 @@ class Uploader:
                 self._verify(conn, path, e, where, stop)
             except (OSError, http.client.HTTPException) as exc:
                 raise TransportError(f"verify {where}: {_describe(exc)}") from None
+            except HashMismatch as exc:
+                # The server's copy differs from the recorded hash. If the local bytes no
+                # longer match it either (changed in place, or rotted on disk), the
+                # recorded hash is what is wrong: take the bytes as they are, say so.
+                try:
+                    local_sha, _ = file_sha256(e.path)
+                except OSError:
+                    raise exc from None
+                if local_sha != e.sha256:
+                    self.outbox.rehash(e)
+                    raise FileRejected(f"{exc}; the local file's content changed since it was queued "
+                                       f"(same size and mtime): hashed again") from None
+                raise
         finally:
             if conn is not None:
                 conn.close()
@@ -977,7 +994,7 @@ class Uploader:
                 raise FileRejected(f"verify {where}: read back {got} bytes, sent {e.size}")
             server_hash = h.hexdigest()
         if server_hash != e.sha256:
-            raise FileRejected(f"verify {where}: SHA-256 on the server {server_hash[:16]}... differs from "
+            raise HashMismatch(f"verify {where}: SHA-256 on the server {server_hash[:16]}... differs from "
                                f"the file's {e.sha256[:16]}...; will send it again")
 
     # -- passes -----------------------------------------------------------------

@@ -377,3 +377,24 @@ def test_summary_closed_during_a_raw_transfer_goes_next(tmp_path, nginx):
         assert not ob.pending()
     assert _put_order(nginx) == ["raw-2026-12-11T080100Z.mcap", "summaries-2026-12-11T090000Z.jsonl",
                                  "raw-2026-12-11T080000Z.mcap"]
+
+
+def test_local_bytes_changed_in_place_are_hashed_again(tmp_path, nginx):
+    """Same size and mtime but other bytes (rot, or a writer that restores the mtime):
+    the read-back disagrees with the recorded hash, the file is hashed again and sent
+    as it is, and the server ends up with exactly the local bytes."""
+    files = make_files(tmp_path / "data", raw_sizes=(100_000,), n_summaries=0)
+    raw = next(iter(files))
+    with Outbox(tmp_path / "ob") as ob:
+        ob.scan([tmp_path / "data"])
+        st = raw.stat()
+        data = bytearray(raw.read_bytes())
+        data[5000] ^= 0xFF
+        raw.write_bytes(bytes(data))
+        os.utime(raw, ns=(st.st_atime_ns, st.st_mtime_ns))
+        up = Uploader(UploadConfig(base_url=nginx.url, **FAST), ob, VEHICLE)
+        assert up.run(until_empty=True, max_time_s=20)
+        assert "content changed since it was queued" in up.status()["last_error"]
+    import hashlib
+
+    assert list(nginx.files().values()) == [hashlib.sha256(bytes(data)).hexdigest()]
