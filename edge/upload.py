@@ -569,6 +569,8 @@ class Outbox:
         is false. Returns how many files were newly queued.
         """
         added = 0
+        with self._lock:
+            known = {e.path for e in self._entries.values()}
         for d in directories:
             d = Path(d).absolute()
             if not d.is_dir():
@@ -581,15 +583,14 @@ class Outbox:
                     if kind is None or (kind == "raw" and not send_raw):
                         continue
                     p = rootp / name
-                    with self._lock:
-                        known = any(e.path == str(p) for e in self._entries.values())
-                    if known:
+                    if str(p) in known:
                         continue
                     try:
                         self.add(p, kind)
                     except (OSError, ValueError) as exc:
                         LOG.warning("outbox: not queued: %s", exc)
                         continue
+                    known.add(str(p))
                     added += 1
         return added
 
