@@ -1,0 +1,146 @@
+"""Power cuts: the real daemon (`roughlog run --config`, its own process) SIGKILLed at random
+moments of a simulated run and restarted each time, while the emulated tram drives on (ADC on
+an emulated slcan USB-CAN adapter on a pty, GPS on a pty, both in this process, real time).
+
+Afterwards: every MCAP file opens with the standard `mcap` reader, the summaries parse line
+by line, no record is duplicated (by key, nor two records over the same time), and the only
+sections missing are those in flight at a kill (every hole in the record times contains a kill).
+
+The suite runs 3 cuts of a 20 s run; `-m soak` runs 20 cuts of the 1 km `line` scenario.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import random
+import time
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+
+from tests.daemon_helpers import SHORT_SCENARIO
+
+pytest.importorskip("hil.rigs")
+
+
+def _utc(text: str) -> float:
+    return _dt.datetime.fromisoformat(text.replace("Z", "+00:00")).timestamp()
+
+
+def powercut_run(tmp_path: Path, scenario_text: str | None, n_kills: int, seed: int, cache: Path) -> None:
+    from edge.commands.run import load_simulated_run
+    from hil.emulators import EmulatedAdc, EmulatedGps
+    from hil.ptypair import PtyPair
+    from hil.rigs import DaemonProcess, NotifyListener, SlcanRig
+    from sim.scenario import Scenario, load_scenario
+    import tomllib
+
+    scenario = Scenario.from_mapping(tomllib.loads(scenario_text)) if scenario_text else load_scenario("line")
+    sim = load_simulated_run(scenario, cache)
+    data = tmp_path / "data"
+    rig = SlcanRig(fd=True)
+    gps_pty = PtyPair()
+    can = rig.daemon_can_table()
+    cfg = tmp_path / "roughlog.toml"
+    opts = "".join(f"{k} = {json.dumps(v)}\n" for k, v in can.pop("options", {}).items())
+    cfg.write_text(
+        '[vehicle]\nid = "cut-tram"\n'
+        f'[sources.adc]\nkind = "can"\nsample_rate_hz = {sim.sample_rate_hz}\n'
+        "[sources.adc.can]\n" + "".join(f"{k} = {json.dumps(v)}\n" for k, v in can.items())
+        + "[sources.adc.can.options]\n" + opts
+        + f'[sources.gps]\nport = "{gps_pty.slave_path}"\nbaud = 115200\n'
+        f'[[channels]]\nid = 0\naxle_box = "1L"\nside = "left"\n'
+        f'[storage]\ndata_dir = "{data}"\nfsync_interval_s = 0.5\nrotate_interval_s = 5.0\nchunk_size_bytes = 65536\n'
+        f'[status]\nsocket = "{tmp_path}/status.sock"\n')
+    notify = NotifyListener(tmp_path / "notify")
+    daemon = DaemonProcess(cfg, tmp_path / "daemon.log", notify_socket=notify.path)
+    adc = EmulatedAdc.from_run(rig.adc_bus, sim, fd=True)
+    gps = EmulatedGps.from_run(gps_pty, sim)
+    duration_s = sim.counts.shape[0] / sim.true_sample_rate_hz
+    rng = random.Random(seed)
+    spacing = (duration_s - 6.0) / n_kills
+    kills_run_s = sorted(3.0 + i * spacing + rng.uniform(0.5, spacing - 0.5) for i in range(n_kills))
+    try:
+        daemon.start()
+        assert notify.ready.wait(60), daemon.log_tail()
+        assert rig.wait_host_ready(10)
+        t0 = time.monotonic()
+        adc.start(t0)
+        gps.start(t0)
+        for k_s in kills_run_s:
+            while time.monotonic() - t0 < k_s:
+                time.sleep(0.01)
+            assert daemon.alive(), daemon.log_tail()
+            daemon.kill()  # the power cut
+            rig.host_closed()
+            notify.expect_restart()
+            daemon.start()
+            assert notify.ready.wait(60), daemon.log_tail()
+        assert adc.wait(duration_s + 30) and gps.wait(30)
+        time.sleep(4.0)  # the last fixes and sections come through
+        assert daemon.terminate(30) == 0, daemon.log_tail()
+    finally:
+        adc.stop()
+        gps.stop()
+        if daemon.alive():
+            daemon.kill()
+        notify.close()
+        rig.close()
+        gps_pty.close()
+    assert adc.error is None and gps.error is None
+    log = (tmp_path / "daemon.log").read_text()
+    assert daemon.exit_codes[:-1] == [-9] * n_kills and daemon.exit_codes[-1] == 0
+    assert log.count("recovery: raw file") >= 1, "the cut raw files were recovered at the restarts"
+
+    # 1. every raw file is a valid MCAP, for the standard reader
+    assert not list(data.rglob("*.partial")) and not list(data.rglob("*.recovering"))
+    raw_files = sorted((data / "raw").glob("*.mcap"))
+    assert len(raw_files) >= n_kills + 1
+    for p in raw_files:
+        with open(p, "rb") as f:
+            reader = make_reader(f)
+            assert reader.get_summary() is not None, p
+            n = sum(1 for _ in reader.iter_messages())
+            assert n > 0
+    # 2. the summaries parse line by line (a torn line would be set aside in summaries/torn/)
+    records = []
+    for p in sorted((data / "summaries").glob("*.jsonl")):
+        for line in p.read_text().splitlines():
+            records.append(json.loads(line))
+    torn = list((data / "summaries" / "torn").glob("*")) if (data / "summaries" / "torn").exists() else []
+    for t in torn:  # what was set aside is only ever the tail a cut left unfinished
+        assert len(t.read_text().splitlines()) == 1
+    # 3. nothing duplicated: by key, and no stretch of time reported twice for a channel
+    keys = [(r["run_id"], r["vehicle_id"], r["channel"], r["section"], r["time_start_utc"]) for r in records]
+    assert len(keys) == len(set(keys))
+    assert len({r["run_id"] for r in records}) >= 2
+    spans = sorted((_utc(r["time_start_utc"]), _utc(r["time_end_utc"])) for r in records if r["time_start_utc"])
+    hop_s = 20.0 / max(1.0, max(r["speed_mean_mps"] or 0 for r in records))
+    for (a0, a1), (b0, b1) in zip(spans, spans[1:]):
+        assert b0 - a0 > 0.5 * hop_s, f"two records over the same stretch: {(a0, a1)} and {(b0, b1)}"
+    # 4. nothing missing but what was in flight at a kill: every hole contains a kill
+    start_utc = sim.start_utc_ns / 1e9
+    kills_utc = [start_utc + k for k in kills_run_s]
+    holes = [(a1, b0) for (a0, a1), (b0, b1) in zip(spans, spans[1:]) if b0 - a0 > 2.5 * hop_s]
+    for h0, h1 in holes:
+        assert any(h0 - 3.0 <= k <= h1 + 0.5 for k in kills_utc), (
+            f"sections missing between {h0 - start_utc:.1f} s and {h1 - start_utc:.1f} s of the run, "
+            f"no kill there (kills at {kills_run_s})")
+    print(f"{n_kills} power cuts: {len(raw_files)} raw files, {len(records)} records, {len(holes)} holes, "
+          f"{len(torn)} torn lines set aside")
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    return tmp_path_factory.getbasetemp() / "simcache"
+
+
+def test_sigkill_at_random_moments_loses_only_what_was_in_flight(tmp_path, cache):
+    powercut_run(tmp_path, SHORT_SCENARIO, n_kills=3, seed=5, cache=cache)
+
+
+@pytest.mark.soak
+def test_sigkill_20_times_during_the_line_run(tmp_path, cache):
+    powercut_run(tmp_path, None, n_kills=20, seed=11, cache=cache)
