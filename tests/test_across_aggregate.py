@@ -298,3 +298,15 @@ def test_the_documented_analyst_script_runs_in_duckdb_and_agrees(tmp_path, rando
             approx_list(b["levels_db"], a["levels_db"])
         else:
             assert b["rms_accel_mps2"] == pytest.approx(a["rms_accel_mps2"])
+
+
+def test_gzipped_summaries_are_read(tmp_path, random_records):
+    import gzip
+
+    plain = write(tmp_path / "s.jsonl", random_records)
+    gz = tmp_path / "s.jsonl.gz"
+    with gzip.open(gz, "wt") as f:
+        f.write(plain.read_text())
+    a = aggregate_files([plain], progress=False)
+    b = aggregate_files([gz], progress=False)
+    assert a == b
