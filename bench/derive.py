@@ -9,8 +9,14 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 import time
 import tracemalloc
+
+# `python bench/derive.py` puts bench/ first on the path, where bench/sim.py would
+# shadow the sim package: look packages up from the installed tree instead
+_HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != _HERE]
 
 import numpy as np
 
@@ -48,10 +54,49 @@ def run(seconds: float, fs: float, n_ch: int, speed_mps: float, config: Derivati
     return cpu, n_sections, peak
 
 
+def accuracy() -> None:
+    """Round trip per speed and mode: worst |derived - actual| per band over the complete sections.
+
+    The profile is sim.roughness's (300 m, seed 7, ISO 3095 + 0.1 m corrugation), the
+    acceleration is synthesised in the frequency domain (sim.freqdomain), the actual
+    levels are scipy.signal.welch of the profile on the same sections.
+    """
+    from scipy import signal
+
+    from edge.bands import band_mean_squares, exact_centres_cpm, level_db, nominal_wavelengths_m
+    from edge.derivation import derive_sections
+    from sim.freqdomain import profile_record
+    from sim.roughness import RoughnessSpec, generate_profile
+
+    prof = generate_profile(RoughnessSpec(length_m=300.0), seed=7)
+    dx = prof.spacing_m
+    centres = exact_centres_cpm(nominal_wavelengths_m())
+    bands = nominal_wavelengths_m()
+    print("round trip (frequency-domain synthesis, 10 kHz): worst |derived - actual| per band [dB] "
+          "over complete sections")
+    print("mode                      v(m/s) sections  " + " ".join(f"{b:>6g}" for b in bands) + "   worst")
+    for name, cfg in (("pre-whitened (default)", DerivationConfig()),
+                      ("as written (no pre-whit.)", DerivationConfig(prewhiten=False))):
+        for v in (5.0, 10.0, 20.0):
+            rec = profile_record(prof, v, 10000.0)
+            errs = []
+            for s in derive_sections(rec.accel_mps2, 10000.0, rec.position_m, cfg):
+                if s.segments_used < 10 or s.chainage_end_m > prof.length_m - 0.5:
+                    continue
+                i0, i1 = int(round(s.chainage_start_m / dx)), int(round(s.chainage_end_m / dx))
+                k, p = signal.welch(prof.roughness_m[i0:i1], fs=1 / dx, window="hann",
+                                    nperseg=int(round(4 / dx)), noverlap=int(round(2 / dx)))
+                errs.append(s.levels_db - level_db(band_mean_squares(p, k[1] - k[0], centres)))
+            e = np.max(np.abs(np.array(errs)), axis=0)
+            print(f"{name:<26}{v:6g} {len(errs):8d}  " + " ".join(f"{x:6.2f}" for x in e) + f"  {e.max():6.3f}")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--seconds", type=float, default=120.0, help="simulated run length [s] (default 120)")
     ap.add_argument("--speed", type=float, default=10.0, help="constant speed [m/s] (default 10)")
+    ap.add_argument("--accuracy", action="store_true",
+                    help="also print the round-trip error per band, speed and mode")
     args = ap.parse_args()
     # one core: the derivation is single-threaded; keep BLAS/FFT threads out of it
     os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -67,6 +112,8 @@ def main() -> int:
     _, _, peak_long = run(60.0, fs, n_ch, args.speed, DerivationConfig(), trace=True)
     print(f"derive peak memory (tracemalloc, own allocations): {peak_short / 1e6:.2f} MB for 10 s, "
           f"{peak_long / 1e6:.2f} MB for 60 s")
+    if args.accuracy:
+        accuracy()
     return 0
 
 

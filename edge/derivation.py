@@ -751,8 +751,8 @@ class SectionDeriver:
         for i in sections:
             acc = self._acc_for(i)
             acc.used += 1
-            acc.sum_r += np.where(np.isfinite(r), r, 0.0)
-            acc.sum_p += np.where(np.isfinite(p), p, 0.0)
+            acc.sum_r += r
+            acc.sum_p += p
             acc.valid &= valid
             acc.sum_ms += ms
             self._note_kin(acc, kin)

@@ -99,10 +99,11 @@ class SegmentSpectra:
         Returns
         -------
         p : ndarray (C, n_lines)
-            P(f_k) of the windowed signal, units of y^2 / Hz (NaN beyond Nyquist).
+            P(f_k) of the windowed signal, units of y^2 / Hz (0 beyond Nyquist).
         r : ndarray (C, n_lines)
-            S_delta(kappa_k) [m^2 / (cycle/m)] (NaN where not valid).
+            S_delta(kappa_k) [m^2 / (cycle/m)] (0 where not valid).
         valid : ndarray (n_lines,) bool
+            The lines of r that are valid (the caller masks the others).
         v_mps : float
             The grid speed l_s f_s / N.
         """
@@ -115,9 +116,8 @@ class SegmentSpectra:
         yd *= w
         spec = sfft.rfft(yd, axis=-1)[:, :k_max]
         pk = (spec.real ** 2 + spec.imag ** 2) * scale
-        p = np.full((c, self.n_lines), np.nan)
+        p = np.zeros((c, self.n_lines))
         p[:, :k_max] = pk
-        r = np.full((c, self.n_lines), np.nan)
-        vk = valid[:k_max]
-        r[:, :k_max][:, vk] = (pk * conv)[:, vk]
+        r = np.zeros((c, self.n_lines))
+        r[:, :k_max] = pk * conv  # conv is 0 on the lines that are not valid
         return p, r, valid, v
