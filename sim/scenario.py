@@ -576,7 +576,23 @@ class Scenario:
 
     @property
     def run_length_m(self) -> float:
+        """Length of the roughness run over [m]: simulation.start_m to the end (without the lead-in)."""
         return self.end_m - self.simulation.start_m
+
+    @property
+    def lead_in_m(self) -> float:
+        """Distance covered during the lead-in [m]: the start speed x simulation.lead_in_s (0 from standstill).
+
+        (sim.run rounds the lead-in to whole samples; its SimRun.lead_in_m is the exact figure.)
+        """
+        profile = self.speed.build()
+        v0 = float(profile.state(profile.time_to_distance(self.simulation.start_m))[1])
+        return v0 * self.simulation.lead_in_s
+
+    @property
+    def total_length_m(self) -> float:
+        """The whole run's distance [m]: lead-in + run_length_m (the GPS chainage at the end)."""
+        return self.lead_in_m + self.run_length_m
 
     @property
     def duration_s(self) -> float:
