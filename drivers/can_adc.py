@@ -325,7 +325,7 @@ class AdcDecoder:
             rec = np.frombuffer(b"".join([datas[i] for i in idx.tolist()]), dt)
             vals = rec["v"][:, :k * nch].reshape(idx.size, k, nch)
             out += self._seq[fd].push(rec["counter"].astype(np.int64), np.full(idx.size, k, np.int64),
-                                      list(vals), rx_s[idx], nch, self._meta())
+                                      vals, rx_s[idx], nch, self._meta())
         return out
 
     def poll(self, now_s: float) -> list[SampleBlock]:

@@ -62,7 +62,9 @@ _VALID_MODES = frozenset("ADFRP")
 _INVALID_RMC_MODES = frozenset("NEMSV")
 _ESC = re.compile(rb"\x1b(\[[0-9;?]*[ -/]*[@-~]|[@-Z\\-_])")
 _TAIL_CHECKSUM = re.compile(rb"\*[0-9A-Fa-f]{2}$")
-_STARTS = (0x24, 0x21)   # '$', '!'
+_START_RE = re.compile(rb"[$!]")
+_NON_PRINTABLE = re.compile(rb"[^\x20-\x7e]")
+_CHECKSUM_FIELD = re.compile(r"[0-9A-Fa-f]{2}")
 
 
 @dataclass(frozen=True)
@@ -187,7 +189,7 @@ class NmeaSplitter:
             # an escape code cut by the chunking stays in the tail and is removed
             # once complete (the tail is split again with the next bytes)
         # positions of sentence starts
-        starts = [i for i, b in enumerate(line) if b in _STARTS] if (b"$" in line or b"!" in line) else []
+        starts = [m.start() for m in _START_RE.finditer(line)]
         if not starts:
             # no sentence start at all: noise
             st.noise_bytes += len(line)
@@ -283,13 +285,13 @@ class NmeaParser:
     def _classify(self, raw: bytes):
         """pynmea2 object or a reason string."""
         st = self.stats
-        if any(b < 0x20 or b > 0x7E for b in raw):
+        if _NON_PRINTABLE.search(raw):
             return "binary"
         text = raw.decode("ascii")
         star = text.rfind("*")
         if star < 0:
             return "missing-checksum"
-        if not re.fullmatch(r"[0-9A-Fa-f]{2}", text[star + 1:]):
+        if not _CHECKSUM_FIELD.fullmatch(text[star + 1:]):
             return "truncated"
         try:
             msg = pynmea2.parse(text, check=True)

@@ -146,15 +146,36 @@ class Sequencer:
     def _accept(self, full, lengths, values, rx_s, n_channels, meta) -> list[SampleBlock]:
         c = self.counters
         n = full.size
-        if self.next_counter is None:
+        lengths = np.asarray(lengths, np.int64)
+        nxt = self.next_counter
+        if (nxt is not None and self._p_start.size == 0 and int(full[0]) == nxt
+                and (n == 1 or np.array_equal(full[1:] - full[:-1], lengths[:-1]))):
+            # the usual case: in order, contiguous, nothing held -> one block at once
+            c.frames_ok += n
+            self._max_seen = max(self._max_seen, int(full[-1]))
+            self._remember(full)
+            if isinstance(values, np.ndarray):
+                samples = values.reshape(-1, n_channels)
+            else:
+                samples = np.concatenate(values, axis=0)
+            rows = int(samples.shape[0])
+            c.samples_ok += rows
+            self.next_counter = nxt + rows
+            return [SampleBlock(first_counter=nxt, samples=samples, valid=np.ones(rows, bool),
+                                receive_monotonic_s=float(np.max(rx_s)), **meta)]
+        values = list(values)
+        if nxt is None:
             # counters below 0 can only come from reordering before the very first
             # frame seen: they are treated as late
-            self.next_counter = max(0, int(full.min()))
-        nxt = self.next_counter
+            nxt = self.next_counter = max(0, int(full.min()))
         old = full < nxt
         # duplicates: already emitted (history), already pending, or earlier in this batch
-        in_hist = np.isin(full, self._hist)
-        in_pend = np.isin(full, self._p_start)
+        in_hist = np.zeros(n, bool)
+        if old.any():
+            hist = set(self._hist.tolist())
+            in_hist = np.fromiter((int(f) in hist for f in full), bool, count=n)
+        pend = set(self._p_start.tolist())
+        in_pend = np.fromiter((int(f) in pend for f in full), bool, count=n) if pend else np.zeros(n, bool)
         first_in_batch = np.zeros(n, bool)
         first_in_batch[np.unique(full, return_index=True)[1]] = True
         dup = (old & in_hist) | (~old & (in_pend | ~first_in_batch)) | (old & ~first_in_batch)

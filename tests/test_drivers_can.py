@@ -368,8 +368,8 @@ def test_adc_command_reports_rate_counters_and_config(capsys):
             while not stop.is_set():
                 if n % 2800 == 0:
                     bus.send(enc.config_message())
-                x = _counts(700, 4, n)
-                x[0, 2] = 32767
+                x = _counts(700, 4, n) // 4          # well inside the range ...
+                x[0, 2] = 32767                      # ... but channel 2 clips once a burst
                 for i, m in enumerate(enc.feed(x)):
                     if (n // 700 + i) % 50 != 7:        # 1 frame in 50 lost on the wire
                         bus.send(m)
