@@ -33,7 +33,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The argument parser; with `only`, just that command's module is imported
+    (so one command's import problem or optional dependency never breaks another)."""
     parser = argparse.ArgumentParser(
         prog="roughlog",
         description="Rail roughness spectra (EN 15610 one-third octaves, dB re 1 um) from axle-box vibration.",
@@ -43,13 +45,24 @@ def build_parser() -> argparse.ArgumentParser:
     for name, (module_name, help_text) in COMMANDS.items():
         p = sub.add_parser(name, help=help_text, description=help_text)
         p.set_defaults(_module=module_name)
-        importlib.import_module(module_name).configure(p)
+        if only is None or only == name:
+            importlib.import_module(module_name).configure(p)
     return parser
+
+
+def _command_in(argv: list[str]) -> str | None:
+    for token in argv:
+        if token in COMMANDS:
+            return token
+        if not token.startswith("-"):
+            return None
+    return None
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    parser = build_parser()
+    command = _command_in(argv)
+    parser = build_parser(only=command if command is not None else "")
     args = parser.parse_args(argv)
     module = importlib.import_module(args._module)
     try:
