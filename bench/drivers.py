@@ -62,9 +62,24 @@ def bench_decode(fd: bool, n_ch: int, n_frames: int, batch: int) -> float:
     return n_frames / best
 
 
-def bench_nmea() -> tuple[float, int]:
+def bench_nmea() -> tuple[float, int, float]:
+    """Sentences/s through the drivers, and pynmea2.parse alone on the same
+    checksummed sentences (the baseline: the parsing the drivers cannot avoid)."""
+    import re
+
+    import pynmea2
     data = b"".join(b"".join(l for l in f.read_bytes().splitlines(keepends=True) if not l.startswith(b"#"))
                     for f in sorted(CAPTURES.glob("*.log")))
+    sentences = [m.group(0).decode() for m in re.finditer(rb"\$[A-Z]{5},[ -)+-~]*\*[0-9A-F]{2}", data)]
+    base = math.inf
+    for _ in range(3):
+        t0 = time.perf_counter()
+        for s in sentences:
+            try:
+                pynmea2.parse(s, check=True)
+            except pynmea2.ParseError:
+                pass
+        base = min(base, time.perf_counter() - t0)
     best, n = math.inf, 0
     for _ in range(3):
         dec = NmeaDecoder()
@@ -74,7 +89,7 @@ def bench_nmea() -> tuple[float, int]:
         dec.flush()
         best = min(best, time.perf_counter() - t0)
         n = dec.stats.sentences
-    return n / best, n
+    return n / best, n, len(sentences) / base
 
 
 def _gps_epoch_lines(k: int) -> list[bytes]:
@@ -191,8 +206,9 @@ def main() -> int:
     print(f"decode classic 1 ch  : {bench_decode(False, 1, 60000, 64):10.0f} frames/s (batches of 64)")
     print(f"decode CAN FD 4 ch   : {bench_decode(True, 4, 30000, 64):10.0f} frames/s (batches of 64)")
     print(f"decode CAN FD 4 ch   : {bench_decode(True, 4, 30000, 8):10.0f} frames/s (batches of 8)")
-    rate, n = bench_nmea()
-    print(f"NMEA split+parse     : {rate:10.0f} sentences/s ({n} sentences of the real captures)")
+    rate, n, base = bench_nmea()
+    print(f"NMEA split+parse     : {rate:10.0f} sentences/s ({n} sentences of the real captures); "
+          f"pynmea2.parse alone {base:.0f}/s, ratio {rate / base:.2f}")
     print("reference load: 4 ch x 10 kHz over CAN FD (1428.6 frames/s) + GPS 10 Hz (5 sentences/epoch) on a pty")
     runs = [("virtual, bus reader only (baseline)", _virtual_buses, False),
             ("virtual, whole receive path", _virtual_buses, True)]

@@ -392,3 +392,28 @@ def test_adc_command_reports_rate_counters_and_config(capsys):
     assert final["config_frame"]["n_channels"] == 4 and final["config_frame"]["sample_rate_hz"] == 10000.0
     assert final["counters"]["frames_lost"] >= 1 and final["clipped"][2] >= 1 and final["clipped"][0] == 0
     assert 5000 < final["rate_hz"] < 15000 and final["below_min_rate"] is False
+
+
+def test_udp_multicast_in_a_private_namespace_round_trip():
+    """python-can's udp_multicast, sockets in a network namespace of this test's own
+    (multicast on its loopback only: nothing leaves the machine)."""
+    from tests.conftest import require_root, require_tool
+    require_root()
+    require_tool("ip")
+    require_module("msgpack")
+    from hil.netns import NetNamespace
+    with NetNamespace() as ns:
+        rx = ns.udp_multicast_bus(fd=True)
+        tx = ns.udp_multicast_bus(fd=True)
+        src = CanSource(BusConfig("udp_multicast", "239.74.163.2", {"fd": True}), bus=rx).start()
+        try:
+            enc = AdcEncoder(AdcConfig(0, 10000.0, 4, 0.002), fd=True)
+            x = _counts(2800, 4, 11)
+            for m in [enc.config_message()] + enc.feed(x):
+                tx.send(m)
+                time.sleep(0.0002)
+            cnt, s, v = concat_blocks(_pump(src, AdcDecoder(0), 2800))
+        finally:
+            src.stop()
+            tx.shutdown()
+    assert cnt.size == 2800 and v.all() and np.array_equal(s, x)

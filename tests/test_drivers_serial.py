@@ -177,3 +177,40 @@ def test_serial_reader_on_a_real_pty():
     cnt, s, v = concat_blocks(blocks)
     assert cnt.size == 5000 and v.all() and np.array_equal(s, x)
     assert reader.counters.bytes_discarded == 7 and reader.counters.consistent()
+
+
+def test_adc_command_on_a_serial_pty(capsys):
+    import json
+    import threading
+
+    from edge.cli import main
+    master, slave = os.openpty()
+    import termios
+    import tty
+    tty.setraw(slave, termios.TCSANOW)
+    path = os.ttyname(slave)
+    stop = threading.Event()
+
+    def adc():
+        enc = SerialAdcEncoder(AdcConfig(0, 2000.0, 2, 0.01), slots_per_frame=20)
+        t0, n = time.monotonic(), 0
+        while not stop.is_set():
+            data = enc.config_frame() + enc.feed(_counts(200, 2, n) // 8)
+            os.write(master, data)
+            n += 200
+            time.sleep(max(0.0, t0 + n / 2000.0 - time.monotonic()))
+
+    th = threading.Thread(target=adc, daemon=True)
+    th.start()
+    try:
+        rc = main(["adc", "--serial", path, "--baud", "460800", "--duration", "1.5", "--interval", "0.7",
+                   "--json"])
+    finally:
+        stop.set()
+        th.join(2)
+        os.close(master)
+        os.close(slave)
+    final = [json.loads(l) for l in capsys.readouterr().out.splitlines()][-1]
+    assert rc == 0 and final["config_frame"]["n_channels"] == 2
+    assert final["samples_valid"] > 1000 and final["effective_rate_hz"] > 1333.3
+    assert final["counters"]["frames_ok"] > 50
