@@ -51,8 +51,9 @@ WGS84_A_M = 6378137.0
 WGS84_F = 1.0 / 298.257223563
 _E2 = WGS84_F * (2.0 - WGS84_F)
 
-# Work on at most this many fix x segment pairs at once (bounded memory, ~100 MB).
-_MAX_PAIRS = 2_000_000
+# Work on at most this many fix x segment pairs at once: bounded memory (a few
+# arrays of pairs x 3 doubles, ~12 MB each).
+_MAX_PAIRS = 500_000
 
 DEFAULT_OFF_ROUTE_M = 20.0
 
