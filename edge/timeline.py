@@ -361,13 +361,17 @@ class Timeline:
 
     def push_fix(self, fix) -> None:
         """A `drivers.nmea.Fix` (only valid fixes with a position are used)."""
-        self._latest_s = max(self._latest_s, fix.receive_monotonic_s)
         self.counts["fixes_in"] += 1
-        if math.isfinite(fix.utc_s):
-            self._offsets.append(fix.utc_s - fix.receive_monotonic_s)
+        if not math.isfinite(fix.receive_monotonic_s):
+            self.counts["fixes_without_time"] += 1
+            return
+        self._latest_s = max(self._latest_s, fix.receive_monotonic_s)
         if not (fix.valid and math.isfinite(fix.lat_deg) and math.isfinite(fix.lon_deg)):
+            # void fixes often carry a wrong date/time too: they never set the UTC offset
             self.counts["fixes_invalid"] += 1
             return
+        if math.isfinite(fix.utc_s):
+            self._offsets.append(fix.utc_s - fix.receive_monotonic_s)
         if math.isfinite(fix.utc_s) and self._offsets:
             t = fix.utc_s - self._utc_offset()
         else:

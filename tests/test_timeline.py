@@ -220,3 +220,42 @@ def test_adc_restart_resets_the_clock():
     t = np.concatenate([o.time_s for o in out])
     assert t[0] == pytest.approx(3.0 - 49 / 10000.0, abs=1e-4)   # block 0's last sample arrived at 3.0
     assert tl.rate_hz == pytest.approx(10000.0, rel=1e-6)
+
+
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+_event = st.one_of(
+    st.tuples(st.just("block"), st.integers(-5, 3000), st.integers(1, 400), st.floats(-1, 3)),
+    st.tuples(st.just("fix"), st.floats(-1, 3), st.booleans(),
+              st.one_of(st.floats(-0.01, 0.01), st.just(math.nan)),
+              st.one_of(st.floats(0, 40), st.just(math.nan)), st.one_of(st.floats(-5, 5), st.just(math.nan))))
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.lists(_event, max_size=60))
+def test_random_blocks_and_fixes_never_raise_and_every_sample_comes_out_once(events):
+    tl = Timeline(TimelineConfig(max_fix_gap_s=1.0, fix_wait_s=0.5, max_pending_s=2.0))
+    t_rx, counter, pushed, out = 100.0, 0, 0, 0
+    for ev in events:
+        if ev[0] == "block":
+            _, jump, n, dt = ev
+            counter = max(0, counter + jump)          # gaps, and restarts (counter going back)
+            t_rx += dt
+            tl.push_block(SampleBlock(counter, np.zeros((n, 1), np.int16), np.ones(n, bool), t_rx,
+                                      0.01, 2000.0))
+            counter += n
+            pushed += n
+        else:
+            _, dt, valid, dlat, v, dutc = ev
+            t_rx += dt
+            tl.push_fix(Fix(t_rx, 1.8e9 + t_rx + dutc, LAT0 + dlat, LON0, v, 0.0, valid, 1, 1.0, 8, "GP",
+                            0.0))
+        for o in tl.pop():
+            out += o.block.n_samples
+            assert o.position_m.shape == o.time_s.shape == (o.block.n_samples,)
+    for o in tl.pop(force=True):
+        out += o.block.n_samples
+    assert out == pushed
+    st_ = tl.status()
+    assert st_["pending_blocks"] == 0 and st_["fixes_held"] <= Timeline._MAX_FIXES
