@@ -268,3 +268,37 @@ def test_config_from_mapping():
 def test_bad_input_named(call, match):
     with pytest.raises(ValueError, match=match):
         call()
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_stream_survives_a_messy_run(seed):
+    # random speeds (standing, crawling, fast), reversing, GPS gaps and jumps, lost samples,
+    # random block sizes: the deriver never raises, never outgrows its buffer, and every
+    # record it emits is valid against the schema
+    rng = np.random.default_rng(seed)
+    fs = 1500.0
+    n = int(150 * fs)
+    t = np.arange(n) / fs
+    knots = np.cumsum(rng.uniform(2, 15, 40))
+    v = np.interp(t, knots, rng.choice([0.0, 0.5, 2.0, 5.0, 12.0, 22.0, -1.0], size=40))
+    pos = np.cumsum(v) / fs
+    pos[rng.integers(0, n, 20)] = np.nan
+    for k in rng.integers(0, n - 3000, 4):
+        pos[k:k + rng.integers(10, 3000)] = np.nan
+    pos[n // 2:] += 7.5  # a GPS correction
+    valid = rng.random(n) > 0.001
+    a = rng.standard_normal((n, 2))
+    d = SectionDeriver(fs, DerivationConfig(), 2)
+    out = []
+    i = 0
+    while i < n:
+        b = int(rng.integers(1, 5000))
+        out += d.feed(a[i:i + b], pos[i:i + b], valid=valid[i:i + b])
+        assert d._n <= d._cap
+        i += b
+    out += d.flush()
+    assert out
+    for s in out:
+        jsonschema.validate(s.record(), SCHEMA)
+    idx = [s.index for s in out if s.channel == 0]
+    assert idx == sorted(idx) and len(set(idx)) == len(idx)
