@@ -181,6 +181,11 @@ class Pipeline:
 
     def _centre(self, chainage_m: float) -> tuple[float | None, float | None]:
         """Latitude/longitude where the vehicle was at chainage_m (interpolated), or (None, None)."""
+        if self._chainage is not None:
+            # on a route: the route's own point (a run over it both ways has no single
+            # position -> time mapping to interpolate)
+            lat, lon = self._chainage.route.point_at(chainage_m)
+            return float(lat), float(lon)
         if len(self._pos_hist) < 2 or len(self._fix_hist) < 2:
             return None, None
         ph = np.array(self._pos_hist)

@@ -252,3 +252,14 @@ def test_replay_with_a_route_then_aggregate_and_plot_from_the_command_line(tmp_p
                            "--out", str(tmp_path / "t.png")], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     assert (tmp_path / "t.png").stat().st_size > 20_000
+
+
+def test_section_centres_are_on_the_route(days):
+    from edge.route import Route
+
+    route = Route.from_file(days["route_file"])
+    for recs in days["records"].values():
+        for r in recs:
+            c, off = route.project(r["lat_deg"], r["lon_deg"])
+            assert abs(float(c) - 0.5 * (r["chainage_start_m"] + r["chainage_end_m"])) < 0.01
+            assert abs(float(off)) < 0.01
