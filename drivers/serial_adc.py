@@ -222,7 +222,7 @@ class SerialAdcDecoder:
             buf.clear()
         out += self._push(wire, lens, vals, ts)
         if not wire:
-            out += self._seq.poll(rx_s, self.config.n_channels, self._meta()) if self.config else []
+            out += self.poll(rx_s)
         return out
 
     def _push(self, wire, lens, vals, ts) -> list[SampleBlock]:
@@ -244,6 +244,12 @@ class SerialAdcDecoder:
             self.counters.config_changes += 1
         self.config = cfg
         return out
+
+    def poll(self, now_s: float) -> list[SampleBlock]:
+        """Release frames held for reordering longer than `hold_s`."""
+        if self.config is None:
+            return []
+        return self._seq.poll(now_s, self.config.n_channels, self._meta())
 
     def flush(self) -> list[SampleBlock]:
         """End of stream: a torn last frame is counted, frames inside it recovered,
@@ -271,17 +277,23 @@ class SerialAdcReader:
         self._lock = threading.Lock()
         self.reader = SerialReader(port, baudrate, self._on_bytes, name="serial-adc")
 
+    def _put(self, blocks) -> None:
+        for b in blocks:
+            if len(self._q) >= self.capacity:
+                self.counters.buffer_overflow += 1
+            else:
+                self._q.append(b)
+
     def _on_bytes(self, data: bytes, rx_s: float) -> None:
-        blocks = self.decoder.feed(data, rx_s)
         with self._lock:
-            for b in blocks:
-                if len(self._q) >= self.capacity:
-                    self.counters.buffer_overflow += 1
-                else:
-                    self._q.append(b)
+            self._put(self.decoder.feed(data, rx_s))
 
     def get_blocks(self) -> list[SampleBlock]:
+        """Blocks decoded so far (and frames held past their reorder time when the
+        line has gone quiet)."""
+        import time
         with self._lock:
+            self._put(self.decoder.poll(time.monotonic()))
             out = list(self._q)
             self._q.clear()
         return out

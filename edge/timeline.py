@@ -341,8 +341,12 @@ class Timeline:
 
     # ------------------------------------------------------------------ input
     def push_block(self, block: SampleBlock) -> None:
-        if self.clock is None:
+        if self.clock is None or (self.nominal_rate_hz is None
+                                  and block.sample_rate_hz != self.clock.nominal_rate_hz):
+            # first block, or the ADC announced another rate: a new clock fit
             rate = self.nominal_rate_hz or block.sample_rate_hz
+            if self.clock is not None:
+                self.counts["rate_changes"] += 1
             self.clock = ClockFit(rate, self.config.clock_window_s, self.config.clock_bin_s)
         if self._last_end_counter is not None and block.first_counter < self._last_end_counter:
             self.counts["adc_restarts"] += 1

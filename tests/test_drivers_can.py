@@ -184,16 +184,20 @@ def test_random_frames_never_raise_and_counters_add_up(frames, n_ch):
     for aid, data, ext, fd in frames:
         msgs.append(can.Message(arbitration_id=aid, data=data, is_extended_id=ext and aid > 0x7FF,
                                 is_fd=fd or len(data) > 8))
-    total = 0
+    n_valid = n_invalid = 0
+    blocks = []
     for a in range(0, len(msgs), 7):
-        for b in dec.decode_messages(msgs[a:a + 7], np.full(len(msgs[a:a + 7]), a * 1e-3)):
-            total += b.n_samples
-            assert b.samples.shape == (b.n_samples, b.n_channels) and b.valid.shape == (b.n_samples,)
-    for b in dec.flush():
-        total += b.n_samples
+        blocks += dec.decode_messages(msgs[a:a + 7], np.full(len(msgs[a:a + 7]), a * 1e-3))
+    blocks += dec.flush()
+    for b in blocks:
+        assert b.samples.shape == (b.n_samples, b.n_channels) and b.valid.shape == (b.n_samples,)
+        n_valid += int(b.valid.sum())
+        n_invalid += b.n_lost
     c = dec.counters
     assert c.consistent() and c.frames_in == len(msgs)
-    assert c.samples_ok <= total + 0 and c.samples_ok + c.samples_lost >= total
+    # every sample that came out valid was counted ok, every marked gap counted lost
+    # (gaps too long to materialise are counted lost without rows)
+    assert n_valid == c.samples_ok and n_invalid <= c.samples_lost
 
 
 @settings(max_examples=60, deadline=None)
