@@ -627,9 +627,14 @@ def load_scenario(name_or_path: str | os.PathLike | None = None) -> Scenario:
         name_or_path = DEFAULT_SCENARIO
     text_name = os.fspath(name_or_path)
     path = Path(text_name)
-    if not path.exists() and os.sep not in text_name and not text_name.endswith(".toml"):
-        path = BUILTIN_DIR / f"{text_name}.toml"
-        if not path.exists():
+    builtin = BUILTIN_DIR / f"{text_name}.toml"
+    if not path.is_file():
+        # a bare name is a built-in (even if a directory of that name exists here, e.g. `--out paper`)
+        if os.sep not in text_name and not text_name.endswith(".toml") and builtin.is_file():
+            path = builtin
+        elif path.exists():
+            raise ScenarioError(f"scenario {text_name!r} is not a file")
+        elif os.sep not in text_name and not text_name.endswith(".toml"):
             raise ScenarioError(f"no scenario file {text_name!r} and no built-in of that name (built-ins: {', '.join(builtin_names())})")
     try:
         values = tomllib.loads(path.read_text(encoding="utf-8"))

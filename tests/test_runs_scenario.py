@@ -137,6 +137,18 @@ def test_files_and_names(tmp_path):
         load_scenario(p)
     with pytest.raises(ScenarioError, match="built-in"):
         load_scenario("no-such-scenario")
+    # `roughlog sim paper --out paper` run twice: the directory "paper" must not hide the built-in
+    (tmp_path / "paper").mkdir()
+    import os
+
+    cwd = os.getcwd()
+    os.chdir(tmp_path)
+    try:
+        assert load_scenario("paper").run.name == "paper"
+        with pytest.raises(ScenarioError, match="not a file"):
+            load_scenario("./paper")
+    finally:
+        os.chdir(cwd)
 
 
 def test_short_polyline_refused_naming_it():
