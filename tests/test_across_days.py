@@ -95,7 +95,14 @@ def by_section(agg, kind="section"):
 
 
 def test_records_are_on_route_chainage_with_direction(days):
+    require_module("jsonschema")
+    import jsonschema
+
+    schema = json.loads((Path(__file__).resolve().parent.parent / "docs" / "summary.schema.json").read_text())
+    validator = jsonschema.Draft202012Validator(schema)
     for (day, direction), recs in days["records"].items():
+        for r in recs:
+            validator.validate(r)
         assert recs, (day, direction)
         assert {r["chainage_ref"] for r in recs} == {"route"}
         assert {r["direction"] for r in recs} == {direction}
