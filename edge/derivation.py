@@ -33,13 +33,16 @@ import numpy as np
 
 from edge.bands import (EXTENSIONS, band_edges, band_mean_squares, exact_centres_cpm, iso3095_limit_db,
                         level_db, nominal_wavelengths_m)
-from edge.inverse import StreamingPrewhitener, design_prewhitening, identity_prewhitening
+from scipy import fft as sfft
+
+from edge.inverse import StreamingPrewhitener, cell_means, design_prewhitening, identity_prewhitening
+from edge.receptance import transfer
 from edge.params import ParameterError, VehicleTrack
 from edge.segmenter import DISCARD_REASONS, segment_kinematics
 from edge.spectra import SegmentSpectra
 
 SCHEMA_VERSION = 1
-MODES = ("paper",)
+MODES = ("paper", "inverse")
 _EPS_M = 1e-9          # positions within 1 nm of a segment boundary count as on it
 _CHUNK = 8192          # input samples processed at a time (bounds the buffer)
 _F_MISSING, _F_GPS, _F_REVERSE = 1, 2, 4
@@ -63,7 +66,16 @@ class DerivationConfig:
         smearing_max_pct: segments whose smearing exceeds it are discarded [%].
         v_max_mps, lambda_min_m: the sampling-rate rule f_s >= 2 v_max / lambda_min.
         band_lambda_min_m, band_lambda_max_m: the one-third-octave bands reported [m].
-        mode: "paper" (segment spectra with each segment's average speed).
+        mode: "paper" (segment spectra with each segment's average speed) or
+            "inverse" (the acceleration inverted in time, resampled onto uniform
+            distance cells, Welch in distance: no smearing; docs/derivation.md).
+        inverse_v_min_mps: the lowest average speed of a segment in inverse mode.
+        inverse_cells_per_segment: distance cells per segment in inverse mode.
+        noise_density_mps2_per_rthz: the accelerometer's noise density (one-sided), or
+            None; with it (or adc_lsb_mps2) every band gets an SNR and is valid only
+            at snr_min_db or more, its level with the noise power subtracted.
+        adc_lsb_mps2: the ADC step q (adds quantisation noise q^2/12 per sample), or None.
+        snr_min_db: the SNR a band needs to be reported.
         prewhiten: apply the fixed pre-whitening G ~ 1/H before the window (False: the
             paper's procedure exactly as written).
         prewhiten_corner_hz: corner of the leaky double integrator in G [Hz].
@@ -91,6 +103,11 @@ class DerivationConfig:
     band_lambda_min_m: float = 0.02
     band_lambda_max_m: float = 1.0
     mode: str = "paper"
+    inverse_v_min_mps: float = 0.25
+    inverse_cells_per_segment: int = 2048
+    noise_density_mps2_per_rthz: float | None = None
+    adc_lsb_mps2: float | None = None
+    snr_min_db: float = 10.0
     prewhiten: bool = True
     prewhiten_corner_hz: float = 0.5
     prewhiten_fir_s: float = 0.1
@@ -129,6 +146,14 @@ class DerivationConfig:
         num("prewhiten_fir_s", 0)
         num("position_jitter_m", 0, lo_open=False)
         num("position_jump_m", 0)
+        num("inverse_v_min_mps", 0)
+        num("snr_min_db")
+        if not isinstance(self.inverse_cells_per_segment, int) or self.inverse_cells_per_segment < 64:
+            raise ParameterError(f"derivation parameter inverse_cells_per_segment must be an integer >= 64, "
+                                 f"got {self.inverse_cells_per_segment!r}")
+        for name in ("noise_density_mps2_per_rthz", "adc_lsb_mps2"):
+            if getattr(self, name) is not None:
+                num(name, 0, lo_open=False)
         if self.v_min_mps >= self.v_max_mps:
             raise ParameterError(f"derivation parameter v_min_mps ({self.v_min_mps}) must be below "
                                  f"v_max_mps ({self.v_max_mps})")
@@ -229,6 +254,8 @@ class Section:
         time_start_s, time_end_s: sample-clock span (sample index / f_s) [s].
         utc_start_s, utc_end_s: UTC span (POSIX seconds) when UTC was fed, else None.
         quality: flag strings.
+        snr_db: per band, 10 lg(band power / expected noise power), when a noise model
+            is configured (else None).
     """
 
     index: int
@@ -254,6 +281,7 @@ class Section:
     utc_end_s: float | None
     quality: tuple
     include_psd: bool = False
+    snr_db: np.ndarray | None = None
 
     @property
     def exceedance_db(self) -> np.ndarray:
@@ -304,6 +332,8 @@ class Section:
             "rms_accel_mps2": self.rms_accel_mps2,
             "quality": list(self.quality),
         }
+        if self.snr_db is not None:
+            rec["snr_db"] = _nan_to_none(self.snr_db)
         rec.update(meta)
         if self.include_psd:
             sel = np.isfinite(self.roughness_psd)
@@ -323,6 +353,7 @@ class _SectionAccumulator:
         self.sum_p = np.zeros((n_channels, n_lines))
         self.valid = np.ones(n_lines, dtype=bool)
         self.sum_ms = np.zeros(n_channels)
+        self.sum_n = np.zeros(n_lines)  # noise roughness PSD (when a noise model is configured)
         self.speeds: list[float] = []      # v1, v2 of segments with kinematics (<= 2K values)
         self.v_avgs: list[float] = []
         self.t0 = math.inf
@@ -383,7 +414,31 @@ class SectionDeriver:
                                        cfg.max_frequency_hz)
         self._pw = StreamingPrewhitener(self.prewhitening, self.n_channels)
         # a segment holding more samples than this is slower than v_min on average
-        self._cap_seg = int(math.ceil(l * self.fs / cfg.v_min_mps)) + 2
+        self._inverse = cfg.mode == "inverse"
+        self._v_floor = cfg.inverse_v_min_mps if self._inverse else cfg.v_min_mps
+        self._cap_seg = int(math.ceil(l * self.fs / self._v_floor)) + 2
+        # one-sided acceleration noise PSD N_a [(m/s^2)^2/Hz] (white), or None
+        na = 0.0
+        if cfg.noise_density_mps2_per_rthz is not None:
+            na += cfg.noise_density_mps2_per_rthz ** 2
+        if cfg.adc_lsb_mps2 is not None:
+            na += 2.0 * cfg.adc_lsb_mps2 ** 2 / 12.0 / self.fs
+        self._noise_psd = na if (cfg.noise_density_mps2_per_rthz is not None or cfg.adc_lsb_mps2 is not None) else None
+        if self._inverse:
+            nc = cfg.inverse_cells_per_segment
+            self._nc = nc
+            self._dx = l / nc
+            from scipy import signal as _signal
+            self._cell_window = _signal.get_window("hann", nc)
+            s2 = float(np.sum(self._cell_window ** 2))
+            k_top = min(self._n_lines, nc // 2 + 1)
+            self._cell_scale = np.full(self._n_lines, 2.0 * self._dx / s2)
+            self._cell_scale[0] = self._dx / s2
+            self._cell_lines = k_top
+            kap = np.arange(self._n_lines) / l
+            self._kappa = kap
+            self._sinc2_cell = np.sinc(kap * self._dx) ** 2
+            self._f_top = min(self.prewhitening.top_hz, 0.45 * self.fs)
         cap = self._cap_seg + 2 * _CHUNK + self._pw._nfft + 16
         self._cap = cap
         c = self.n_channels
@@ -730,7 +785,10 @@ class SectionDeriver:
             kin = (v1, va, v2, t0, t1, u0, u1)
         if reason is None and kin is not None:
             v1, va, v2 = kin[:3]
-            if not (min(v1, v2, va) >= self.config.v_min_mps):
+            if self._inverse:
+                if not (va >= self._v_floor):
+                    reason = "low-speed"
+            elif not (min(v1, v2, va) >= self.config.v_min_mps):
                 reason = "low-speed"
             else:
                 sm = max(max(va, v1) / min(va, v1), max(va, v2) / min(va, v2)) - 1.0
@@ -743,7 +801,11 @@ class SectionDeriver:
         sections = self._sections_of(g)
         if len(sections) == 0:
             return []  # a segment between sections (hop > section length)
-        p, r, valid, _v = self._spectra.periodograms(self._y[:, i0:i1])
+        if self._inverse:
+            p, r, valid, noise = self._inverse_periodograms(g, i0, i1, kin)
+        else:
+            p, r, valid, _v = self._spectra.periodograms(self._y[:, i0:i1])
+            noise = self._paper_noise(nseg, valid) if self._noise_psd is not None else None
         raw = self._raw[:, i0:i1]
         mean = raw.mean(axis=1)
         ms = np.maximum(np.einsum("ij,ij->i", raw, raw) / nseg - mean * mean, 0.0)
@@ -755,11 +817,71 @@ class SectionDeriver:
             acc.sum_p += p
             acc.valid &= valid
             acc.sum_ms += ms
+            if noise is not None:
+                acc.sum_n += noise
             self._note_kin(acc, kin)
             acc.resolved += 1
             if g == i * self._q + self._k - 1:
                 out.extend(self._emit(self._acc.pop(i), flushed=False))
         return out
+
+    def _paper_noise(self, nseg: int, valid: np.ndarray) -> np.ndarray:
+        """Noise roughness PSD of a paper-mode segment: v N_a / |H(kappa v)|^2 (v = l_s f_s / N)."""
+        v = self._l * self.fs / nseg
+        out = np.zeros(self._n_lines)
+        k = np.nonzero(valid)[0]
+        if k.size:
+            f = k * v / self._l
+            h = transfer(2 * np.pi * f, self.config.vehicle_track)
+            out[k] = v * self._noise_psd / (h.real ** 2 + h.imag ** 2)
+        return out
+
+    def _inverse_periodograms(self, g: int, i0: int, i1: int, kin):
+        """Inverse mode: cells in distance from the pre-whitened samples, Welch in distance.
+
+        The pre-whitened y ~ delta(x(t)) is averaged onto cells of width dx (edge.inverse.
+        cell_means), Hann-windowed over the segment's cells, and its periodogram in
+        distance divided by the mean over the segment's length of the response the cell
+        values carry: |G H|^2 at f = kappa v(s) (G ~ 1/H is not exact near its corner and
+        top) times sinc^4(kappa v(s)/f_s) (linear interpolation of samples) times
+        sinc^2(kappa dx) (the cell average), with v(s) from the segment's kinematics at
+        eight points uniform in distance. A line is valid up to the lowest of the cell
+        Nyquist / 2 and top / v_max (the band where G inverts H).
+        """
+        l = self._l
+        x0 = g * self._step
+        a = max(i0 - 1, 0)
+        b = min(i1 + 1, self._n)
+        cells = cell_means(self._pos[a:b], self._y[:, a:b], x0, self._dx, self._nc)
+        cells -= cells.mean(axis=1, keepdims=True)
+        cells *= self._cell_window
+        spec = sfft.rfft(cells, axis=-1)[:, :self._cell_lines]
+        p = np.zeros((cells.shape[0], self._n_lines))
+        p[:, :self._cell_lines] = (spec.real ** 2 + spec.imag ** 2) * self._cell_scale[:self._cell_lines]
+        v1, va, v2, acc = kin[0], kin[1], kin[2], (kin[2] ** 2 - kin[0] ** 2) / (2 * l)
+        s_mid = (np.arange(8) + 0.5) * l / 8
+        vp = np.sqrt(np.maximum(v1 * v1 + 2 * acc * s_mid, 0.0))
+        vp = np.where(vp > 0, vp, va)
+        v_hi = max(float(vp.max()), v1, v2)
+        kap = self._kappa
+        valid = np.zeros(self._n_lines, dtype=bool)
+        k_hi = min(self._f_top / v_hi, 0.25 / self._dx)
+        valid[self._first_line:] = kap[self._first_line:] <= k_hi
+        k = np.nonzero(valid)[0]
+        r = np.zeros_like(p)
+        noise = np.zeros(self._n_lines) if self._noise_psd is not None else None
+        if k.size:
+            f = np.outer(vp, kap[k])                          # (8, lines)
+            gh2 = self.prewhitening.gh_magnitude_sq(f)
+            s4 = np.sinc(f / self.fs) ** 4
+            resp = np.mean(gh2 * s4, axis=0) * self._sinc2_cell[k]
+            r[:, k] = p[:, k] / resp
+            if noise is not None:
+                h = transfer(2 * np.pi * f, self.config.vehicle_track)
+                h2 = h.real ** 2 + h.imag ** 2
+                g2 = gh2 / h2
+                noise[k] = np.mean(vp[:, None] * self._noise_psd * g2 * s4, axis=0) * self._sinc2_cell[k] / resp
+        return p, r, valid, noise
 
     @staticmethod
     def _note_kin(acc: _SectionAccumulator, kin) -> None:
@@ -800,6 +922,17 @@ class SectionDeriver:
             r[:, ~acc.valid] = np.nan
             p[:, ~acc.valid] = np.nan
             ms = band_mean_squares(r, 1.0 / self._l, self._centres)
+            snr = None
+            if self._noise_psd is not None:
+                # the noise's share of each band: report only bands the data support, with
+                # the expected noise power taken off
+                nz = acc.sum_n / acc.used
+                nz[~acc.valid] = np.nan
+                ms_n = band_mean_squares(nz, 1.0 / self._l, self._centres)
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    snr = 10.0 * np.log10(ms / ms_n[None, :])
+                ok = snr >= cfg.snr_min_db
+                ms = np.where(ok, ms - ms_n[None, :], np.nan)
             levels = level_db(ms)
             rms = np.sqrt(acc.sum_ms / acc.used)
             if np.any(np.isnan(levels[0])):
@@ -809,6 +942,7 @@ class SectionDeriver:
             p = np.full((c, self._n_lines), np.nan)
             levels = np.full((c, self.bands_m.size), np.nan)
             rms = [None] * c
+            snr = None if self._noise_psd is None else np.full((c, self.bands_m.size), np.nan)
             quality.append("no-valid-segments")
         if acc.used + sum(acc.discarded.values()) < self._k:
             quality.append("incomplete")
@@ -835,7 +969,8 @@ class SectionDeriver:
                 time_end_s=acc.t1 if math.isfinite(acc.t1) else None,
                 utc_start_s=acc.u0 if math.isfinite(acc.u0) else None,
                 utc_end_s=acc.u1 if math.isfinite(acc.u1) else None,
-                quality=tuple(quality), include_psd=cfg.include_psd))
+                quality=tuple(quality), include_psd=cfg.include_psd,
+                snr_db=None if snr is None else snr[ch]))
         return out
 
 

@@ -295,3 +295,41 @@ class StreamingPrewhitener:
     def flush(self) -> np.ndarray:
         """The remaining outputs (the last D + pending), the last IIR output held after the end."""
         return self.flush_cf().T
+
+
+def cell_means(x_m: np.ndarray, y: np.ndarray, x0_m: float, dx_m: float, n_cells: int) -> np.ndarray:
+    """Resample samples y(x) (x non-decreasing) onto n_cells cells of width dx from x0, anti-aliased.
+
+    Each cell gets the mean over its width of the piecewise-linear interpolant of the
+    samples: c_k = (1/dx) int_{x0 + k dx}^{x0 + (k+1) dx} y(x) dx, computed exactly from the
+    cumulative trapezoid integral. The cell average is a boxcar of width dx in distance
+    (response sinc(kappa dx)); the linear interpolation of samples spaced d apart adds
+    sinc^2(kappa d). Intervals of zero length (the vehicle standing) contribute nothing.
+
+    Parameters
+    ----------
+    x_m : ndarray (n,)
+        Sample positions, non-decreasing, covering [x0, x0 + n_cells dx].
+    y : ndarray (C, n)
+        Samples, one row per channel.
+
+    Returns
+    -------
+    ndarray (C, n_cells)
+    """
+    h = np.diff(x_m)
+    seg = 0.5 * (y[:, 1:] + y[:, :-1]) * h
+    cum = np.zeros((y.shape[0], x_m.size))
+    np.cumsum(seg, axis=1, out=cum[:, 1:])
+    edges = x0_m + np.arange(n_cells + 1) * dx_m
+    # interval m with x_m <= e < x_{m+1} (h > 0 there); clamp into range
+    m = np.searchsorted(x_m, edges, side="right") - 1
+    m = np.clip(m, 0, x_m.size - 2)
+    hm = h[m]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        t = np.where(hm > 0, (edges - x_m[m]) / np.where(hm > 0, hm, 1.0), 0.0)
+    t = np.clip(t, 0.0, 1.0)
+    y0 = y[:, m]
+    y1 = y[:, m + 1]
+    ycum = cum[:, m] + hm * (y0 * t + (y1 - y0) * t * t / 2.0)
+    return np.diff(ycum, axis=1) / dx_m
