@@ -183,6 +183,17 @@ def resample_for_clock(counts: np.ndarray, drift_ppm: float) -> np.ndarray:
     return out
 
 
+def boost_thread_priority(nice: int) -> bool:
+    """Give the calling thread nice value `nice` (Linux: per thread id); False if not allowed."""
+    import os
+
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), nice)
+        return True
+    except (OSError, AttributeError):
+        return False
+
+
 class PacedThread:
     """Thread plumbing shared by the emulators: a start instant, speedup, clean stop."""
 
@@ -232,7 +243,13 @@ class PacedThread:
             if self._stop.wait(min(left, 0.5)):
                 return False
 
+    #: nice value asked for the emulator threads (root only): a late emulator is a
+    #: fault of the harness, not of the system under test, so on a shared machine the
+    #: emulated hardware gets the CPU first, as real hardware has its own.
+    NICE = -10
+
     def _run_guarded(self) -> None:
+        boost_thread_priority(self.NICE)
         try:
             self._run()
         except BaseException as exc:  # reported to the harness, never silent

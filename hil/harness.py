@@ -512,7 +512,14 @@ def _play(opts: HilOptions, run: Any, rig, gps_pty: PtyPair, work: Path, report:
         report.fail(f"the daemon was not running at the end (exit code {daemon.exit_codes[-1:] or '?'})")
     report.daemon_exit_codes = daemon.exit_codes
     report.daemon_log_tail = daemon.log_tail()
+    resid = [v for v in find_values(report.daemon_status, "clock_residual_ms") if isinstance(v, (int, float))]
+    if resid and resid[-1] > 50.0:
+        report.notes.append(f"the daemon's reception lagged behind the ADC (clock residual {resid[-1]:.0f} ms): "
+                            f"the bus or the CPU did not keep up at speedup {opts.speedup:g}; try a lower --speedup")
     report.adc = adc.counters.as_dict()
+    if adc.counters.late_s_max > 0.1:
+        report.notes.append(f"the emulated ADC was up to {adc.counters.late_s_max:.2f} s late (the machine was "
+                            f"overloaded): the daemon saw that as a burst after a stall")
     report.gps = gps.counters.as_dict()
     report.samples_sent = adc.counters.samples_sent
     report.samples_withheld = sum(n for _, n in adc.counters.samples_withheld)
@@ -772,14 +779,19 @@ def _counter(status: dict, *names: str) -> int | None:
     return int(max(vals)) if vals else None
 
 
-def check_expectation(case: str, report: HilReport) -> None:
-    """Assert the expected outcome of fault-matrix case `case` on `report` (adds failures)."""
+def check_expectation(case: str, report: HilReport, alone: bool = True) -> None:
+    """Assert the expected outcome of fault `case` on `report` (adds failures).
+
+    `alone`: the fault was the only one of the run (then the sections must also be
+    comparable with the truth where the fault leaves them whole); in a combined run
+    each fault's own counters are checked and the bands wherever comparable."""
     st = report.daemon_status
     a = report.adc
     g = report.gps
     disc = report.discarded_total
     checked = [s for s in report.sections if s.checked]
     any_valid = [s for s in report.sections if any(v is not None for v in s.levels_db)]
+    withheld_frames = int(a.get("frames_dropped", 0)) + int(a.get("frames_bus_off", 0))
 
     def need(cond: bool, why: str) -> None:
         if not cond:
@@ -796,29 +808,30 @@ def check_expectation(case: str, report: HilReport) -> None:
         need(bool(checked), "at least one section compared with the truth")
     elif case == "frames-lost":
         need(a.get("frames_dropped", 0) > 0, "the harness dropped frames")
-        daemon_counter_equals(("frames_lost",), int(a.get("frames_dropped", 0)), "frames lost")
+        daemon_counter_equals(("frames_lost",), withheld_frames, "frames lost (all the harness withheld)")
     elif case == "frames-duplicated":
         need(a.get("frames_duplicated", 0) > 0, "the harness duplicated frames")
         # the daemon's status has no duplicate counter: the effect is checked instead
-        # (no sample twice in the raw files, none lost, frames_lost 0)
-        daemon_counter_equals(("frames_lost",), 0, "frames lost")
-        need(report.samples_withheld == 0 and report.samples_lost_unexpected == 0, "nothing lost")
-        need(bool(checked), "sections compared with the truth")
+        # (no sample twice in the raw files — see _check_outputs — and frames_lost
+        # exactly what the harness withheld, so no duplicate was taken for a gap)
+        daemon_counter_equals(("frames_lost",), withheld_frames, "frames lost (only those withheld)")
+        need(report.samples_lost_unexpected == 0, "nothing else lost")
+        need(checked or not alone, "sections compared with the truth")
     elif case == "frames-reordered":
         need(a.get("frames_reordered", 0) > 0, "the harness reordered frames")
-        daemon_counter_equals(("frames_lost",), 0, "frames lost (every swap repaired)")
-        need(report.samples_lost_unexpected == 0, "nothing lost")
-        need(bool(checked), "sections compared with the truth")
+        daemon_counter_equals(("frames_lost",), withheld_frames, "frames lost (every swap repaired)")
+        need(report.samples_lost_unexpected == 0, "nothing else lost")
+        need(checked or not alone, "sections compared with the truth")
     elif case == "bus-off":
         need(a.get("frames_bus_off", 0) > 0, "the ADC was bus-off for a while")
-        daemon_counter_equals(("frames_lost",), int(a.get("frames_bus_off", 0)), "frames lost in the bus-off")
+        daemon_counter_equals(("frames_lost",), withheld_frames, "frames lost (those of the bus-off)")
         need(disc.get("missing-samples", 0) > 0, "segments over the gap discarded 'missing-samples'")
     elif case == "clock-200ppm":
         ppm = [v for v in find_values(st, "rate_offset_ppm") if isinstance(v, (int, float))]
         need(bool(ppm), "the daemon's status reports the ADC's rate offset (rate_offset_ppm)")
         if ppm:
             need(abs(ppm[-1] - 200.0) < 50.0, f"the daemon measures the ADC 200 ppm fast, it says {ppm[-1]:.1f} ppm")
-        need(bool(checked), "sections compared with the truth")
+        need(checked or not alone, "sections compared with the truth")
     elif case == "adc-below-min-rate":
         errors = " ".join(str(e) for e in (st.get("last_errors") or []))
         refused = "below the minimum" in errors or "below-min-rate" in errors
@@ -841,7 +854,7 @@ def check_expectation(case: str, report: HilReport) -> None:
         if got is not None:
             need(int(got) == int(g.get("bad_checksums", 0)),
                  f"the daemon counts {g.get('bad_checksums')} malformed sentences (the bad checksums), it says {got}")
-        need(bool(checked), "sections compared with the truth")
+        need(checked or not alone, "sections compared with the truth")
     elif case == "daemon-killed-restarted":
         need(report.daemon_starts >= 2, "the daemon was restarted")
         need(report.samples_after_restart > 0, "the restarted daemon recorded the samples that came after it")
@@ -880,7 +893,8 @@ def run_matrix(opts: HilOptions, short: bool = False, log: Log = lambda s: None,
                                 work_dir=None if opts.work_dir is None else Path(opts.work_dir) / case.name)
         rep = run_hil(o, run=run, log=log, cleanup=False)
         if not any(f.startswith("bus ") for f in rep.failures):
-            check_expectation(case.name, rep)
+            for name in case.expectations:
+                check_expectation(name, rep, alone=len(case.expectations) == 1)
         rep.passed = not rep.failures
         if o.work_dir is None and not opts.keep and rep.work_dir:
             if rep.passed:

@@ -192,6 +192,18 @@ def open_rig(name: str, fd: bool = True) -> Rig:
 # ---------------------------------------------------------------------------- the daemon
 
 
+#: nice value of the daemon under test where allowed (root): on the tram it has the
+#: computer to itself; on a shared development machine it is given the CPU first.
+DAEMON_NICE = -5
+
+
+def _daemon_priority() -> None:  # runs in the child before exec
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, DAEMON_NICE)
+    except OSError:
+        pass
+
+
 class NotifyListener:
     """A service manager's end of sd_notify(3): a datagram socket at `path` that the
     daemon finds in ``NOTIFY_SOCKET``; collects READY=1 / STATUS= / STOPPING=1 as systemd would."""
@@ -284,7 +296,8 @@ class DaemonProcess:
         log = open(self.log_path, "ab")
         try:
             self.proc = subprocess.Popen(self.argv, stdout=log, stderr=subprocess.STDOUT, env=env,
-                                         stdin=subprocess.DEVNULL, start_new_session=True)
+                                         stdin=subprocess.DEVNULL, start_new_session=True,
+                                         preexec_fn=_daemon_priority)
         finally:
             log.close()
         self.starts += 1

@@ -19,13 +19,16 @@ poll / startup, accepted). Frames the host transmits (``t…``) are acknowledged
 (``z``/``Z``) and offered to the CAN side (`bus.recv`) unless listen-only.
 
 Transfer rate: python-can's slcan reads byte by byte (DESIGN.md: ~9,700 classic
-or ~2,000 FD frames/s flat out); the adapter's own buffer is the pty's, and what
-the host does not read within `overrun_timeout_s` is discarded and counted
-(`frames_overrun`), the way a real adapter overruns.
+or ~2,000 FD frames/s flat out). Like a real adapter (its MCU FIFO plus the host
+kernel's USB/tty buffers), frames wait in a FIFO of `buffer_bytes` while the host
+is slow to read, so the CAN side (the emulated ADC) is never held up; a frame that
+does not fit is discarded and counted (`frames_overrun`), the way a real adapter
+overruns.
 """
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import queue
 import threading
@@ -157,14 +160,21 @@ class SlcanAdapter:
 
     Parameters
     ----------
+    buffer_bytes : int
+        Bytes of slcan text the adapter holds for a host that is slow to read (the
+        pty itself holds ~20 kB more); beyond that frames are discarded (overrun).
     overrun_timeout_s : float
-        How long a frame may wait for the host to read before it is discarded.
+        How long one write to the pty may wait for room (replies, and the FIFO's writer).
 
     Use ``with SlcanAdapter() as a:`` (starts the command thread) and give
     ``a.slave_path`` to the program under test, ``a.bus`` to the emulated ADC.
     """
 
-    def __init__(self, overrun_timeout_s: float = 0.25) -> None:
+    def __init__(self, overrun_timeout_s: float = 0.25, buffer_bytes: int = 65536) -> None:
+        self.buffer_bytes = int(buffer_bytes)
+        self._fifo: "collections.deque[bytes]" = collections.deque()
+        self._fifo_bytes = 0
+        self._fifo_cond = threading.Condition()
         self.pty = PtyPair()
         self.slave_path = self.pty.slave_path
         self.overrun_timeout_s = float(overrun_timeout_s)
@@ -179,6 +189,7 @@ class SlcanAdapter:
         self._t0 = time.monotonic()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._serve, name="hil-slcan", daemon=True)
+        self._writer = threading.Thread(target=self._write_fifo, name="hil-slcan-tx", daemon=True)
         self.bus = AdapterCanSide(self)
         self._started = False
         self.opened = threading.Event()
@@ -188,12 +199,16 @@ class SlcanAdapter:
         if not self._started:
             self._started = True
             self._thread.start()
+            self._writer.start()
         return self
 
     def close(self) -> None:
         self._stop.set()
+        with self._fifo_cond:
+            self._fifo_cond.notify_all()
         if self._started:
             self._thread.join(2.0)
+            self._writer.join(2.0)
         self.bus.shutdown()
         self.pty.close()
 
@@ -215,14 +230,62 @@ class SlcanAdapter:
             return
         ts = int((time.monotonic() - self._t0) * 1000) if self.timestamps else None
         line = encode_frame(msg, ts)
-        lost = self.pty.write(line, timeout_s=self.overrun_timeout_s)
-        if lost:
+        with self._fifo_cond:
+            if self._fifo_bytes + len(line) > self.buffer_bytes or not self._started:
+                if not self._started:  # no writer thread: write through (tests of the encoding)
+                    pass
+                else:
+                    self.counters.frames_overrun += 1
+                    return
+            if self._started:
+                self._fifo.append(line)
+                self._fifo_bytes += len(line)
+                self._fifo_cond.notify()
+                return
+        if self.pty.write(line, timeout_s=self.overrun_timeout_s):
             self.counters.frames_overrun += 1
         else:
             self.counters.frames_to_host += 1
 
+    @property
+    def buffered_bytes(self) -> int:
+        return self._fifo_bytes
+
+    def _write_fifo(self) -> None:
+        """Move frames from the FIFO to the pty as fast as the host reads them."""
+        from hil.emulators import boost_thread_priority
+
+        boost_thread_priority(-10)
+        while not self._stop.is_set():
+            with self._fifo_cond:
+                while not self._fifo and not self._stop.is_set():
+                    self._fifo_cond.wait(0.1)
+                if self._stop.is_set():
+                    return
+                chunk = []
+                n = 0
+                while self._fifo and n < 16384:
+                    b = self._fifo.popleft()
+                    chunk.append(b)
+                    n += len(b)
+            data = b"".join(chunk)
+            # wait as long as it takes: the FIFO (not the write) is where overrun is decided
+            while True:
+                rest = self.pty.write(data, timeout_s=0.5)
+                done = len(data) - rest
+                if rest == 0 or self._stop.is_set():
+                    break
+                self.pty.bytes_overrun -= rest  # not lost: retried
+                data = data[done:]
+            with self._fifo_cond:
+                self._fifo_bytes -= n
+            self.counters.frames_to_host += len(chunk)
+
     # -- host → adapter
     def _serve(self) -> None:
+        from hil.emulators import boost_thread_priority
+
+        boost_thread_priority(-10)
         buf = bytearray()
         while not self._stop.is_set():
             data = self.pty.read(timeout_s=0.05)

@@ -99,16 +99,18 @@ def test_frames_before_open_and_after_close_are_not_delivered_and_are_counted():
 
 
 def test_adapter_overruns_when_the_host_stops_reading_and_counts_it():
-    with SlcanAdapter(overrun_timeout_s=0.0) as adapter:
+    with SlcanAdapter(buffer_bytes=32768) as adapter:
         host = open_host_bus(adapter.slave_path)
         try:
             assert _wait(lambda: adapter.is_open)
             fd64 = FRAMES[3]
-            for _ in range(2000):  # ~270 kB: far more than a pty buffers
+            for _ in range(2000):  # ~270 kB: far more than the adapter and the pty buffer
                 adapter.bus.send(fd64)
             c = adapter.counters
-            assert c.frames_overrun > 0
-            assert c.frames_to_host + c.frames_overrun == 2000
+            # the FIFO (32 kB) and the pty (~20 kB) hold a few hundred frames, no more
+            assert 2000 - 450 < c.frames_overrun < 2000 - 200
+            got = len(_recv_n(host, 2000, timeout_s=3.0))
+            assert got == c.frames_to_host == 2000 - c.frames_overrun
         finally:
             host.shutdown()
 

@@ -130,9 +130,16 @@ def test_drifting_clock_is_seen_in_the_receive_times(virtual_pair):
         if m.arbitration_id == 0x120:
             times.append(time.monotonic())
             ctrs.append(int.from_bytes(bytes(m.data[:4]), "little"))
-    slope = np.polyfit(np.array(times) - times[0], np.array(ctrs, float), 1)[0]
-    # 2000 ppm = 20 Hz; the scheduling noise of a loaded 2-core machine is well under that
-    assert slope == pytest.approx(FS_HZ * 1.002, abs=8.0)
+    # delays are one-sided (a loaded machine only makes frames late): fit the lower
+    # envelope, the least-delayed frame of every 0.25 s, as the daemon's timeline does
+    t = np.array(times) - times[0]
+    c = np.array(ctrs, float)
+    lag = t - c / FS_HZ
+    bins = (t / 0.25).astype(int)
+    pick = [np.flatnonzero(bins == b)[np.argmin(lag[bins == b])] for b in np.unique(bins)]
+    slope = np.polyfit(t[pick], c[pick], 1)[0]
+    # 2000 ppm = 20 Hz above nominal
+    assert slope == pytest.approx(FS_HZ * 1.002, abs=6.0)
 
 
 def test_resample_for_clock_is_linear_interpolation_at_drifted_instants():

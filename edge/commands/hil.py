@@ -44,9 +44,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print the report as one JSON object")
 
 
-#: FD (or classic) frames per second each bus carries to the daemon with margin,
-#: from bench/hil.py on a 2-core machine shared with the daemon.
-FRAME_BUDGET = {"slcan": 800.0, "udp_multicast": 3000.0, "vcan": 6000.0}
+#: FD frames per second each bus carries to the daemon with margin on a loaded 2-core
+#: machine (the daemon reads python-can's slcan byte by byte: at 1000 FD frames/s it
+#: fell seconds behind; bench/hil.py measures the receive path alone).
+FRAME_BUDGET = {"slcan": 400.0, "udp_multicast": 1500.0, "vcan": 3000.0}
 MAX_AUTO_SPEEDUP = 8.0
 
 

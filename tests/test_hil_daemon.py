@@ -1,0 +1,137 @@
+"""Hardware in the loop: the REAL daemon (`roughlog run --config`, its own process) fed by
+the emulated ADC over a real transport and the emulated GPS on a real pty; its files
+checked against what was sent and its bands against the truth."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+from hil.faults import HilFaults, fault_matrix
+from hil.harness import HilOptions, check_expectation, format_matrix, run_hil, run_matrix
+from hil.netns import vcan_status
+from tests.conftest import require_root, require_tool
+
+TOL_DB = 1.0
+
+
+@pytest.fixture(scope="module")
+def paper_run():
+    """The paper's constant-speed scenario, simulated once for this module."""
+    from sim.run import simulate_scenario
+    from sim.scenario import load_scenario
+
+    return simulate_scenario(load_scenario("paper"))
+
+
+def _assert_end_to_end(rep) -> None:
+    text = rep.format_text()
+    assert rep.passed, text
+    assert rep.daemon_exit_codes == [0], text
+    # no frame lost that the harness did not drop: every sample sent is in the daemon's
+    # raw files at its counter with its value, and the daemon counts no loss
+    assert rep.samples_withheld == 0 and rep.samples_lost_unexpected == 0 and rep.samples_wrong == 0, text
+    assert rep.samples_in_raw == rep.samples_sent > 0, text
+    adc = next(s for s in rep.daemon_status["sources"] if s["name"] == "adc")
+    assert adc["frames_lost"] == 0 and adc["samples_lost"] == 0, text
+    gps = next(s for s in rep.daemon_status["sources"] if s["name"] == "gps")
+    assert gps["malformed"] == 0 and gps["valid_fixes"] > 0, text
+    # bands within ±1 dB of the truth in every section comparable with it
+    checked = [s for s in rep.sections if s.checked]
+    assert checked, text
+    for s in checked:
+        errs = [e for e in s.errors_db if e is not None]
+        assert errs and max(abs(e) for e in errs) <= TOL_DB, text
+
+
+def test_hil_paper_over_slcan_on_a_pty(paper_run):
+    """The acceptance test: the paper's scenario end to end over an emulated USB-CAN
+    adapter (slcan on a pty), at real-time pace (python-can reads slcan byte by byte)."""
+    rep = run_hil(HilOptions(scenario="paper", bus="slcan", speedup=1.0, tolerance_db=TOL_DB), run=paper_run)
+    _assert_end_to_end(rep)
+    assert rep.rig["adapter"]["frames_overrun"] == 0
+    assert rep.rig["adapter"]["frames_to_host"] == rep.adc["frames_sent"]
+
+
+def test_hil_paper_over_vcan0(paper_run):
+    ok, why = vcan_status()
+    if not ok:
+        # a property of the kernel, not a missing install: skipped with the reason even under CI
+        pytest.skip(f"vcan0 unavailable: {why}")
+    rep = run_hil(HilOptions(scenario="paper", bus="vcan", speedup=2.0, tolerance_db=TOL_DB), run=paper_run)
+    _assert_end_to_end(rep)
+
+
+def test_hil_paper_over_udp_multicast_in_a_namespace(paper_run):
+    require_root()
+    require_tool("ip")
+    rep = run_hil(HilOptions(scenario="paper", bus="udp_multicast", speedup=3.0, tolerance_db=TOL_DB),
+                  run=paper_run)
+    _assert_end_to_end(rep)
+    ns = rep.rig["netns"]
+    listed = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout
+    assert ns not in listed  # the harness removed its namespace
+
+
+def test_hil_fault_matrix_short(paper_run):
+    """Every fault of the matrix with its expected outcome (five daemon runs)."""
+    import os
+
+    bus, speedup = ("udp_multicast", 3.0) if os.geteuid() == 0 else ("slcan", 1.0)
+    rows, reports = run_matrix(HilOptions(scenario="paper", bus=bus, speedup=speedup, tolerance_db=TOL_DB),
+                               short=True)
+    text = format_matrix(rows)
+    print(text)
+    assert len(rows) == len(fault_matrix(paper_run.scenario.duration_s, short=True)), text
+    covered = {e for c in fault_matrix(paper_run.scenario.duration_s, short=True) for e in c.expectations}
+    assert covered == {c.name for c in fault_matrix(paper_run.scenario.duration_s)} - {"clean"}
+    assert all(r.passed for r in rows), text
+
+
+def test_unmet_expectations_fail_the_case_on_a_constructed_report():
+    """The expectations can fail: a report (constructed here, not from a daemon) of a
+    clean run does not show the effects of the faults."""
+    from hil.harness import HilReport, SectionReport
+
+    rep = HilReport(scenario="paper", bus="slcan", speedup=1.0, faults="none")
+    rep.daemon_status = {"sources": [{"name": "adc", "frames_lost": 0}, {"name": "gps", "malformed": 0}],
+                         "pipeline": {"timeline": {"rate_offset_ppm": 3.0, "below_min_rate": False}}}
+    rep.adc = {"frames_dropped": 0, "frames_bus_off": 0}
+    rep.gps = {"bad_checksums": 0}
+    rep.sections = [SectionReport(3, 0, 60.0, 82.0, [0.1], [16.0], [16.1], [-0.1], 10, {}, [], True, -0.1)]
+    for case in ("frames-lost", "gps-outage", "bus-off", "clock-200ppm", "bad-nmea-checksums",
+                 "adc-below-min-rate", "daemon-killed-restarted"):
+        rep.failures.clear()
+        check_expectation(case, rep)
+        assert any(f.startswith(f"[{case}]") for f in rep.failures), case
+    rep.failures.clear()
+    check_expectation("clean", rep)
+    assert rep.failures == []
+
+
+def test_roughlog_hil_cli_refuses_bad_faults_and_buses():
+    p = subprocess.run([sys.executable, "-m", "edge.cli", "hil", "--faults", "drop=2"],
+                       capture_output=True, text=True)
+    assert p.returncode == 2 and "drop=2" in p.stderr
+    p = subprocess.run([sys.executable, "-m", "edge.cli", "hil", "--faults", "frobnicate=1"],
+                       capture_output=True, text=True)
+    assert p.returncode == 2 and "frobnicate" in p.stderr
+    p = subprocess.run([sys.executable, "-m", "edge.cli", "hil", "--bus", "virtual", "--json"],
+                       capture_output=True, text=True)
+    assert p.returncode == 1 and "does not cross processes" in p.stdout
+
+
+def test_fault_spec_parsing():
+    f = HilFaults.parse("drop=0.01,dup=0.02,reorder=0.005,busoff=2:0.5,ppm=200,jitter=0.001,lowrate=8,"
+                        "outage=3:4:silent,badcs=0.05,kill=4:7,daemonrate=1000")
+    assert f.adc.drop_prob == 0.01 and f.adc.duplicate_prob == 0.02 and f.adc.reorder_prob == 0.005
+    assert (f.adc.bus_off_at_s, f.adc.bus_off_s) == (2.0, 0.5) and f.adc.rate_divisor == 8
+    assert f.clock.drift_ppm == 200 and f.clock.jitter_s == 0.001
+    assert (f.gps.outage_at_s, f.gps.outage_s, f.gps.outage_mode) == (3.0, 4.0, "silent")
+    assert f.gps.bad_checksum_prob == 0.05 and f.kill_at_s == (4.0, 7.0) and f.daemon_rate_hz == 1000
+    assert HilFaults.parse(None).none and HilFaults.parse("none").none
+    for bad in ("drop", "busoff=2", "outage=-1:3", "badcs=1.5", "x=1"):
+        with pytest.raises(ValueError):
+            HilFaults.parse(bad)
