@@ -20,7 +20,11 @@ Three estimates, all streaming with fixed memory:
    v × latency; it does not change spectra). Fixes without a date (receivers
    that send GGA only) are placed at their receive time.
 
-3. **Position along the track** (the run's distance travelled, m). Between two
+3. **Position along the track** (the run's signed distance, m). The fixes' speed
+   gets the sign of the direction of travel: it turns negative when, after a stop,
+   the course comes back more than `reverse_course_deg` from the course before it
+   (a tram reversing: its position then decreases and the derivation discards
+   those segments as "reversing"). Between two
    consecutive valid fixes a and b less than `max_fix_gap_s` apart, with speeds
    v_a, v_b, the speed is taken as linear in time, so
 
@@ -240,6 +244,10 @@ class TimelineConfig:
         the module docstring), 0 unless the receiver's data sheet gives it.
     distance_check_s : float
         Interval over which integrated speed and geodesic distance are compared, s.
+    reverse_course_deg, course_min_speed_mps, stop_speed_mps : float
+        Direction of travel: after a stop (speed below `stop_speed_mps`), a course
+        more than `reverse_course_deg` from the last course seen while moving
+        (faster than `course_min_speed_mps`) reverses the sign of the speed.
     """
 
     max_fix_gap_s: float = 3.0
@@ -253,6 +261,9 @@ class TimelineConfig:
     utc_window: int = 64
     gps_latency_s: float = 0.0
     distance_check_s: float = 5.0
+    reverse_course_deg: float = 135.0
+    course_min_speed_mps: float = 1.0
+    stop_speed_mps: float = 0.3
 
     def __post_init__(self) -> None:
         for k in ("max_fix_gap_s", "fix_wait_s", "min_rate_hz", "clock_window_s", "clock_bin_s",
@@ -337,6 +348,11 @@ class Timeline:
         self._fx_arr: np.ndarray | None = None     # self._fx as an array, rebuilt on change
         self._check_speed_m = self._check_geo_m = self._check_t_s = 0.0
         self._valid_sum = 0
+        self._direction = 1.0
+        self._ref_course: float | None = None
+        self._stopped = False
+        self._stop_t: float | None = None
+        self._stop_v = 0.0
         self.counts = collections.Counter()
 
     # ------------------------------------------------------------------ input
@@ -380,7 +396,13 @@ class Timeline:
             t = fix.utc_s - self._utc_offset()
         else:
             t = fix.receive_monotonic_s - self.config.gps_latency_s
+        if self._fx and t <= self._fx[-1][0]:
+            self.counts["fixes_out_of_order"] += 1
+            return
         v = fix.speed_mps if (math.isfinite(fix.speed_mps) and fix.speed_mps >= 0) else math.nan
+        self._direction_update(t, v, fix.course_deg)
+        if math.isfinite(v):
+            v = self._direction * v
         ch = math.nan
         if self.chainage_fn is not None:
             try:
@@ -389,14 +411,11 @@ class Timeline:
                 ch = math.nan
         if self._fx:
             t0, s0, v0, _, la0, lo0 = self._fx[-1]
-            if t <= t0:
-                self.counts["fixes_out_of_order"] += 1
-                return
             dt = t - t0
             geo = float(haversine_m(la0, lo0, fix.lat_deg, fix.lon_deg))
             if dt <= self.config.max_fix_gap_s and math.isfinite(v0) and math.isfinite(v):
                 ds = 0.5 * (v0 + v) * dt
-                self._check_speed_m += ds
+                self._check_speed_m += abs(ds)
                 self._check_geo_m += geo
                 self._check_t_s += dt
                 if self._check_t_s >= self.config.distance_check_s:
@@ -408,7 +427,7 @@ class Timeline:
                 if dt > self.config.max_fix_gap_s:
                     self.counts["fix_gaps"] += 1
                 self._check_speed_m = self._check_geo_m = self._check_t_s = 0.0
-                ds = geo
+                ds = self._direction * geo
             s = s0 + ds
         else:
             s = 0.0
@@ -417,6 +436,56 @@ class Timeline:
         if len(self._fx) > self._MAX_FIXES:
             del self._fx[: len(self._fx) - self._MAX_FIXES]
         self._fx_arr = None
+
+    def _direction_update(self, t: float, v: float, course_deg: float) -> None:
+        """Track the direction of travel (see TimelineConfig); on a reversal the
+        fixes since the stop, whose sign was provisional, are re-signed."""
+        c = self.config
+        if not math.isfinite(v):
+            return
+        if v < c.stop_speed_mps:
+            # the stop is the slowest fix (within GPS speed noise, 0.05 m/s) since braking:
+            # fixes after it may already be going the other way
+            if not self._stopped or v <= self._stop_v + 0.05:
+                self._stop_t = t
+                self._stop_v = v if not self._stopped else min(self._stop_v, v)
+            self._stopped = True
+            return
+        if v < c.course_min_speed_mps or not math.isfinite(course_deg):
+            return
+        ref = self._ref_course
+        if ref is None:
+            self._ref_course = course_deg
+        else:
+            diff = abs((course_deg - ref + 180.0) % 360.0 - 180.0)
+            if diff > c.reverse_course_deg and self._stopped:
+                self._direction = -self._direction
+                self.counts["reversals"] += 1
+                self._ref_course = course_deg
+                self._resign_since(self._stop_t)
+            elif diff < 180.0 - c.reverse_course_deg:
+                self._ref_course = course_deg   # follows curves
+        self._stopped = False
+        self._stop_t = None
+
+    def _resign_since(self, t0: float | None) -> None:
+        if t0 is None:
+            return
+        fx = self._fx
+        i0 = next((i for i, f in enumerate(fx) if f[0] > t0), len(fx))
+        for i in range(max(i0, 1), len(fx)):
+            t, _, v, ch, la, lo = fx[i]
+            v = -v if math.isfinite(v) else v
+            fx[i] = (t, fx[i - 1][1] + self._increment(fx[i - 1], t, v, la, lo), v, ch, la, lo)
+        self._fx_arr = None
+
+    def _increment(self, prev, t: float, v: float, lat: float, lon: float) -> float:
+        """Signed distance from fix `prev` to a fix (t, v, lat, lon), m."""
+        t0, _, v0, _, la0, lo0 = prev
+        dt = t - t0
+        if dt <= self.config.max_fix_gap_s and math.isfinite(v0) and math.isfinite(v):
+            return 0.5 * (v0 + v) * dt
+        return self._direction * float(haversine_m(la0, lo0, lat, lon))
 
     # ------------------------------------------------------------------ output
     def _utc_offset(self) -> float:
@@ -452,10 +521,11 @@ class Timeline:
         s_kin = fs[a_ok] + va * tau + (vb - va) * tau ** 2 / (2 * dt)
         s = np.where(have_v, s_kin, s_lin)
         v = np.where(have_v, va + (vb - va) * frac_lin, (fs[b_ok] - fs[a_ok]) / dt)
+        v = np.abs(v)   # speed_mps is a magnitude; the direction is in the position
         if self.chainage_fn is not None:
             ca, cb = fc[a_ok], fc[b_ok]
             span = fs[b_ok] - fs[a_ok]
-            w = np.where(span > 0, (s - fs[a_ok]) / np.where(span > 0, span, 1.0), frac_lin)
+            w = np.where(span != 0, (s - fs[a_ok]) / np.where(span != 0, span, 1.0), frac_lin)
             s = ca + (cb - ca) * w
         pos[ok_idx] = s
         spd[ok_idx] = v
@@ -468,7 +538,11 @@ class Timeline:
         return pos, spd, off_route
 
     def _decided(self, t_last: float) -> bool:
-        if self._fx and self._fx[-1][0] >= t_last:
+        # after a stop, fixes are provisional until the direction is known again
+        t_certain = self._fx[-1][0] if self._fx else -math.inf
+        if self._stopped and self._stop_t is not None:
+            t_certain = min(t_certain, self._stop_t)
+        if t_certain >= t_last:
             return True
         return self._latest_s >= t_last + self.config.max_fix_gap_s + self.config.fix_wait_s
 

@@ -259,3 +259,45 @@ def test_random_blocks_and_fixes_never_raise_and_every_sample_comes_out_once(eve
     assert out == pushed
     st_ = tl.status()
     assert st_["pending_blocks"] == 0 and st_["fixes_held"] <= Timeline._MAX_FIXES
+
+
+def test_reversing_after_a_stop_makes_the_position_decrease():
+    """North at 6 m/s, braking at 1 m/s^2 to a stop at 6 s, 2 s standing, south
+    accelerating at 0.5 m/s^2 (course 180): s(t) is the signed closed form."""
+    def truth(t):
+        t = np.asarray(t, float)
+        s = np.where(t < 6, 6 * t - 0.5 * t * t, 18.0)
+        tr = np.clip(t - 8.0, 0, None)
+        return s - 0.25 * tr * tr
+    def speed(t):
+        return 6 - t if t < 6 else (0.0 if t < 8 else 0.5 * (t - 8))
+    tl = Timeline(TimelineConfig(gps_latency_s=0.0))
+    rng = np.random.default_rng(5)
+    out, fs, n_blk = [], 10000.0, 500
+    fixes = []
+    for k in range(0, 161):
+        tf = k / 10
+        course = 0.0 if tf < 7 else 180.0
+        course += rng.normal(0, 2)
+        lat = LAT0 + math.degrees(float(truth(tf)) / R_M)
+        fixes.append(Fix(100.0 + tf + rng.exponential(0.005), 1.8e9 + tf, lat, LON0, speed(tf), course % 360,
+                         True, 1, 1.0, 8, "GP", 0.0))
+    fi = 0
+    for c0 in range(0, int(16 * fs) - n_blk, n_blk):
+        rx = 100.0 + (c0 + n_blk - 1) / fs + 0.0005
+        while fi < len(fixes) and fixes[fi].receive_monotonic_s <= rx:
+            tl.push_fix(fixes[fi])
+            fi += 1
+        tl.push_block(SampleBlock(c0, np.zeros((n_blk, 1), np.int16), np.ones(n_blk, bool), rx, 0.01, fs))
+        out += tl.pop()
+    out += tl.pop(force=True)
+    tau = np.concatenate([o.block.counters for o in out]) / fs
+    pos = np.concatenate([o.position_m for o in out])
+    spd = np.concatenate([o.speed_mps for o in out])
+    ok = np.isfinite(pos) & (tau > 0.5) & (tau < 15.5)
+    err = pos[ok] - truth(tau[ok])
+    assert np.ptp(err) < 0.05
+    assert tl.status()["reversals"] == 1
+    assert np.all(spd[ok] >= 0)
+    late = ok & (tau > 10)
+    assert np.all(np.diff(pos[late]) < 0)      # going back
