@@ -383,7 +383,16 @@ def write_scenario(scenario: Scenario, out_dir: str | os.PathLike,
         json.dump(setup.route.to_geojson(), f)
     return {"raw": raw, "truth": truth, "route": route, "samples": n, "duration_s": setup.duration_s,
             "length_m": setup.lead_m + scenario.run_length_m, "lead_in_m": setup.lead_m, "clipped": clipped.tolist(),
-            "fixes": sum(1 for fx in setup.gps.fixes if fx.valid), "nmea_lines": len(setup.gps.lines)}
+            "fixes": sum(1 for fx in setup.gps.fixes if fx.valid), "nmea_lines": len(setup.gps.lines),
+            # when the first sentence of a fix has arrived, after the fix's own time: the
+            # timeline places the fix there, so the GPS chainage lags by v x this
+            "gps_first_sentence_delay_s": _first_sentence_delay_s(setup.gps)}
+
+
+def _first_sentence_delay_s(gps: GpsTrack) -> float | None:
+    for line in gps.lines:
+        return float(line.receive_time_s - gps.fixes[line.fix_index].time_s)
+    return None
 
 
 def _write_stream(path, meta: rawlog.RunMetadata, scenario: Scenario, chunks: Iterator[SimChunk], gps: GpsTrack,

@@ -57,6 +57,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"{scenario.run.name}: {report['length_m']:.2f} m in {report['duration_s']:.3f} s, "
               f"{report['samples']} samples x {scenario.acquisition.n_channels} ch, "
               f"{report['fixes']} GPS fixes, clipped {report['clipped']}")
+        if report.get("gps_first_sentence_delay_s"):
+            print(f"a fix's first NMEA sentence arrives {report['gps_first_sentence_delay_s']:.6f} s after the fix: "
+                  "the GPS chainage lags the truth by the speed times that")
         if report["lead_in_m"]:
             print(f"lead-in {report['lead_in_m']:.3f} m: the roughness starts at run distance {report['lead_in_m']:.3f} m")
         print(f"wrote {report['raw']}, {report['truth']}, {report['route']}")
