@@ -17,7 +17,6 @@ line sends, and its buffer is bounded.
 from __future__ import annotations
 
 import collections
-import math
 import struct
 import threading
 import zlib
