@@ -101,13 +101,18 @@ def main() -> int:
     # one core: the derivation is single-threaded; keep BLAS/FFT threads out of it
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     fs, n_ch = 10000.0, 4
+    cpus = {}
     for name, cfg in (("paper, pre-whitened (default)", DerivationConfig()),
-                      ("paper, as written (no pre-whitening)", DerivationConfig(prewhiten=False))):
+                      ("paper, as written (no pre-whitening)", DerivationConfig(prewhiten=False)),
+                      ("inverse", DerivationConfig(mode="inverse"))):
         cpu, n_sec, _ = run(args.seconds, fs, n_ch, args.speed, cfg, trace=False)
+        cpus[name] = cpu
         samples = args.seconds * fs * n_ch
         print(f"derive [{name}]: {args.seconds:.0f} s of {n_ch} ch x {fs:.0f} Hz at {args.speed:g} m/s in "
               f"{cpu:.2f} s CPU: {samples / cpu:,.0f} samples/s, real-time factor {args.seconds / cpu:,.0f}x, "
               f"{n_sec} section records")
+    print(f"derive cost ratio inverse / paper (pre-whitened): "
+          f"{cpus['inverse'] / cpus['paper, pre-whitened (default)']:.2f}")
     _, _, peak_short = run(10.0, fs, n_ch, args.speed, DerivationConfig(), trace=True)
     _, _, peak_long = run(60.0, fs, n_ch, args.speed, DerivationConfig(), trace=True)
     print(f"derive peak memory (tracemalloc, own allocations): {peak_short / 1e6:.2f} MB for 10 s, "

@@ -71,6 +71,8 @@ class DerivationConfig:
             distance cells, Welch in distance: no smearing; docs/derivation.md).
         inverse_v_min_mps: the lowest average speed of a segment in inverse mode.
         inverse_cells_per_segment: distance cells per segment in inverse mode.
+        inverse_min_response: in inverse mode a line is valid only where |G H|^2 at
+            kappa v is at least this over the whole segment (G still inverts H).
         noise_density_mps2_per_rthz: the accelerometer's noise density (one-sided), or
             None; with it (or adc_lsb_mps2) every band gets an SNR and is valid only
             at snr_min_db or more, its level with the noise power subtracted.
@@ -105,6 +107,7 @@ class DerivationConfig:
     mode: str = "paper"
     inverse_v_min_mps: float = 0.25
     inverse_cells_per_segment: int = 2048
+    inverse_min_response: float = 0.7
     noise_density_mps2_per_rthz: float | None = None
     adc_lsb_mps2: float | None = None
     snr_min_db: float = 10.0
@@ -148,6 +151,7 @@ class DerivationConfig:
         num("position_jump_m", 0)
         num("inverse_v_min_mps", 0)
         num("snr_min_db")
+        num("inverse_min_response", 0, hi=1)
         if not isinstance(self.inverse_cells_per_segment, int) or self.inverse_cells_per_segment < 64:
             raise ParameterError(f"derivation parameter inverse_cells_per_segment must be an integer >= 64, "
                                  f"got {self.inverse_cells_per_segment!r}")
@@ -439,6 +443,7 @@ class SectionDeriver:
             self._kappa = kap
             self._sinc2_cell = np.sinc(kap * self._dx) ** 2
             self._f_top = min(self.prewhitening.top_hz, 0.45 * self.fs)
+            self.prewhitening._tables()  # build the response tables now, not in the stream
         cap = self._cap_seg + 2 * _CHUNK + self._pw._nfft + 16
         self._cap = cap
         c = self.n_channels
@@ -844,24 +849,27 @@ class SectionDeriver:
         distance divided by the mean over the segment's length of the response the cell
         values carry: |G H|^2 at f = kappa v(s) (G ~ 1/H is not exact near its corner and
         top) times sinc^4(kappa v(s)/f_s) (linear interpolation of samples) times
-        sinc^2(kappa dx) (the cell average), with v(s) from the segment's kinematics at
-        eight points uniform in distance. A line is valid up to the lowest of the cell
+        sinc^2(kappa dx) (the cell average), with v(s) the mean speed over each of 32
+        equal stretches of the segment (from the times their ends are crossed). A line is valid up to the lowest of the cell
         Nyquist / 2 and top / v_max (the band where G inverts H).
         """
         l = self._l
         x0 = g * self._step
         a = max(i0 - 1, 0)
         b = min(i1 + 1, self._n)
-        cells = cell_means(self._pos[a:b], self._y[:, a:b], x0, self._dx, self._nc)
+        cells, edge_idx = cell_means(self._pos[a:b], self._y[:, a:b], x0, self._dx, self._nc,
+                                     return_edge_index=True)
         cells -= cells.mean(axis=1, keepdims=True)
         cells *= self._cell_window
         spec = sfft.rfft(cells, axis=-1)[:, :self._cell_lines]
         p = np.zeros((cells.shape[0], self._n_lines))
         p[:, :self._cell_lines] = (spec.real ** 2 + spec.imag ** 2) * self._cell_scale[:self._cell_lines]
-        v1, va, v2, acc = kin[0], kin[1], kin[2], (kin[2] ** 2 - kin[0] ** 2) / (2 * l)
-        s_mid = (np.arange(8) + 0.5) * l / 8
-        vp = np.sqrt(np.maximum(v1 * v1 + 2 * acc * s_mid, 0.0))
-        vp = np.where(vp > 0, vp, va)
+        v1, va, v2 = kin[0], kin[1], kin[2]
+        # the speed over each of 32 stretches of the segment, from the times its cell edges
+        # are crossed (the response is averaged over distance with these)
+        te = edge_idx[:: self._nc // 32] / self.fs
+        vp = (l / 32) / np.maximum(np.diff(te), 1e-12)
+        vp = np.where(np.isfinite(vp) & (vp > 0), vp, va)
         v_hi = max(float(vp.max()), v1, v2)
         kap = self._kappa
         valid = np.zeros(self._n_lines, dtype=bool)
@@ -872,13 +880,16 @@ class SectionDeriver:
         noise = np.zeros(self._n_lines) if self._noise_psd is not None else None
         if k.size:
             f = np.outer(vp, kap[k])                          # (8, lines)
-            gh2 = self.prewhitening.gh_magnitude_sq(f)
+            gh2, h2 = self.prewhitening.gh_h_magnitude_sq_fast(f)
+            # where G no longer inverts H (below its corner) its memory mixes stretches of
+            # different speed: such lines are not valid
+            ok = gh2.min(axis=0) >= self.config.inverse_min_response
+            valid[k[~ok]] = False
+            gh2, h2, f, k = gh2[:, ok], h2[:, ok], f[:, ok], k[ok]
             s4 = np.sinc(f / self.fs) ** 4
             resp = np.mean(gh2 * s4, axis=0) * self._sinc2_cell[k]
             r[:, k] = p[:, k] / resp
             if noise is not None:
-                h = transfer(2 * np.pi * f, self.config.vehicle_track)
-                h2 = h.real ** 2 + h.imag ** 2
                 g2 = gh2 / h2
                 noise[k] = np.mean(vp[:, None] * self._noise_psd * g2 * s4, axis=0) * self._sinc2_cell[k] / resp
         return p, r, valid, noise

@@ -61,6 +61,29 @@ class Prewhitening:
     top_hz: float
     params: VehicleTrack
     _table: np.ndarray = field(repr=False)
+    _gh_table: np.ndarray | None = field(default=None, repr=False)
+    _h_table: np.ndarray | None = field(default=None, repr=False)
+
+    def _tables(self):
+        # built on first use (inverse mode only): |G H|^2 and |H|^2 on the fine grid
+        if self._gh_table is None:
+            ft = np.arange(_TABLE_POINTS // 2 + 1) * self.sample_rate_hz / _TABLE_POINTS
+            h = transfer(2 * np.pi * ft, self.params)
+            object.__setattr__(self, "_h_table", h.real ** 2 + h.imag ** 2)
+            object.__setattr__(self, "_gh_table", self.gh_magnitude_sq(ft))
+        return self._gh_table, self._h_table
+
+    def gh_h_magnitude_sq_fast(self, freq_hz):
+        """(|G H|^2, |H|^2) by linear interpolation in tables of spacing f_s / 2^17.
+
+        For the inverse mode's response averages, where a relative error of 1e-3 near the
+        corner of G_1 (below 1 Hz) does not matter; elsewhere below 1e-5.
+        """
+        gh, h2 = self._tables()
+        j = np.clip(np.asarray(freq_hz, dtype=float) * (_TABLE_POINTS / self.sample_rate_hz), 0, gh.size - 1.000001)
+        i = j.astype(np.intp)
+        w = j - i
+        return gh[i] + (gh[i + 1] - gh[i]) * w, h2[i] + (h2[i + 1] - h2[i]) * w
 
     @property
     def is_identity(self) -> bool:
@@ -297,7 +320,8 @@ class StreamingPrewhitener:
         return self.flush_cf().T
 
 
-def cell_means(x_m: np.ndarray, y: np.ndarray, x0_m: float, dx_m: float, n_cells: int) -> np.ndarray:
+def cell_means(x_m: np.ndarray, y: np.ndarray, x0_m: float, dx_m: float, n_cells: int,
+               return_edge_index: bool = False):
     """Resample samples y(x) (x non-decreasing) onto n_cells cells of width dx from x0, anti-aliased.
 
     Each cell gets the mean over its width of the piecewise-linear interpolant of the
@@ -315,21 +339,26 @@ def cell_means(x_m: np.ndarray, y: np.ndarray, x0_m: float, dx_m: float, n_cells
 
     Returns
     -------
-    ndarray (C, n_cells)
+    ndarray (C, n_cells), and with return_edge_index the fractional sample index at
+    which each cell edge is crossed (n_cells + 1,).
     """
     h = np.diff(x_m)
-    seg = 0.5 * (y[:, 1:] + y[:, :-1]) * h
-    cum = np.zeros((y.shape[0], x_m.size))
+    seg = y[:, 1:] + y[:, :-1]
+    seg *= 0.5 * h
+    cum = np.empty((y.shape[0], x_m.size))
+    cum[:, 0] = 0.0
     np.cumsum(seg, axis=1, out=cum[:, 1:])
     edges = x0_m + np.arange(n_cells + 1) * dx_m
     # interval m with x_m <= e < x_{m+1} (h > 0 there); clamp into range
     m = np.searchsorted(x_m, edges, side="right") - 1
-    m = np.clip(m, 0, x_m.size - 2)
+    np.clip(m, 0, x_m.size - 2, out=m)
     hm = h[m]
-    with np.errstate(invalid="ignore", divide="ignore"):
-        t = np.where(hm > 0, (edges - x_m[m]) / np.where(hm > 0, hm, 1.0), 0.0)
-    t = np.clip(t, 0.0, 1.0)
+    t = (edges - x_m[m]) / np.where(hm > 0, hm, 1.0)
+    np.clip(t, 0.0, 1.0, out=t)
     y0 = y[:, m]
-    y1 = y[:, m + 1]
-    ycum = cum[:, m] + hm * (y0 * t + (y1 - y0) * t * t / 2.0)
-    return np.diff(ycum, axis=1) / dx_m
+    dy = y[:, m + 1] - y0
+    ycum = cum[:, m] + hm * t * (y0 + dy * (0.5 * t))
+    means = np.diff(ycum, axis=1) / dx_m
+    if return_edge_index:
+        return means, m + t
+    return means
