@@ -376,6 +376,8 @@ class AcquisitionConfig:
     drift_random_walk_mps2_per_rts: float = 0.0
     anti_alias_hz: float | None = None
     anti_alias_order: int = 4
+    high_pass_hz: float | None = None
+    high_pass_order: int = 1
     clock_error_ppm: float = 0.0
     block_samples: int = 500
     latency_s: float = 0.002
@@ -394,6 +396,13 @@ class AcquisitionConfig:
                 raise ScenarioError(
                     f"{where}.anti_alias_hz ({self.anti_alias_hz}) must be below Nyquist ({self.sample_rate_hz / 2} Hz)"
                 )
+        if self.high_pass_hz is not None:
+            _positive(where, "high_pass_hz", self.high_pass_hz)
+            top = self.anti_alias_hz or 0.4 * self.sample_rate_hz
+            if self.high_pass_hz >= top:
+                raise ScenarioError(f"{where}.high_pass_hz ({self.high_pass_hz}) must be below the anti-alias cut-off ({top} Hz)")
+        if not 1 <= self.high_pass_order <= 8:
+            raise ScenarioError(f"{where}.high_pass_order must be 1..8, got {self.high_pass_order!r}")
         if not 0 <= self.anti_alias_order <= 12:
             raise ScenarioError(f"{where}.anti_alias_order must be 0 (no filter) .. 12, got {self.anti_alias_order!r}")
         if abs(self.clock_error_ppm) > 1000:

@@ -3,6 +3,8 @@
     true acceleration a(t) [m/s^2]
       + sensor noise  (white, one-sided density N [m/s^2/sqrt(Hz)])
       + offset + drift (constant, linear in time, random walk)
+      -> optional high-pass (Butterworth, order m, corner f_hp: an IEPE/piezo sensor
+         does not pass DC, so offset and drift are removed and the lowest frequencies cut)
       -> anti-alias low-pass (Butterworth, order n, cut-off f_c)
       -> ADC: range +-R, b bits: LSB q = 2R / 2^b, counts = round(x / q),
          clipped to [-2^(b-1), 2^(b-1) - 1]  -> int16 counts, scale q [m/s^2 per count]
@@ -72,6 +74,11 @@ class SensorModel:
         self._walk_step = config.drift_random_walk_mps2_per_rts * np.sqrt(1.0 / self.sample_rate_hz)
         self._walk = np.zeros(self.n_channels)
         self._n_done = 0
+        self._hp = None
+        self._hp_zi: np.ndarray | None = None
+        if config.high_pass_hz is not None:
+            self._hp = signal.butter(config.high_pass_order, config.high_pass_hz, btype="high",
+                                     fs=self.sample_rate_hz, output="sos")
         if config.anti_alias_order > 0:
             self.anti_alias_hz = config.anti_alias_hz or 0.4 * self.sample_rate_hz
             self._sos = signal.butter(config.anti_alias_order, self.anti_alias_hz, btype="low",
@@ -101,6 +108,12 @@ class SensorModel:
             if n:
                 self._walk = walk[-1].copy()
             x = x + walk
+        if self._hp is not None and n:
+            if self._hp_zi is None:
+                # start in the steady state of the first value (a sensor that has been on for a while)
+                zi0 = signal.sosfilt_zi(self._hp)
+                self._hp_zi = zi0[:, :, None] * x[0][None, None, :]
+            x, self._hp_zi = signal.sosfilt(self._hp, x, axis=0, zi=self._hp_zi)
         if self._sos is not None and n:
             if self._zi is None:
                 # start in the steady state of the first value: no switch-on transient from the offset

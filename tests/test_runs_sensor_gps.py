@@ -59,6 +59,14 @@ def test_anti_alias_filter_is_3db_down_at_its_cutoff():
     assert math.sqrt(2) * np.std(low.counts[10000:, 0] * m.scale_mps2_per_count) == pytest.approx(10.0, rel=0.005)
 
 
+def test_high_pass_is_3db_down_at_its_corner_and_removes_the_offset():
+    m = _sensor(high_pass_hz=2.0, high_pass_order=2, offset_mps2=1.0, drift_mps2_per_s=0.01, adc_range_mps2=20.0)
+    t = np.arange(100000) / FS
+    y = m.process(5.0 * np.sin(2 * np.pi * 2.0 * t)).counts[:, 0] * m.scale_mps2_per_count
+    assert math.sqrt(2) * np.std(y[50000:]) == pytest.approx(5.0 / math.sqrt(2), rel=0.01)
+    assert abs(np.mean(y[50000:])) < 0.01  # DC (offset) blocked; the drift leaves only a tiny residue
+
+
 def test_offset_and_drift_and_chunking():
     m = _sensor(offset_mps2=0.5, drift_mps2_per_s=0.1, adc_range_mps2=20.0)
     out = m.process(np.zeros(30000))
