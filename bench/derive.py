@@ -91,13 +91,90 @@ def accuracy() -> None:
             print(f"{name:<26}{v:6g} {len(errs):8d}  " + " ".join(f"{x:6.2f}" for x in e) + f"  {e.max():6.3f}")
 
 
+def modes_table() -> None:
+    """Both modes per case per band: derived - actual [dB] ('--' = not reported).
+
+    Accelerating (1.6 m/s^2 from standstill, the paper's three sections) and braking
+    (6 -> 0.5 m/s, 2 s at 0.5 m/s, -> 6 m/s) runs come from the time-domain simulator
+    (sim.model) at 5 kHz through the sensor model (1e-3 m/s^2/sqrt(Hz), 16-bit ADC over
+    +-500 m/s^2), after 5 s standing; each derivation is given that noise model. Paper
+    mode keeps its v_min 3.8 m/s and 19 % smearing checks. Constant speeds: frequency-
+    domain synthesis at 10 kHz, no noise, worst over the complete sections.
+    """
+    from scipy import signal
+
+    from edge.bands import band_mean_squares, exact_centres_cpm, level_db, nominal_wavelengths_m
+    from edge.derivation import derive_sections
+    from sim import model, sensor, speed
+    from sim.freqdomain import profile_record
+    from sim.roughness import RoughnessSpec, generate_profile
+    from sim.scenario import AcquisitionConfig
+
+    bands = nominal_wavelengths_m()
+    centres = exact_centres_cpm(bands)
+    fs, noise = 5000.0, 1e-3
+
+    def truth(prof, a, b):
+        dx = prof.spacing_m
+        k, p = signal.welch(prof.roughness_m[int(round(a / dx)):int(round(b / dx))], fs=1 / dx, window="hann",
+                            nperseg=int(round(4 / dx)), noverlap=int(round(2 / dx)))
+        return level_db(band_mean_squares(p, k[1] - k[0], centres))
+
+    def run(prof, spd, end_m):
+        r = model.simulate(prof, spd, sample_rate_hz=fs, start_m=0.0, end_m=end_m)
+        n0 = int(5 * fs)
+        sm = sensor.SensorModel(AcquisitionConfig(sample_rate_hz=fs, noise_density_mps2_per_rthz=noise), seed=3)
+        a = sm.process(np.r_[np.full(n0, r.accel_mps2[0]), r.accel_mps2]).counts[:, 0] * sm.scale_mps2_per_count
+        return a, np.r_[np.zeros(n0), r.position_m], sm.scale_mps2_per_count
+
+    def row(label, mode, err, used):
+        cells = " ".join(f"{e:6.2f}" if np.isfinite(e) else f"{'--':>6}" for e in err)
+        n = int(np.isfinite(err).sum())
+        worst = np.nanmax(np.abs(err)) if n else float("nan")
+        print(f"{label:<22}{mode:<8}{used:>4} {cells} {n:>3} {worst:6.2f}")
+
+    print("derived - actual per band [dB], '--' not reported; used = segments kept of 10")
+    print(f"{'case':<22}{'mode':<8}{'used':>4} " + " ".join(f"{b:>6g}" for b in bands) + "   n  worst")
+    prof = generate_profile(RoughnessSpec(length_m=36.0), seed=1)
+    a, pos, lsb = run(prof, speed.ConstantAcceleration(0.0, 1.6), 33.0)
+    for label, s0 in (("accel 5.5->10 m/s", 5.5**2 / 3.2), ("accel 3.8->9.2 m/s", 3.8**2 / 3.2),
+                      ("accel 1.0->8.4 m/s", 1.0 / 3.2)):
+        for mode in ("paper", "inverse"):
+            cfg = DerivationConfig(mode=mode, noise_density_mps2_per_rthz=noise, adc_lsb_mps2=lsb)
+            s = [x for x in derive_sections(a, fs, pos - s0, cfg) if x.index == 0][0]
+            row(label, mode, s.levels_db - truth(prof, s0, s0 + 22), s.segments_used)
+    prof = generate_profile(RoughnessSpec(length_m=36.0), seed=2)
+    table = ((0.0, 6.0), (1.0, 6.0), (1.0 + 5.5 / 1.6, 0.5), (3.0 + 5.5 / 1.6, 0.5), (3.0 + 11.0 / 1.6, 6.0),
+             (12.0, 6.0))
+    a, pos, lsb = run(prof, speed.SpeedTable(table), 32.0)
+    for mode in ("paper", "inverse"):
+        cfg = DerivationConfig(mode=mode, noise_density_mps2_per_rthz=noise, adc_lsb_mps2=lsb)
+        s = [x for x in derive_sections(a, fs, pos - 5.0, cfg) if x.index == 0][0]
+        row("stop 6->0.5->6 m/s", mode, s.levels_db - truth(prof, 5.0, 27.0), s.segments_used)
+    prof = generate_profile(RoughnessSpec(length_m=200.0), seed=7)
+    for v in (5.0, 10.0, 20.0):
+        rec = profile_record(prof, v, 10000.0)
+        for mode in ("paper", "inverse"):
+            errs = [s.levels_db - truth(prof, s.chainage_start_m, s.chainage_end_m)
+                    for s in derive_sections(rec.accel_mps2, 10000.0, rec.position_m, DerivationConfig(mode=mode))
+                    if s.segments_used == 10 and s.chainage_end_m <= prof.length_m - 0.5]
+            e = np.array(errs)
+            worst = e[np.argmax(np.abs(e), axis=0), np.arange(e.shape[1])]
+            row(f"constant {v:g} m/s ({len(errs)}s)", mode, worst, 10)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--seconds", type=float, default=120.0, help="simulated run length [s] (default 120)")
     ap.add_argument("--speed", type=float, default=10.0, help="constant speed [m/s] (default 10)")
     ap.add_argument("--accuracy", action="store_true",
                     help="also print the round-trip error per band, speed and mode")
+    ap.add_argument("--modes", action="store_true",
+                    help="only print the table of both modes per case per band (simulator runs, ~1 min)")
     args = ap.parse_args()
+    if args.modes:
+        modes_table()
+        return 0
     # one core: the derivation is single-threaded; keep BLAS/FFT threads out of it
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     fs, n_ch = 10000.0, 4
