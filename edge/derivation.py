@@ -444,6 +444,8 @@ class SectionDeriver:
             self._sinc2_cell = np.sinc(kap * self._dx) ** 2
             self._f_top = min(self.prewhitening.top_hz, 0.45 * self.fs)
             self.prewhitening._tables()  # build the response tables now, not in the stream
+            self._prev_cells = None
+            self._q_overlap_half = abs(cfg.segment_overlap - 0.5) < 1e-12 and nc % 2 == 0
         cap = self._cap_seg + 2 * _CHUNK + self._pw._nfft + 16
         self._cap = cap
         c = self.n_channels
@@ -855,10 +857,25 @@ class SectionDeriver:
         """
         l = self._l
         x0 = g * self._step
-        a = max(i0 - 1, 0)
         b = min(i1 + 1, self._n)
-        cells, edge_idx = cell_means(self._pos[a:b], self._y[:, a:b], x0, self._dx, self._nc,
-                                     return_edge_index=True)
+        half = self._nc // 2
+        prev = self._prev_cells
+        if prev is not None and prev[0] == g - 1 and self._q_overlap_half:
+            # 50 % overlap: the first half of this segment's cells is the second half of the
+            # previous segment's (cell means are local integrals): compute only the new half
+            xm = x0 + l / 2
+            im = int(np.searchsorted(self._pos[:self._n], xm - _EPS_M, "left"))
+            a = max(im - 1, 0)
+            c2, e2 = cell_means(self._pos[a:b], self._y[:, a:b], xm, self._dx, self._nc - half,
+                                return_edge_index=True)
+            cells = np.concatenate([prev[1], c2], axis=1)
+            edge_t = np.concatenate([prev[2], (e2[1:] + a + self._base) / self.fs])
+        else:
+            a = max(i0 - 1, 0)
+            cells, edge_idx = cell_means(self._pos[a:b], self._y[:, a:b], x0, self._dx, self._nc,
+                                         return_edge_index=True)
+            edge_t = (edge_idx + a + self._base) / self.fs
+        self._prev_cells = (g, cells[:, half:].copy(), edge_t[half:].copy())
         cells -= cells.mean(axis=1, keepdims=True)
         cells *= self._cell_window
         spec = sfft.rfft(cells, axis=-1)[:, :self._cell_lines]
@@ -867,10 +884,12 @@ class SectionDeriver:
         v1, va, v2 = kin[0], kin[1], kin[2]
         # the speed over each of 32 stretches of the segment, from the times its cell edges
         # are crossed (the response is averaged over distance with these)
-        te = edge_idx[:: self._nc // 32] / self.fs
+        te = edge_t[:: self._nc // 32]
         vp = (l / 32) / np.maximum(np.diff(te), 1e-12)
         vp = np.where(np.isfinite(vp) & (vp > 0), vp, va)
         v_hi = max(float(vp.max()), v1, v2)
+        if vp.max() - vp.min() <= 1e-3 * vp.mean():
+            vp = vp[:1] * 0 + vp.mean()  # steady speed: one response for the whole segment
         kap = self._kappa
         valid = np.zeros(self._n_lines, dtype=bool)
         k_hi = min(self._f_top / v_hi, 0.25 / self._dx)
@@ -886,7 +905,8 @@ class SectionDeriver:
             ok = gh2.min(axis=0) >= self.config.inverse_min_response
             valid[k[~ok]] = False
             gh2, h2, f, k = gh2[:, ok], h2[:, ok], f[:, ok], k[ok]
-            s4 = np.sinc(f / self.fs) ** 4
+            s4 = np.sinc(f / self.fs) ** 2
+            s4 *= s4
             resp = np.mean(gh2 * s4, axis=0) * self._sinc2_cell[k]
             r[:, k] = p[:, k] / resp
             if noise is not None:
