@@ -145,3 +145,30 @@ def test_replay_of_a_torn_recording(tmp_path):
         a = np.array([np.nan if v is None else v for v in r["levels_db"]])
         b = np.array([np.nan if v is None else v for v in done[r["section"]]["levels_db"]])
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-9)
+
+
+def test_replay_continues_a_rotated_series(tmp_path):
+    """A run split over two files (as edge.storage rotates them) replays to the same records as one file."""
+    import dataclasses
+
+    write_scenario(load_scenario("paper"), tmp_path)
+    items = list(rawlog.RawReader(tmp_path / "raw.mcap"))
+    meta, body = items[0], items[1:]
+    half = len(body) // 2
+    paths = []
+    for i, part in enumerate((body[:half], body[half:])):
+        p = tmp_path / f"part{i}.mcap"
+        with rawlog.RawWriter(p, dataclasses.replace(meta, file_index=i)) as w:
+            for x in part:
+                if isinstance(x, rawlog.AccelBlock):
+                    w.write_accel(x.first_counter, x.counts, x.receive_monotonic_ns, x.log_time_ns)
+                elif isinstance(x, rawlog.NmeaMessage):
+                    w.write_nmea(x.text, x.receive_monotonic_ns, x.log_time_ns)
+        paths.append(str(p))
+    one = list(replay_files([str(tmp_path / "raw.mcap")]))
+    two = list(replay_files(paths))
+    assert [r["section"] for r in two] == [r["section"] for r in one] and len(one) >= 3
+    for a, b in zip(one, two):
+        assert a["segments_used"] == b["segments_used"]
+        np.testing.assert_allclose(np.array(a["levels_db"], dtype=float), np.array(b["levels_db"], dtype=float),
+                                   rtol=0, atol=1e-9)
