@@ -106,7 +106,7 @@ class ModelOptions:
     speed_tolerance_mps: float = 0.05
     accel_tolerance_mps2: float = 1.0
     method: str = "auto"
-    impulse_tolerance: float = 1e-10
+    impulse_tolerance: float = 1e-11
     decimation_taps_per_step: int = 48
 
     def __post_init__(self) -> None:
@@ -409,24 +409,30 @@ class _Stepper:
 
 
 def _impulse_response(mesh: _Mesh, params: VehicleTrack, opt: ModelOptions, dt: float,
-                      speed_mps: float, max_steps: int) -> tuple[np.ndarray, int]:
-    """Contact force of the discrete scheme after a unit roughness sample at step 0."""
+                      speed_mps: float, max_steps: int, fir: np.ndarray) -> tuple[np.ndarray, int]:
+    """Contact force of the discrete scheme after a unit roughness sample at step 0.
+
+    Stepped in blocks until the energy of the last block, low-passed by the output
+    decimation filter ``fir`` (the trapezoidal rule leaves stiff element modes ringing
+    near the internal Nyquist frequency, undamped numerically and removed by the
+    decimation anyway), falls below ``impulse_tolerance`` x the filtered total.
+    """
     st = _Stepper(mesh, params, replace_opt(opt, contact="linear"), dt)
-    block = 4096
+    block = 1024
     chunks = []
     total = 0.0
-    first = True
+    zi = np.zeros(len(fir) - 1)
     while True:
         x = np.zeros(block)
-        if first:
+        if not chunks:
             x[0] = 1.0
         f = st.run(x, np.full(block, speed_mps), np.zeros(block))
         chunks.append(f)
-        e = float(np.dot(f, f))
+        low, zi = signal.lfilter(fir, 1.0, f, zi=zi)
+        e = float(np.dot(low, low))
         total += e
-        first = False
         n_done = block * len(chunks)
-        if (e <= opt.impulse_tolerance * total and n_done > block) or n_done >= max_steps:
+        if (e <= opt.impulse_tolerance * total and n_done > 2 * block) or n_done >= max_steps:
             break
     return np.concatenate(chunks), st.factorisations
 
@@ -517,8 +523,10 @@ def simulate(profile, speed, params: VehicleTrack = VehicleTrack(), sample_rate_
         method = "convolve" if (constant and options.contact == "linear") else "step"
     if method == "convolve" and not (constant and options.contact == "linear"):
         raise ParameterError("ModelOptions.method 'convolve' needs a constant speed and the linear contact")
+    fir = _decimation_filter(ratio, options, internal_rate, sample_rate_hz)
     if method == "convolve":
-        h, nfact = _impulse_response(mesh, params, options, dt, float(v_int[0]), max_steps=max(n_int, 8192))
+        h, nfact = _impulse_response(mesh, params, options, dt, float(v_int[0]), max_steps=max(n_int, 1024),
+                                     fir=fir)
         force = signal.fftconvolve(delta, h[:n_int])[:n_int]
         lost = 0
     else:
@@ -526,7 +534,6 @@ def simulate(profile, speed, params: VehicleTrack = VehicleTrack(), sample_rate_
         force = st.run(delta, v_int, a_int)
         nfact, lost = st.factorisations, st.lost
     accel_int = force / params.wheel_mass_kg
-    fir = _decimation_filter(ratio, options, internal_rate, sample_rate_hz)
     accel = _decimate(accel_int, ratio, fir, n_out)
     sel = slice(0, n_int, ratio)
     return SimResult(time_s=t_int[sel], accel_mps2=accel, position_m=s_int[sel], speed_mps=v_int[sel],

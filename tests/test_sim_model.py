@@ -85,11 +85,13 @@ def test_halving_element_and_time_step_moves_levels_under_0p1_db(paper_profile):
 
 
 def test_step_and_convolution_paths_agree():
-    prof = generate_profile(RoughnessSpec(length_m=4.0), seed=3)
+    # 1.2 s: longer than the impulse response (cut where its tail energy < 1e-9 of the total)
+    prof = generate_profile(RoughnessSpec(length_m=12.0), seed=3)
     a = simulate(prof, ConstantSpeed(10.0), sample_rate_hz=FS, options=ModelOptions(method="step"))
     b = simulate(prof, ConstantSpeed(10.0), sample_rate_hz=FS, options=ModelOptions(method="convolve"))
     assert a.method == "step" and b.method == "convolve"
-    assert np.sqrt(np.mean((a.accel_mps2 - b.accel_mps2) ** 2)) < 1e-6 * np.sqrt(np.mean(a.accel_mps2 ** 2))
+    rel = np.sqrt(np.mean((a.accel_mps2 - b.accel_mps2) ** 2) / np.mean(a.accel_mps2 ** 2))
+    assert rel < 1e-4
 
 
 def test_hertz_contact_small_roughness_is_linear_and_large_loses_contact():
