@@ -13,7 +13,8 @@ Prints:
    over `udp_multicast` in a private network namespace when run as root (a real
    socket per frame, closer to SocketCAN). Goal: under 5 % of one core.
    Baseline in the same run: the bus reader alone (frames received, nothing
-   decoded).
+   decoded), and the whole path with batching switched off (`linger_s=0`: the
+   consumer wakes for every frame or two).
 
     python bench/drivers.py [--seconds 10] [--no-netns]
 """
@@ -107,7 +108,8 @@ def _gps_epoch_lines(k: int) -> list[bytes]:
     return [(str(x) + "\r\n").encode() for x in s]
 
 
-def reference_load(seconds: float, make_buses, label: str, decode: bool = True) -> dict:
+def reference_load(seconds: float, make_buses, label: str, decode: bool = True,
+                   linger_s: float = 0.05) -> dict:
     """Run the reference load for `seconds`; CPU of the receive threads / wall."""
     tx_bus, rx_bus = make_buses()
     src = CanSource(BusConfig("virtual", "unused"), bus=rx_bus)
@@ -119,19 +121,21 @@ def reference_load(seconds: float, make_buses, label: str, decode: bool = True) 
     res: dict = {"frames": 0, "fixes": 0, "samples": 0}
 
     def adc_sender():
+        # like the ADC: each frame when it is full (every 0.7 ms), sent in the groups a
+        # 1 ms sleep granularity allows
         enc = AdcEncoder(cfg, fd=True)
         rng = np.random.default_rng(1)
-        x = rng.integers(-3000, 3000, (700, 4)).astype(np.int16)
+        x = rng.integers(-3000, 3000, (7, 4)).astype(np.int16)
         t0, n = time.monotonic(), 0
         while not stop.is_set():
-            if n % 10000 < 700:
+            if n % 10000 < 7:
                 tx_bus.send(enc.config_message())
-            for m in enc.feed(x):
-                tx_bus.send(m)
-            n += 700
-            d = t0 + n / 10000.0 - time.monotonic()
-            if d > 0:
-                time.sleep(d)
+            due = int((time.monotonic() - t0) * 10000) // 7
+            while n // 7 < due:
+                for m in enc.feed(x):
+                    tx_bus.send(m)
+                n += 7
+            time.sleep(0.001)
 
     def gps_sender():
         t0, k = time.monotonic(), 0
@@ -148,7 +152,7 @@ def reference_load(seconds: float, make_buses, label: str, decode: bool = True) 
         dec = AdcDecoder(0)
         tl = Timeline()
         while not stop.is_set():
-            msgs, ts = src.get_batch(timeout_s=0.05)
+            msgs, ts = src.get_batch(timeout_s=0.05, linger_s=linger_s)
             if not decode:
                 res["frames"] += len(msgs)
                 continue
@@ -210,8 +214,9 @@ def main() -> int:
     print(f"NMEA split+parse     : {rate:10.0f} sentences/s ({n} sentences of the real captures); "
           f"pynmea2.parse alone {base:.0f}/s, ratio {rate / base:.2f}")
     print("reference load: 4 ch x 10 kHz over CAN FD (1428.6 frames/s) + GPS 10 Hz (5 sentences/epoch) on a pty")
-    runs = [("virtual, bus reader only (baseline)", _virtual_buses, False),
-            ("virtual, whole receive path", _virtual_buses, True)]
+    runs = [("virtual, bus reader only (baseline)", _virtual_buses, False, 0.05),
+            ("virtual, whole receive path, no linger", _virtual_buses, True, 0.0),
+            ("virtual, whole receive path", _virtual_buses, True, 0.05)]
     ns = None
     if not args.no_netns and os.geteuid() == 0:
         try:
@@ -222,12 +227,12 @@ def main() -> int:
                 tx = ns.udp_multicast_bus(fd=True)
                 rx = ns.udp_multicast_bus(fd=True)
                 return tx, rx
-            runs.append(("udp_multicast in netns, whole receive path", mc, True))
+            runs.append(("udp_multicast in netns, whole receive path", mc, True, 0.05))
         except Exception as exc:  # noqa: BLE001 - the benchmark reports why it skipped a run
             print(f"(udp_multicast run skipped: {exc})")
     try:
-        for label, mk, dec in runs:
-            r = reference_load(args.seconds, mk, label, decode=dec)
+        for label, mk, dec, linger in runs:
+            r = reference_load(args.seconds, mk, label, decode=dec, linger_s=linger)
             fps = r["frames"] / r["wall_s"]
             extra = (f", {r['samples'] / r['wall_s']:.0f} samples/s, {r['fixes'] / r['wall_s']:.1f} fixes/s, "
                      f"lost {r['lost']}, ADC rate {r['rate_hz']:.1f} Hz" if dec else "")

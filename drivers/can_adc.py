@@ -246,16 +246,14 @@ class AdcDecoder:
         """
         if rx_s is None:
             rx_s = [m.timestamp for m in msgs]
-        ids, lens, datas, ts = [], [], [], []
-        c = self.counters
-        for m, t in zip(msgs, rx_s):
-            if m.is_error_frame:
-                c.bus_errors += 1
-                continue
-            ids.append(-1 if (m.is_extended_id or m.is_remote_frame) else m.arbitration_id)
-            datas.append(bytes(m.data))
-            ts.append(t)
-        return self.decode_frames(np.asarray(ids, np.int64), datas, np.asarray(ts, np.float64))
+        if any(m.is_error_frame for m in msgs):
+            keep = [i for i, m in enumerate(msgs) if not m.is_error_frame]
+            self.counters.bus_errors += len(msgs) - len(keep)
+            msgs = [msgs[i] for i in keep]
+            rx_s = [rx_s[i] for i in keep]
+        ids = [-1 if (m.is_extended_id or m.is_remote_frame) else m.arbitration_id for m in msgs]
+        return self.decode_frames(np.asarray(ids, np.int64), [m.data for m in msgs],
+                                  np.asarray(rx_s, np.float64))
 
     def decode_frames(self, ids: np.ndarray, datas: Sequence[bytes], rx_s: np.ndarray
                       ) -> list[SampleBlock]:
@@ -268,7 +266,7 @@ class AdcDecoder:
             return []
         ids = np.asarray(ids, np.int64)
         rx_s = np.asarray(rx_s, np.float64)
-        lens = np.fromiter((len(d) for d in datas), np.int64, count=n)
+        lens = np.array([len(d) for d in datas], np.int64)
         is_cl = ids == SAMPLE_ID_CLASSIC + self.adc_id
         is_fd = ids == SAMPLE_ID_FD + self.adc_id
         is_cfg = ids == CONFIG_ID + self.adc_id

@@ -140,18 +140,26 @@ class CanSource:
     bus : optional
         An already-open bus to use first (tests, HIL); reopened from the config
         after a failure.
+    poll_interval_s : float
+        After each drain of the interface the reader waits this long (frames
+        gather in the kernel socket buffer or the adapter meanwhile), so it wakes
+        about 1 / poll_interval_s times a second instead of once per frame; 0 =
+        wake for every frame. The receive times then jitter by up to this much,
+        which the timeline's clock fit takes (it uses the least-delayed arrivals).
 
     Use as a context manager, or `start()` / `stop()`. `get_batch()` returns the
     frames received so far.
     """
 
     def __init__(self, bus_config: BusConfig, capacity_frames: int = 65536,
-                 backoff_s: tuple[float, float] = (0.1, 5.0), bus=None) -> None:
+                 backoff_s: tuple[float, float] = (0.1, 5.0), bus=None,
+                 poll_interval_s: float = 0.01) -> None:
         if capacity_frames < 1:
             raise ValueError("capacity_frames must be >= 1")
         self.config = bus_config
         self.capacity = int(capacity_frames)
         self.backoff_s = (float(backoff_s[0]), float(backoff_s[1]))
+        self.poll_interval_s = float(poll_interval_s)
         self.counters = DriverCounters()
         self.frames_received = 0
         self.last_error: str | None = None
@@ -185,14 +193,22 @@ class CanSource:
         self.stop()
 
     # -- consumer side
-    def get_batch(self, max_frames: int = 4096, timeout_s: float = 0.05) -> tuple[list, list[float]]:
+    def get_batch(self, max_frames: int = 4096, timeout_s: float = 0.05,
+                  linger_s: float = 0.05) -> tuple[list, list[float]]:
         """Up to `max_frames` received frames and their monotonic receive times.
 
-        Waits up to `timeout_s` for the first frame; returns empty lists if none.
+        Waits up to `timeout_s` for the first frame (empty lists if none), then
+        `linger_s` more so that frames arriving one by one (a real ADC sends one
+        every 0.7 ms at the reference load) are decoded in batches: the decoder's
+        cost is per batch, and 50 ms of latency is nothing next to the GPS's.
         """
         with self._cond:
             if not self._buf and timeout_s > 0:
                 self._cond.wait(timeout_s)
+            waiting = len(self._buf)
+        if waiting and linger_s > 0 and waiting < max_frames:
+            time.sleep(linger_s)
+        with self._cond:
             n = min(len(self._buf), max_frames)
             items = [self._buf.popleft() for _ in range(n)]
         return [m for _, m in items], [t for t, _ in items]
@@ -268,19 +284,41 @@ class CanSource:
                         self._fail("bus state ERROR (bus-off)")
                 continue
             backoff = self.backoff_s[0]
-            if msg.is_error_frame:
-                c.bus_errors += 1
-                if msg.arbitration_id & CAN_ERR_BUSOFF:
-                    c.bus_off += 1
-                    self._fail("bus-off error frame")
-                continue
-            self.frames_received += 1
-            with self._cond:
-                if len(self._buf) >= self.capacity:
-                    c.buffer_overflow += 1
-                else:
-                    self._buf.append((now, msg))
+            # drain what else is waiting without blocking, then hand it over at once:
+            # one lock and one wake-up of the consumer per drain, not per frame
+            got = [(now, msg)]
+            try:
+                while len(got) < 4096:
+                    m = bus.recv(timeout=0)
+                    if m is None:
+                        break
+                    got.append((time.monotonic(), m))
+            except Exception as exc:  # noqa: BLE001 - handled at the next blocking recv
+                self.last_error = f"recv: {type(exc).__name__}: {exc}"
+            good = []
+            for item in got:
+                m = item[1]
+                if m.is_error_frame:
+                    c.bus_errors += 1
+                    if m.arbitration_id & CAN_ERR_BUSOFF:
+                        c.bus_off += 1
+                        self._fail("bus-off error frame")
+                    continue
+                good.append(item)
+            self.frames_received += len(good)
+            if good:
+                with self._cond:
+                    room = self.capacity - len(self._buf)
+                    if room < len(good):
+                        c.buffer_overflow += len(good) - max(room, 0)
+                        good = good[:max(room, 0)]
+                    self._buf.extend(good)
                     self._cond.notify()
+            if self._bus is not None and self.poll_interval_s > 0:
+                # let frames gather in the interface's queue (kernel socket buffer,
+                # adapter): fewer wake-ups; the drain above takes them all
+                if self._stop.wait(self.poll_interval_s):
+                    break
         self.cpu_s = time.thread_time() - cpu0
 
 

@@ -211,6 +211,6 @@ def test_adc_command_on_a_serial_pty(capsys):
         os.close(master)
         os.close(slave)
     final = [json.loads(l) for l in capsys.readouterr().out.splitlines()][-1]
-    assert rc == 0 and final["config_frame"]["n_channels"] == 2
+    assert rc == 0 and final["config_frame"]["n_channels"] == 2, final
     assert final["samples_valid"] > 1000 and final["effective_rate_hz"] > 1333.3
     assert final["counters"]["frames_ok"] > 50

@@ -107,6 +107,8 @@ def run(args: argparse.Namespace) -> int:
     if not args.json:
         out.write(f"listening on {describe} for ADC {args.adc_id} (minimum rate {min_rate:.1f} Hz)\n")
     win_t0 = t0
+    first_rx = last_rx = None
+    valid_after_first = 0
     try:
         while True:
             now = time.monotonic()
@@ -119,6 +121,11 @@ def run(args: argparse.Namespace) -> int:
                 time.sleep(0.05)
                 blocks = serial_reader.get_blocks()
             for b in blocks:
+                if first_rx is None:
+                    first_rx = b.receive_monotonic_s
+                else:
+                    valid_after_first += int(b.valid.sum())
+                last_rx = b.receive_monotonic_s
                 if clock is None or clock.nominal_rate_hz != b.sample_rate_hz:
                     clock = ClockFit(b.sample_rate_hz, window_s=30.0, bin_s=0.25)
                 clock.add(b.end_counter - 1, b.receive_monotonic_s)
@@ -137,9 +144,11 @@ def run(args: argparse.Namespace) -> int:
         pass
     finally:
         (source or serial_reader).stop()
+    # the final figure: valid samples per second over the whole run (from the
+    # first block's arrival to the last's), not the last, possibly short, window
     now = time.monotonic()
-    if win.samples and now - win_t0 > 0.2 * args.interval:
-        last_effective = win.n_valid / (now - win_t0)
+    if first_rx is not None and last_rx > first_rx:
+        last_effective = valid_after_first / (last_rx - first_rx)
     _report(out, args, decoder, counters, source or serial_reader.reader, clock, totals,
             last_effective, min_rate, now - t0, final=True)
     if totals.n_valid == 0:
