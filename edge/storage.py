@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import hashlib
 import json
 import os
 import re
@@ -54,7 +55,7 @@ RAW_SUFFIX = ".mcap"
 SUMMARY_SUFFIX = ".jsonl"
 PARTIAL = ".partial"
 RECOVERING = ".recovering"
-DEDUP_WINDOW = 20000  # record keys remembered for the no-duplicates rule (~ a day of sections)
+DEDUP_WINDOW = 4096  # record keys remembered for the no-duplicates rule (hours of sections at 4 channels)
 
 _NAME_RE = re.compile(r"^(?P<run>.+)-(?P<index>\d{5})$")
 
@@ -73,10 +74,12 @@ def fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
-def record_key(record: dict) -> tuple:
-    """The identity of a summary record: (run_id, vehicle_id, channel, section, time_start_utc)."""
-    return (record.get("run_id"), record.get("vehicle_id"), record.get("channel"), record.get("section"),
-            record.get("time_start_utc"))
+def record_key(record: dict) -> int:
+    """The identity of a summary record, (run_id, vehicle_id, channel, section, time_start_utc), as a
+    64-bit digest: a fixed few bytes per remembered record whatever the ids' lengths."""
+    text = json.dumps([record.get("run_id"), record.get("vehicle_id"), record.get("channel"), record.get("section"),
+                       record.get("time_start_utc")], separators=(",", ":"))
+    return int.from_bytes(hashlib.blake2b(text.encode(), digest_size=8).digest(), "little")
 
 
 # ---------------------------------------------------------------------------
@@ -256,7 +259,7 @@ class SummaryStore:
         self.duplicates = 0
         self.bytes_written = 0
 
-    def _remember(self, key: tuple) -> None:
+    def _remember(self, key: int) -> None:
         self._keys.add(key)
         self._order.append(key)
         if len(self._order) > DEDUP_WINDOW:

@@ -171,7 +171,7 @@ def _lap_gps_lines(scenario, lap: int, duration_s: float):
 class SimulatedTram:
     """The emulated ADC (CAN, virtual bus) and GPS (pty) of a simulated run, lap after lap."""
 
-    def __init__(self, run, speedup: float, loop: bool = False) -> None:
+    def __init__(self, run, speedup: float, loop: bool = False, lap_lines=None) -> None:
         import can
 
         from hil.ptypair import PtyPair
@@ -179,6 +179,8 @@ class SimulatedTram:
         self.run = run
         self.speedup = float(speedup)
         self.loop = loop
+        # lap -> that lap's NMEA lines (default: synthesised while the previous lap plays)
+        self.lap_lines = lap_lines or (lambda lap: _lap_gps_lines(run.scenario, lap, self.duration_s))
         self.channel = f"roughlog-sim-{uuid.uuid4().hex[:8]}"
         self.bus = can.Bus(interface="virtual", channel=self.channel, receive_own_messages=False)
         self.pty = PtyPair()
@@ -190,7 +192,7 @@ class SimulatedTram:
         self._thread: threading.Thread | None = None
         self.t0: float | None = None
 
-    def _start_lap(self, lap: int, start_mono: float) -> None:
+    def _start_lap(self, lap: int, start_mono: float, lines=None) -> None:
         from hil.emulators import EmulatedAdc, EmulatedGps, gps_sentences_from_lines
 
         run = self.run
@@ -198,7 +200,8 @@ class SimulatedTram:
         self.adc = EmulatedAdc(self.bus, run.counts, run.sample_rate_hz, run.scale_mps2_per_count,
                                first_counter=run.first_counter + lap * run.counts.shape[0],
                                signal_drift_ppm=drift, speedup=self.speedup, adc_id=0, fd=True)
-        lines = run.gps.lines if lap == 0 else _lap_gps_lines(run.scenario, lap, self.duration_s)
+        if lines is None:
+            lines = run.gps.lines if lap == 0 else self.lap_lines(lap)
         self.gps = EmulatedGps(self.pty, gps_sentences_from_lines(lines), speedup=self.speedup)
         self.adc.start(start_mono)
         self.gps.start(start_mono)
@@ -212,6 +215,8 @@ class SimulatedTram:
 
     def _laps(self) -> None:
         lap = 0
+        # the next lap's NMEA is synthesised while this one plays (it takes seconds)
+        upcoming = self.lap_lines(1) if self.loop else None
         while not self._stop.is_set():
             self.adc.wait(None if not self.loop else 0.5)
             if not (self.adc.finished.is_set() and self.gps.finished.is_set()):
@@ -220,7 +225,8 @@ class SimulatedTram:
                 return
             lap += 1
             # the next lap begins where this one's run time ended, so the ADC clock runs on
-            self._start_lap(lap, self.t0 + lap * self.duration_s / self.speedup)
+            self._start_lap(lap, self.t0 + lap * self.duration_s / self.speedup, upcoming)
+            upcoming = self.lap_lines(lap + 1)
 
     @property
     def played_s(self) -> float:
