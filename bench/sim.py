@@ -127,12 +127,75 @@ def timed_sim(profile, end_m, method, **opts):
     return res, time.perf_counter() - t0, time.process_time() - c0
 
 
+def validation() -> None:
+    """Print the figures the tests check (tests/test_sim_model.py), for docs/simulator.md."""
+    from edge.receptance import transfer, transfer_magnitude_sq
+    from sim.speed import ConstantAcceleration
+
+    profile = generate_profile(RoughnessSpec(), seed=11)
+
+    def errors(res, v):
+        f, paa = sg.welch(res.accel_mps2, fs=res.sample_rate_hz, nperseg=8192)
+        _, pdd = sg.welch(res.roughness_m, fs=res.sample_rate_hz, nperseg=8192)
+        centres = 10.0 ** (np.arange(10, 31) / 10.0)
+        lo, hi = bands.band_edges(centres)
+        centres = centres[(lo >= v / 1.0 * 0.999) & (hi <= v / 0.02 * 1.001)]
+        sim_ms = bands.band_mean_squares(paa, f[1], centres)
+        pred = bands.band_mean_squares(pdd * transfer_magnitude_sq(f), f[1], centres)
+        return centres, 10 * np.log10(sim_ms / pred), f, paa, pdd
+
+    for v in (5.0, 10.0, 20.0):
+        res = simulate(profile, ConstantSpeed(v), sample_rate_hz=FS_HZ)
+        c, err, f, paa, pdd = errors(res, v)
+        above = f > 30
+        band = (f > 20) & (f < 100)
+        print(f"validation v={v:g} m/s: {len(c)} bands {c[0]:.1f}..{c[-1]:.0f} Hz, simulated - |H|^2 S_dd: "
+              f"max |dL| {np.max(np.abs(err)):.3f} dB (mean {np.mean(err):+.3f}); largest line above 30 Hz at "
+              f"{f[above][np.argmax(paa[above])]:.1f} Hz; S_aa/S_dd peaks at {f[band][np.argmax((paa / pdd)[band])]:.1f} Hz")
+    coarse = simulate(profile, ConstantSpeed(10.0), sample_rate_hz=FS_HZ, end_m=20.0)
+    fine = simulate(profile, ConstantSpeed(10.0), sample_rate_hz=FS_HZ, end_m=20.0,
+                    options=ModelOptions(element_length_m=0.0625, min_internal_rate_hz=40000.0))
+    d = np.max(np.abs(errors(coarse, 10.0)[1] - errors(fine, 10.0)[1]))
+    print(f"validation refinement: h 0.125 -> 0.0625 m and dt 1/20000 -> 1/40000 s moves band levels by at most {d:.4f} dB")
+    worst = 0.0
+    for lam in (0.5, 0.2, 0.1, 0.05, 0.02):
+        spec = RoughnessSpec(length_m=6.0, offset_db=-300.0, corrugations=((lam, 1e-6, 0.0),))
+        res = simulate(generate_profile(spec, seed=0), ConstantSpeed(10.0), sample_rate_hz=FS_HZ)
+        a = res.accel_mps2[len(res.accel_mps2) // 2: -int(0.1 * FS_HZ)]
+        amp = math.sqrt(2 * np.mean(a * a))
+        worst = max(worst, abs(20 * math.log10(amp / (abs(transfer(2 * math.pi * 10.0 / lam)) * 1e-6))))
+    print(f"validation steady sines 20..500 Hz at 10 m/s: amplitude vs |H| within {worst:.4f} dB")
+    prof12 = generate_profile(RoughnessSpec(length_m=12.0), seed=3)
+    a = simulate(prof12, ConstantSpeed(10.0), sample_rate_hz=FS_HZ, options=ModelOptions(method="step"))
+    b = simulate(prof12, ConstantSpeed(10.0), sample_rate_hz=FS_HZ, options=ModelOptions(method="convolve"))
+    rel = np.sqrt(np.mean((a.accel_mps2 - b.accel_mps2) ** 2) / np.mean(a.accel_mps2 ** 2))
+    print(f"validation 12 m at 10 m/s: step-by-step and impulse-response convolution differ by {rel:.2e} rms relative")
+    lam = 0.05
+    spec = RoughnessSpec(length_m=12.0, offset_db=-300.0, corrugations=((lam, 1e-6, 0.0),))
+    prof = generate_profile(spec, seed=0)
+    speed = ConstantAcceleration(5.0, 1.6)
+    res = simulate(prof, speed, sample_rate_hz=FS_HZ, end_m=11.0)
+    tight = simulate(prof, speed, sample_rate_hz=FS_HZ, end_m=11.0, options=ModelOptions(speed_tolerance_mps=0.005))
+    env = np.abs(sg.hilbert(res.accel_mps2))
+    expect = np.abs(transfer(2 * np.pi * res.speed_mps / lam)) * 1e-6
+    mid = (res.position_m > 2.0) & (res.position_m < 10.0)
+    err = np.max(np.abs(20 * np.log10(env[mid] / expect[mid])))
+    diff = np.sqrt(np.mean((tight.accel_mps2 - res.accel_mps2) ** 2) / np.mean(res.accel_mps2 ** 2))
+    print(f"validation accelerating 5 m/s + 1.6 m/s^2 over a 0.05 m sine: envelope vs |H(v(t)/lambda)| within "
+          f"{err:.3f} dB; {res.factorisations} factorisations at tolerance 0.05 m/s vs {tight.factorisations} at "
+          f"0.005 m/s differ by {diff:.2e} rms relative")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--ivp-length-m", type=float, default=2.0, help="length for the solve_ivp comparison [m]")
     ap.add_argument("--full-ivp", action="store_true", help="also run solve_ivp (rtol 0.05) on the full 30.5 m")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--validation", action="store_true", help="print the validation figures instead of timing")
     args = ap.parse_args(argv)
+    if args.validation:
+        validation()
+        return 0
 
     params = VehicleTrack()
     opt = ModelOptions()
@@ -169,11 +232,10 @@ def main(argv=None) -> int:
 
         rows = [report("simulate auto (Newmark IR + FFT)", res_a.accel_mps2, wall_a, cpu_a),
                 report("simulate step (Newmark banded LU)", res_s.accel_mps2, wall_s, cpu_s)]
-        if label == "full":
-            # the time-step error against the exact reference falls as dt^2 (a check of both)
-            for rate in (40000.0, 80000.0):
-                res, wall, cpu = timed_sim(profile, length, "auto", min_internal_rate_hz=rate)
-                report(f"simulate auto, internal rate {rate / 1000:.0f} kHz", res.accel_mps2, wall, cpu)
+        # the time-step error against the exact reference falls as dt^2 (a check of both)
+        for rate in ((40000.0, 80000.0) if label == "full" else (40000.0,)):
+            res, wall, cpu = timed_sim(profile, length, "auto", min_internal_rate_hz=rate)
+            rows.append(report(f"simulate auto, internal rate {rate / 1000:.0f} kHz", res.accel_mps2, wall, cpu))
         if label == "short" or args.full_ivp:
             for rtol in ((0.05, 1e-3) if label == "short" else (0.05,)):
                 t0, c0 = time.perf_counter(), time.process_time()
@@ -182,11 +244,27 @@ def main(argv=None) -> int:
                                    time.perf_counter() - t0, time.process_time() - c0))
         results[label] = rows
     for label, rows in results.items():
-        mine, step = rows[0], rows[1]
-        for name, wall, cpu, err in rows[2:]:
-            print(f"ratio [{label}] {name.split(' (')[0]} / simulate auto: {wall / mine[1]:.1f}x wall, "
-                  f"{cpu / mine[2]:.1f}x cpu (accuracy {err:.4f} vs {mine[3]:.4f} dB); / simulate step: "
-                  f"{wall / step[1]:.1f}x wall, {cpu / step[2]:.1f}x cpu (accuracy {step[3]:.4f} dB)")
+        mine = [r for r in rows if r[0].startswith("simulate")]
+        for name, wall, cpu, err in rows:
+            if not name.startswith("solve_ivp"):
+                continue
+            ok = [r for r in mine if r[3] <= err]
+            if not ok:
+                print(f"ratio [{label}] {name.split(' (')[0]}: no simulate setting here is as accurate ({err:.4f} dB)")
+                continue
+            best = min(ok, key=lambda r: r[2])
+            print(f"ratio [{label}] {name.split(' (')[0]} ({err:.4f} dB) / {best[0]} ({best[3]:.4f} dB, equal or "
+                  f"better accuracy): {wall / best[1]:.1f}x wall, {cpu / best[2]:.1f}x cpu")
+        if label == "short" and "full" in results:
+            # solve_ivp's cost grows in proportion to the simulated time (fixed step-size regime)
+            for name, wall, cpu, err in rows:
+                if name.startswith("solve_ivp"):
+                    scale = profile.length_m / args.ivp_length_m
+                    f_ok = [r for r in results["full"] if r[0].startswith("simulate") and r[3] <= err]
+                    if f_ok:
+                        best = min(f_ok, key=lambda r: r[2])
+                        print(f"ratio [full, solve_ivp cpu scaled x{scale:.2f} from short] {name.split(' (')[0]} "
+                              f"/ {best[0]}: {cpu * scale / best[2]:.0f}x cpu (estimate, not measured on 30.5 m)")
     full = results["full"]
     print(f"goal sim/wall >= 5 on 30.5 m: simulate auto {profile.length_m / V_MPS / full[0][1]:.1f} "
           f"(cpu {profile.length_m / V_MPS / full[0][2]:.1f}), simulate step {profile.length_m / V_MPS / full[1][1]:.1f} "

@@ -349,7 +349,7 @@ class _Stepper:
         self.k_band = self._k_band(v, a)
         self.v_rhs, self.a_rhs = v, a
 
-    def run(self, delta: np.ndarray, speed: np.ndarray, accel: np.ndarray) -> np.ndarray:
+    def run(self, delta: np.ndarray, speed: np.ndarray, accel: np.ndarray, generic: bool = False) -> np.ndarray:
         mesh, opt, dt = self.mesh, self.opt, self.dt
         n = mesh.n_dof
         ir, iw = mesh.i_rail, mesh.i_wheel
@@ -362,6 +362,8 @@ class _Stepper:
         u, vel, acc = self.u, self.vel, self.acc
         dgbmv, dgbtrs = blas.dgbmv, lapack.dgbtrs
         constant = bool(np.all(speed == speed[0]) and np.all(accel == accel[0])) if len(speed) else True
+        if constant and not hertz and len(delta) and not generic:
+            return self._run_constant_linear(delta, float(speed[0]), float(accel[0]))
         d_prev = self.contact_d
         for i in range(len(delta)):
             v_i, a_i = speed[i], accel[i]
@@ -406,6 +408,58 @@ class _Stepper:
             force[i] = f
         self.u, self.vel, self.acc, self.contact_d = u, vel, acc, d_prev
         return force
+
+
+def _stepper_run_constant_linear(self, delta: np.ndarray, v: float, a: float) -> np.ndarray:
+    """The same Newmark step as ``_Stepper.run`` for a constant speed and the linear contact,
+    arranged for few calls per step (this is the inner loop of the impulse response).
+
+    With X_n = [u; u_t; u_tt] the predictors are P = [u~; v~] = B0 X_n and the update
+    X_{n+1} = E [u~; v~; a], so P_{n+1} = (B0 E) Y with Y = [u~; v~; a]: per step one sparse
+    product [-K -C] P, one banded solve, one axpy and one 2x3 by 3xn product.
+    """
+    mesh, dt = self.mesh, self.dt
+    n = mesh.n_dof
+    ir, iw = mesh.i_rail, mesh.i_wheel
+    b1, b2, hdt = dt, 0.25 * dt * dt, 0.5 * dt
+    if self.v_ref is None or abs(v - self.v_ref) > self.opt.speed_tolerance_mps \
+            or abs(a - self.a_ref) > self.opt.accel_tolerance_mps2:
+        self._factorise(v, a)
+    neg_kc = sp.hstack([-mesh.k(v, a), -mesh.c(v)]).tocsr()
+    b0 = np.array([[1.0, b1, b2], [0.0, 1.0, hdt]])
+    e_mat = np.array([[1.0, 0.0, b2], [0.0, 1.0, hdt], [0.0, 0.0, 1.0]])
+    bmat = b0 @ e_mat
+    ya = np.empty((3, n))
+    yb = np.empty((3, n))
+    np.dot(b0, np.stack([self.u, self.vel, self.acc]), out=ya[:2])
+    lu, piv, p, q = self.lu, self.piv, self.p, self.q
+    k_h = self.params.contact_stiffness_n_per_m
+    den = 1.0 - q * k_h
+    dgbtrs, daxpy = lapack.dgbtrs, blas.daxpy
+    matvec = neg_kc.dot
+    force = np.empty(len(delta))
+    for i in range(len(delta)):
+        row = ya[2]
+        row[:] = matvec(ya[:2].reshape(-1))
+        a0, _ = dgbtrs(lu, _KL, _KU, row, piv, overwrite_b=1)
+        d0 = (ya[0, ir] - ya[0, iw]) + b2 * (a0[ir] - a0[iw])
+        dl = delta[i]
+        d = (d0 + q * k_h * dl) / den
+        f = k_h * (d + dl)
+        a0 = daxpy(p, a0, a=f)
+        if a0 is not row:
+            row[:] = a0
+        np.dot(bmat, ya, out=yb[:2])
+        ya, yb = yb, ya
+        force[i] = f
+    # back to X = [u; u_t; u_tt]: the last Y is in yb (before the swap it was ya)
+    x = e_mat @ yb
+    self.u, self.vel, self.acc = x[0].copy(), x[1].copy(), x[2].copy()
+    self.v_rhs = None  # the banded RHS matrices were not (re)built here
+    return force
+
+
+_Stepper._run_constant_linear = _stepper_run_constant_linear
 
 
 def _impulse_response(mesh: _Mesh, params: VehicleTrack, opt: ModelOptions, dt: float,
