@@ -150,12 +150,19 @@ class FaultCase:
     faults: HilFaults
     expect: str  # the expected outcome in words (printed; the checks are in hil.harness)
     max_speedup: float | None = None  # cases that need time after an event (a restart) play slower
+    checks: tuple[str, ...] = ()  # the expectations asserted (default: the one named like the case)
+    min_duration_s: float | None = None  # a longer stretch of the scenario when the case needs it
+
+    @property
+    def expectations(self) -> tuple[str, ...]:
+        return self.checks or (self.name,)
 
 
 def fault_matrix(duration_s: float, short: bool = False) -> list[FaultCase]:
     """The fault matrix for a run of `duration_s` seconds (times placed inside it).
 
-    `short`: the suite's version (the same faults, milder where it saves time).
+    `short`: the suite's version: the same faults and expectations, combined into five
+    daemon runs (faults whose effects the daemon reports apart share a run).
     """
     q = 0.3 * duration_s
     cases = [
@@ -178,11 +185,33 @@ def fault_matrix(duration_s: float, short: bool = False) -> list[FaultCase]:
                   "segments in the tunnel discarded 'gps-gap'; no position guessed; no crash"),
         FaultCase("bad-nmea-checksums", HilFaults(gps=GpsFaults(bad_checksum_prob=0.05, seed=12)),
                   "daemon counts the bad checksums and uses the good sentences; bands within tolerance"),
-        FaultCase("daemon-killed-restarted", HilFaults(kill_at_s=(0.25 * duration_s,)),
+        # a restart takes seconds (Python start-up on a loaded machine): played at 1x on a
+        # stretch of at least 30 s so that the restarted daemon gets data
+        FaultCase("daemon-killed-restarted", HilFaults(kill_at_s=(min(0.25 * duration_s, 3.0),)),
                   "daemon restarts; every file readable; no section twice; only what was in flight "
-                  "(at most the fsync interval) lost", max_speedup=1.0),
+                  "(at most the fsync interval) lost; the samples after the restart recorded",
+                  max_speedup=1.0, min_duration_s=30.0),
     ]
-    return cases
+    if not short:
+        return cases
+    by = {c.name: c for c in cases}
+    mixed = HilFaults(adc=AdcFaults(drop_prob=0.01, duplicate_prob=0.01, reorder_prob=0.01, seed=5),
+                      gps=GpsFaults(bad_checksum_prob=0.05, seed=12))
+    timing = HilFaults(adc=AdcFaults(bus_off_at_s=q, bus_off_s=0.5),
+                       clock=AdcClock(drift_ppm=200.0, jitter_s=0.001),
+                       gps=GpsFaults(outage_at_s=0.55 * duration_s, outage_s=3.5))
+    return [
+        FaultCase("frames-lost+duplicated+reordered+bad-checksums", mixed,
+                  "; ".join(by[n].expect for n in ("frames-lost", "frames-duplicated", "frames-reordered",
+                                                    "bad-nmea-checksums")),
+                  checks=("frames-lost", "frames-duplicated", "frames-reordered", "bad-nmea-checksums")),
+        FaultCase("bus-off+clock-200ppm+gps-outage", timing,
+                  "; ".join(by[n].expect for n in ("bus-off", "clock-200ppm", "gps-outage")),
+                  checks=("bus-off", "clock-200ppm", "gps-outage")),
+        by["adc-below-min-rate"],
+        by["daemon-configured-below-min-rate"],
+        by["daemon-killed-restarted"],
+    ]
 
 
 __all__ = ["HilFaults", "FaultCase", "fault_matrix", "KEYS"]

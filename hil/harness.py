@@ -884,14 +884,23 @@ def run_matrix(opts: HilOptions, short: bool = False, log: Log = lambda s: None,
     run = simulate_scenario(sc)
     rows, reports = [], []
     wanted = set(only) if only else None
+    longer: dict[float, Any] = {}
     for case in fault_matrix(sc.duration_s, short=short):
         if wanted is not None and case.name not in wanted:
             continue
+        case_run = run
+        if case.min_duration_s is not None and sc.duration_s < case.min_duration_s:
+            if case.min_duration_s not in longer:
+                extra_m = (case.min_duration_s - sc.duration_s) * _cruise_speed_mps(sc)
+                sc2 = load_run_scenario(opts.scenario, sc.roughness.length_m + extra_m)
+                log(f"simulating {sc2.run.name} ({sc2.run_length_m:g} m, {sc2.duration_s:.1f} s) for {case.name} ...")
+                longer[case.min_duration_s] = simulate_scenario(sc2)
+            case_run = longer[case.min_duration_s]
         log(f"fault case {case.name}: {case.faults.describe()}")
         speedup = opts.speedup if case.max_speedup is None else min(opts.speedup, case.max_speedup)
         o = dataclasses.replace(opts, faults=case.faults, speedup=speedup,
                                 work_dir=None if opts.work_dir is None else Path(opts.work_dir) / case.name)
-        rep = run_hil(o, run=run, log=log, cleanup=False)
+        rep = run_hil(o, run=case_run, log=log, cleanup=False)
         if not any(f.startswith("bus ") for f in rep.failures):
             for name in case.expectations:
                 check_expectation(name, rep, alone=len(case.expectations) == 1)
@@ -905,6 +914,12 @@ def run_matrix(opts: HilOptions, short: bool = False, log: Log = lambda s: None,
         rows.append(MatrixRow(case.name, case.faults.describe(), case.expect, _reported(rep), rep.passed,
                               list(rep.failures)))
     return rows, reports
+
+
+def _cruise_speed_mps(sc: Any) -> float:
+    """The scenario's speed at its end (constant-speed scenarios: that speed), m/s."""
+    v = float(np.asarray(sc.speed.build().state(np.asarray(sc.duration_s)))[1]) if hasattr(sc.speed, "build") else 10.0
+    return v if v > 0 else 10.0
 
 
 def _reported(rep: HilReport) -> dict:
