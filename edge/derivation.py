@@ -78,6 +78,9 @@ class DerivationConfig:
             at snr_min_db or more, its level with the noise power subtracted.
         adc_lsb_mps2: the ADC step q (adds quantisation noise q^2/12 per sample), or None.
         snr_min_db: the SNR a band needs to be reported.
+        noise_from_standstill: measure the acceleration noise PSD (per channel) while the
+            vehicle stands (windows of about 4 s with no movement and no lost sample,
+            averaged); once measured it replaces the configured noise model.
         prewhiten: apply the fixed pre-whitening G ~ 1/H before the window (False: the
             paper's procedure exactly as written).
         prewhiten_corner_hz: corner of the leaky double integrator in G [Hz].
@@ -111,6 +114,7 @@ class DerivationConfig:
     noise_density_mps2_per_rthz: float | None = None
     adc_lsb_mps2: float | None = None
     snr_min_db: float = 10.0
+    noise_from_standstill: bool = True
     prewhiten: bool = True
     prewhiten_corner_hz: float = 0.5
     prewhiten_fir_s: float = 0.1
@@ -357,7 +361,9 @@ class _SectionAccumulator:
         self.sum_p = np.zeros((n_channels, n_lines))
         self.valid = np.ones(n_lines, dtype=bool)
         self.sum_ms = np.zeros(n_channels)
-        self.sum_n = np.zeros(n_lines)  # noise roughness PSD (when a noise model is configured)
+        self.sum_n = np.zeros((n_channels, n_lines))  # noise roughness PSD (when a noise model is known)
+        self.noise_segments = 0
+        self.noise_measured = False
         self.speeds: list[float] = []      # v1, v2 of segments with kinematics (<= 2K values)
         self.v_avgs: list[float] = []
         self.t0 = math.inf
@@ -428,6 +434,18 @@ class SectionDeriver:
         if cfg.adc_lsb_mps2 is not None:
             na += 2.0 * cfg.adc_lsb_mps2 ** 2 / 12.0 / self.fs
         self._noise_psd = na if (cfg.noise_density_mps2_per_rthz is not None or cfg.adc_lsb_mps2 is not None) else None
+        # standstill noise estimator: windows of nw samples (about 4 s), fixed memory
+        self._nw = 1 << int(math.ceil(math.log2(4.0 * self.fs)))
+        self._nw_buf = np.zeros((self.n_channels, self._nw)) if cfg.noise_from_standstill else None
+        self._nw_fill = 0
+        self._nw_count = 0
+        self._nw_psd = np.zeros((self.n_channels, self._nw // 2 + 1))
+        from scipy import signal as _sg
+        self._nw_win = _sg.get_window("hann", self._nw)
+        self._nw_scale = 2.0 / (self.fs * float(np.sum(self._nw_win ** 2)))
+        jj = np.arange(self._nw // 2 + 1)
+        self._nw_smooth = (np.clip(np.minimum(np.floor(jj / 1.06), jj - 1), 1, None).astype(np.intp),
+                           np.clip(np.maximum(np.ceil(jj * 1.06), jj + 1), None, self._nw // 2).astype(np.intp))
         if self._inverse:
             nc = cfg.inverse_cells_per_segment
             self._nc = nc
@@ -619,6 +637,8 @@ class SectionDeriver:
                 self._flags[self._n - 1] |= _F_GPS
         self._hw = float(pe[-1]) if np.isfinite(pe[-1]) else self._hw
         self._in += n
+        if self._nw_buf is not None and np.isfinite(pe[-1]):
+            self._standstill_noise(a, pe, v & np.isfinite(p))
         # pre-whiten (aligned output, with latency)
         y = self._pw.process_cf(a.T)
         # store metadata for positioned samples (unpositioned samples before any fix are dropped)
@@ -812,7 +832,7 @@ class SectionDeriver:
             p, r, valid, noise = self._inverse_periodograms(g, i0, i1, kin)
         else:
             p, r, valid, _v = self._spectra.periodograms(self._y[:, i0:i1])
-            noise = self._paper_noise(nseg, valid) if self._noise_psd is not None else None
+            noise = self._paper_noise(nseg, valid) if self._noise_available() else None
         raw = self._raw[:, i0:i1]
         mean = raw.mean(axis=1)
         ms = np.maximum(np.einsum("ij,ij->i", raw, raw) / nseg - mean * mean, 0.0)
@@ -826,21 +846,82 @@ class SectionDeriver:
             acc.sum_ms += ms
             if noise is not None:
                 acc.sum_n += noise
+                acc.noise_segments += 1
+                acc.noise_measured = acc.noise_measured or self._nw_count > 0
             self._note_kin(acc, kin)
             acc.resolved += 1
             if g == i * self._q + self._k - 1:
                 out.extend(self._emit(self._acc.pop(i), flushed=False))
         return out
 
+    def _noise_available(self) -> bool:
+        return self._nw_count > 0 or self._noise_psd is not None
+
+    def _noise_at(self, f) -> np.ndarray:
+        """One-sided acceleration noise PSD N_a [(m/s^2)^2/Hz] per channel at frequencies f.
+
+        Measured at standstill once available (linear interpolation; below the first line
+        the first line's value), else the configured white model. Shape (C,) + f.shape.
+        """
+        f = np.asarray(f, dtype=float)
+        if self._nw_count > 0:
+            j = np.clip(f * (self._nw / self.fs), 1.0, self._nw // 2 - 1e-6)
+            i = j.astype(np.intp)
+            w = j - i
+            p = self._nw_psd
+            return p[:, i] + (p[:, i + 1] - p[:, i]) * w
+        return np.full((self.n_channels,) + f.shape, self._noise_psd)
+
+    def _standstill_noise(self, a: np.ndarray, pe: np.ndarray, v: np.ndarray) -> None:
+        """Feed the standstill noise estimator: runs of valid samples without movement."""
+        n = a.shape[0]
+        still = v & np.r_[True, np.diff(pe) <= 1e-4]
+        if self._nw_fill and (not still[0] or abs(pe[0] - self._nw_pos) > 1e-3):
+            self._nw_fill = 0
+        i = 0
+        while i < n:
+            if not still[i]:
+                self._nw_fill = 0
+                nxt = np.argmax(still[i:])
+                if not still[i + nxt]:
+                    return
+                i += int(nxt)
+                continue
+            stop = np.argmin(still[i:])
+            j = n if still[i + stop] else i + int(stop)
+            take = min(j - i, self._nw - self._nw_fill)
+            if self._nw_fill == 0:
+                self._nw_pos = float(pe[i])
+            if abs(float(pe[i + take - 1]) - self._nw_pos) > 1e-3:
+                self._nw_fill = 0
+                i += take
+                continue
+            self._nw_buf[:, self._nw_fill:self._nw_fill + take] = a[i:i + take].T
+            self._nw_fill += take
+            i += take
+            if self._nw_fill == self._nw:
+                x = self._nw_buf - self._nw_buf.mean(axis=1, keepdims=True)
+                sp = sfft.rfft(x * self._nw_win, axis=-1)
+                p = (sp.real ** 2 + sp.imag ** 2) * self._nw_scale
+                # smooth over +-6 % in frequency (about 1/6 octave, at least 3 lines): one
+                # window's lines scatter by 100 %, and a band maps onto few of them
+                cs = np.concatenate([np.zeros((p.shape[0], 1)), np.cumsum(p, axis=1)], axis=1)
+                lo, hi = self._nw_smooth
+                p = (cs[:, hi + 1] - cs[:, lo]) / (hi - lo + 1)
+                self._nw_count += 1
+                wgt = 1.0 / min(self._nw_count, 32)  # running mean, then exponential (32 windows)
+                self._nw_psd += wgt * (p - self._nw_psd)
+                self._nw_fill = 0
+
     def _paper_noise(self, nseg: int, valid: np.ndarray) -> np.ndarray:
         """Noise roughness PSD of a paper-mode segment: v N_a / |H(kappa v)|^2 (v = l_s f_s / N)."""
         v = self._l * self.fs / nseg
-        out = np.zeros(self._n_lines)
+        out = np.zeros((self.n_channels, self._n_lines))
         k = np.nonzero(valid)[0]
         if k.size:
             f = k * v / self._l
             h = transfer(2 * np.pi * f, self.config.vehicle_track)
-            out[k] = v * self._noise_psd / (h.real ** 2 + h.imag ** 2)
+            out[:, k] = v * self._noise_at(f) / (h.real ** 2 + h.imag ** 2)
         return out
 
     def _inverse_periodograms(self, g: int, i0: int, i1: int, kin):
@@ -896,7 +977,7 @@ class SectionDeriver:
         valid[self._first_line:] = kap[self._first_line:] <= k_hi
         k = np.nonzero(valid)[0]
         r = np.zeros_like(p)
-        noise = np.zeros(self._n_lines) if self._noise_psd is not None else None
+        noise = np.zeros((cells.shape[0], self._n_lines)) if self._noise_available() else None
         if k.size:
             f = np.outer(vp, kap[k])                          # (8, lines)
             gh2, h2 = self.prewhitening.gh_h_magnitude_sq_fast(f)
@@ -911,7 +992,9 @@ class SectionDeriver:
             r[:, k] = p[:, k] / resp
             if noise is not None:
                 g2 = gh2 / h2
-                noise[k] = np.mean(vp[:, None] * self._noise_psd * g2 * s4, axis=0) * self._sinc2_cell[k] / resp
+                na = self._noise_at(f)  # (C, stretches, lines)
+                noise[:, k] = np.mean(vp[None, :, None] * na * (g2 * s4)[None], axis=1) \
+                    * (self._sinc2_cell[k] / resp)[None, :]
         return p, r, valid, noise
 
     @staticmethod
@@ -954,16 +1037,20 @@ class SectionDeriver:
             p[:, ~acc.valid] = np.nan
             ms = band_mean_squares(r, 1.0 / self._l, self._centres)
             snr = None
-            if self._noise_psd is not None:
+            if acc.noise_segments == acc.used:
                 # the noise's share of each band: report only bands the data support, with
                 # the expected noise power taken off
                 nz = acc.sum_n / acc.used
-                nz[~acc.valid] = np.nan
+                nz[:, ~acc.valid] = np.nan
                 ms_n = band_mean_squares(nz, 1.0 / self._l, self._centres)
                 with np.errstate(divide="ignore", invalid="ignore"):
-                    snr = 10.0 * np.log10(ms / ms_n[None, :])
+                    snr = 10.0 * np.log10(ms / ms_n)
                 ok = snr >= cfg.snr_min_db
-                ms = np.where(ok, ms - ms_n[None, :], np.nan)
+                ms = np.where(ok, ms - ms_n, np.nan)
+                if acc.noise_measured:
+                    quality.append("noise-measured")
+            elif acc.noise_segments:
+                quality.append("snr-unknown")
             levels = level_db(ms)
             rms = np.sqrt(acc.sum_ms / acc.used)
             if np.any(np.isnan(levels[0])):
@@ -973,7 +1060,7 @@ class SectionDeriver:
             p = np.full((c, self._n_lines), np.nan)
             levels = np.full((c, self.bands_m.size), np.nan)
             rms = [None] * c
-            snr = None if self._noise_psd is None else np.full((c, self.bands_m.size), np.nan)
+            snr = None
             quality.append("no-valid-segments")
         if acc.used + sum(acc.discarded.values()) < self._k:
             quality.append("incomplete")

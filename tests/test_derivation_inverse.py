@@ -127,3 +127,29 @@ def test_constant_speed_no_worse_than_paper(v):
         worst[mode] = float(np.max(np.abs(e)))
     assert worst["inverse"] <= worst["paper"] + 0.05
     assert worst["inverse"] <= 0.5
+
+
+@pytest.mark.parametrize("mode", ["paper", "inverse"])
+def test_noise_measured_at_standstill_matches_the_sensor(mode):
+    # 40 s standing (noise only: 6 windows) then 10 m/s; the SNR from the noise measured while standing
+    # agrees with the one from the sensor's known density
+    fs = 5000.0
+    prof = roughness.generate_profile(roughness.RoughnessSpec(length_m=120.0, offset_db=-25.0), seed=4)
+    rec = profile_record(prof, 10.0, fs)
+    n0 = int(40 * fs)
+    rng = np.random.default_rng(5)
+    density = 3e-3
+    a = np.r_[np.zeros(n0), rec.accel_mps2] + rng.standard_normal(n0 + rec.accel_mps2.size) * density * np.sqrt(fs / 2)
+    pos = np.r_[np.zeros(n0), rec.position_m]
+    measured_ = derive_sections(a, fs, pos, DerivationConfig(mode=mode))
+    known = derive_sections(a, fs, pos, DerivationConfig(mode=mode, noise_density_mps2_per_rthz=density,
+                                                         noise_from_standstill=False))
+    pairs = [(m, k) for m, k in zip(measured_, known) if m.segments_used == 10 and m.chainage_end_m < 100]
+    assert pairs
+    for m, k in pairs:
+        assert "noise-measured" in m.quality
+        both = np.isfinite(m.snr_db) & np.isfinite(k.snr_db)
+        assert both.sum() >= 12
+        np.testing.assert_allclose(m.snr_db[both], k.snr_db[both], atol=1.5)
+    # the roughness is 25 dB below ISO 3095: the noise takes some bands away
+    assert any(np.isnan(m.levels_db).any() for m, _ in pairs)
