@@ -80,7 +80,8 @@ class DerivationConfig:
         snr_min_db: the SNR a band needs to be reported.
         noise_from_standstill: measure the acceleration noise PSD (per channel) while the
             vehicle stands (windows of about 4 s with no movement and no lost sample,
-            averaged); once measured it replaces the configured noise model.
+            averaged); once measured it replaces the configured noise model. None (the
+            default): on in inverse mode, off in paper mode.
         prewhiten: apply the fixed pre-whitening G ~ 1/H before the window (False: the
             paper's procedure exactly as written).
         prewhiten_corner_hz: corner of the leaky double integrator in G [Hz].
@@ -114,7 +115,7 @@ class DerivationConfig:
     noise_density_mps2_per_rthz: float | None = None
     adc_lsb_mps2: float | None = None
     snr_min_db: float = 10.0
-    noise_from_standstill: bool = True
+    noise_from_standstill: bool | None = None
     prewhiten: bool = True
     prewhiten_corner_hz: float = 0.5
     prewhiten_fir_s: float = 0.1
@@ -156,6 +157,9 @@ class DerivationConfig:
         num("inverse_v_min_mps", 0)
         num("snr_min_db")
         num("inverse_min_response", 0, hi=1)
+        if self.noise_from_standstill not in (None, True, False):
+            raise ParameterError(f"derivation parameter noise_from_standstill must be true, false or unset, "
+                                 f"got {self.noise_from_standstill!r}")
         if not isinstance(self.inverse_cells_per_segment, int) or self.inverse_cells_per_segment < 64:
             raise ParameterError(f"derivation parameter inverse_cells_per_segment must be an integer >= 64, "
                                  f"got {self.inverse_cells_per_segment!r}")
@@ -436,7 +440,8 @@ class SectionDeriver:
         self._noise_psd = na if (cfg.noise_density_mps2_per_rthz is not None or cfg.adc_lsb_mps2 is not None) else None
         # standstill noise estimator: windows of nw samples (about 4 s), fixed memory
         self._nw = 1 << int(math.ceil(math.log2(4.0 * self.fs)))
-        self._nw_buf = np.zeros((self.n_channels, self._nw)) if cfg.noise_from_standstill else None
+        measure = cfg.noise_from_standstill if cfg.noise_from_standstill is not None else self._inverse
+        self._nw_buf = np.zeros((self.n_channels, self._nw)) if measure else None
         self._nw_fill = 0
         self._nw_count = 0
         self._nw_psd = np.zeros((self.n_channels, self._nw // 2 + 1))

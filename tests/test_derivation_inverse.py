@@ -141,7 +141,7 @@ def test_noise_measured_at_standstill_matches_the_sensor(mode):
     density = 3e-3
     a = np.r_[np.zeros(n0), rec.accel_mps2] + rng.standard_normal(n0 + rec.accel_mps2.size) * density * np.sqrt(fs / 2)
     pos = np.r_[np.zeros(n0), rec.position_m]
-    measured_ = derive_sections(a, fs, pos, DerivationConfig(mode=mode))
+    measured_ = derive_sections(a, fs, pos, DerivationConfig(mode=mode, noise_from_standstill=True))
     known = derive_sections(a, fs, pos, DerivationConfig(mode=mode, noise_density_mps2_per_rthz=density,
                                                          noise_from_standstill=False))
     pairs = [(m, k) for m, k in zip(measured_, known) if m.segments_used == 10 and m.chainage_end_m < 100]
