@@ -292,7 +292,8 @@ class Daemon:
         self.records_written = 0
         self.records_duplicate = 0
         self.records_pending: collections.deque = collections.deque(maxlen=100000)
-        self._rate_hist: collections.deque = collections.deque(maxlen=4096)
+        self.records_lost = 0
+        self._rate_hist: collections.deque = collections.deque(maxlen=512)  # > 10 s of blocks
         self._chainage_m: float | None = None
         self._threads: list[threading.Thread] = []
         self.adc: AdcInput | None = None
@@ -668,6 +669,10 @@ class Daemon:
                 self.raw.writer().write_summary(rec, time.time_ns())
         except OSError as exc:
             # disk full or failing: keep the record (bounded) and retry, never drop it silently
+            if len(self.records_pending) == self.records_pending.maxlen:
+                self.records_lost += 1
+                self.error(f"storage: {self.records_lost} summary record(s) LOST: {self.records_pending.maxlen} "
+                           f"already waiting for a writable disk")
             self.records_pending.append(rec)
             self.error(f"storage: summary record kept in memory ({len(self.records_pending)} waiting): {exc}")
 
@@ -787,7 +792,7 @@ class Daemon:
                      "raw_skipped_full": self.raw_skipped_full,
                      "raw_file": self.raw.path.name if self.raw and self.raw.path else None,
                      "summaries_file": self.summaries.path.name if self.summaries and self.summaries.path else None,
-                     "records_pending": len(self.records_pending)})
+                     "records_pending": len(self.records_pending), "records_lost": self.records_lost})
         upload = None
         if self.uploader is not None:
             try:
