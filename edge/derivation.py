@@ -444,13 +444,14 @@ class SectionDeriver:
         self._nw_buf = np.zeros((self.n_channels, self._nw)) if measure else None
         self._nw_fill = 0
         self._nw_count = 0
-        self._nw_psd = np.zeros((self.n_channels, self._nw // 2 + 1))
-        from scipy import signal as _sg
-        self._nw_win = _sg.get_window("hann", self._nw)
-        self._nw_scale = 2.0 / (self.fs * float(np.sum(self._nw_win ** 2)))
-        jj = np.arange(self._nw // 2 + 1)
-        self._nw_smooth = (np.clip(np.minimum(np.floor(jj / 1.06), jj - 1), 1, None).astype(np.intp),
-                           np.clip(np.maximum(np.ceil(jj * 1.06), jj + 1), None, self._nw // 2).astype(np.intp))
+        if measure:
+            self._nw_psd = np.zeros((self.n_channels, self._nw // 2 + 1))
+            from scipy import signal as _sg
+            self._nw_win = _sg.get_window("hann", self._nw)
+            self._nw_scale = 2.0 / (self.fs * float(np.sum(self._nw_win ** 2)))
+            jj = np.arange(self._nw // 2 + 1)
+            self._nw_smooth = (np.clip(np.minimum(np.floor(jj / 1.06), jj - 1), 1, None).astype(np.intp),
+                               np.clip(np.maximum(np.ceil(jj * 1.06), jj + 1), None, self._nw // 2).astype(np.intp))
         if self._inverse:
             nc = cfg.inverse_cells_per_segment
             self._nc = nc
