@@ -144,6 +144,22 @@ def validation() -> None:
         pred = bands.band_mean_squares(pdd * transfer_magnitude_sq(f), f[1], centres)
         return centres, 10 * np.log10(sim_ms / pred), f, paa, pdd
 
+    params = VehicleTrack()
+    mesh = _build_mesh(params, ModelOptions())
+    freqs = np.array([10.0, 20, 30, 44, 60, 100, 150, 200, 300, 500, 700, 1000])
+    fe = []
+    for fr in freqs:
+        w = 2 * np.pi * fr
+        e = np.zeros(mesh.n_dof, dtype=complex)
+        e[mesh.i_rail], e[mesh.i_wheel] = -1.0, 1.0
+        x = sla.solve_banded((4, 4), (-w * w * _band(mesh.m) + 1j * w * _band(mesh.c(10.0))
+                                      + _band(mesh.k(10.0, 0.0))).astype(complex), e)
+        q = x[mesh.i_rail] - x[mesh.i_wheel]
+        k_h = params.contact_stiffness_n_per_m
+        fe.append(k_h / (1.0 - k_h * q) / params.wheel_mass_kg)
+    dev = np.max(np.abs(20 * np.log10(np.abs(np.array(fe) / transfer(2 * np.pi * freqs)))))
+    print(f"validation semi-discrete model (default mesh, v = 10 m/s) vs infinite-beam H(omega) at "
+          f"{freqs[0]:.0f}..{freqs[-1]:.0f} Hz: within {dev:.4f} dB")
     for v in (5.0, 10.0, 20.0):
         res = simulate(profile, ConstantSpeed(v), sample_rate_hz=FS_HZ)
         c, err, f, paa, pdd = errors(res, v)
@@ -170,6 +186,15 @@ def validation() -> None:
     b = simulate(prof12, ConstantSpeed(10.0), sample_rate_hz=FS_HZ, options=ModelOptions(method="convolve"))
     rel = np.sqrt(np.mean((a.accel_mps2 - b.accel_mps2) ** 2) / np.mean(a.accel_mps2 ** 2))
     print(f"validation 12 m at 10 m/s: step-by-step and impulse-response convolution differ by {rel:.2e} rms relative")
+    for load in (50e3, 100e3):
+        her = simulate(profile, ConstantSpeed(10.0), sample_rate_hz=FS_HZ,
+                       options=ModelOptions(contact="hertz", static_load_n=load))
+        lin = simulate(profile, ConstantSpeed(10.0), sample_rate_hz=FS_HZ)
+        dl = np.max(np.abs(band_levels(her.accel_mps2, FS_HZ, 10.0, 8192)[1]
+                           - band_levels(lin.accel_mps2, FS_HZ, 10.0, 8192)[1]))
+        print(f"validation paper profile at 10 m/s, Hertz contact, static load {load / 1e3:.0f} kN: "
+              f"{her.loss_of_contact} of {int(her.internal_rate_hz * her.time_s[-1])} internal steps without "
+              f"contact; band levels differ from the linear contact by up to {dl:.2f} dB")
     lam = 0.05
     spec = RoughnessSpec(length_m=12.0, offset_db=-300.0, corrugations=((lam, 1e-6, 0.0),))
     prof = generate_profile(spec, seed=0)
@@ -233,7 +258,7 @@ def main(argv=None) -> int:
         rows = [report("simulate auto (Newmark IR + FFT)", res_a.accel_mps2, wall_a, cpu_a),
                 report("simulate step (Newmark banded LU)", res_s.accel_mps2, wall_s, cpu_s)]
         # the time-step error against the exact reference falls as dt^2 (a check of both)
-        for rate in ((40000.0, 80000.0) if label == "full" else (40000.0,)):
+        for rate in ((40000.0, 80000.0) if label == "full" else (40000.0, 400000.0)):
             res, wall, cpu = timed_sim(profile, length, "auto", min_internal_rate_hz=rate)
             rows.append(report(f"simulate auto, internal rate {rate / 1000:.0f} kHz", res.accel_mps2, wall, cpu))
         if label == "short" or args.full_ivp:
@@ -243,6 +268,10 @@ def main(argv=None) -> int:
                 rows.append(report(f"solve_ivp Radau rtol={rtol:g} (nfev {nfev}, nlu {nlu})", acc,
                                    time.perf_counter() - t0, time.process_time() - c0))
         results[label] = rows
+        ivp_rows = [r for r in rows if r[0].startswith("solve_ivp")]
+        if len(ivp_rows) >= 2:
+            print(f"check of the reference: solve_ivp Radau converges to it, max |dL| "
+                  f"{' -> '.join(f'{r[3]:.4f}' for r in ivp_rows)} dB as rtol tightens")
     for label, rows in results.items():
         mine = [r for r in rows if r[0].startswith("simulate")]
         for name, wall, cpu, err in rows:
