@@ -140,11 +140,12 @@ class CanSource:
     bus : optional
         An already-open bus to use first (tests, HIL); reopened from the config
         after a failure.
-    poll_interval_s : float
-        After each drain of the interface the reader waits this long (frames
-        gather in the kernel socket buffer or the adapter meanwhile), so it wakes
-        about 1 / poll_interval_s times a second instead of once per frame; 0 =
-        wake for every frame. The receive times then jitter by up to this much,
+    poll_interval_s : float or None
+        After each drain of the interface the reader waits until this long after
+        the drain began (frames gather in the kernel socket buffer meanwhile), so
+        it wakes about 1 / poll_interval_s times a second instead of once per
+        frame; 0 = wake for every frame. Default 10 ms, 0 for slcan (its serial
+        buffer is small and python-can's parsing of it is slow). The receive times then jitter by up to this much,
         which the timeline's clock fit takes (it uses the least-delayed arrivals).
 
     Use as a context manager, or `start()` / `stop()`. `get_batch()` returns the
@@ -153,12 +154,16 @@ class CanSource:
 
     def __init__(self, bus_config: BusConfig, capacity_frames: int = 65536,
                  backoff_s: tuple[float, float] = (0.1, 5.0), bus=None,
-                 poll_interval_s: float = 0.01) -> None:
+                 poll_interval_s: float | None = None) -> None:
         if capacity_frames < 1:
             raise ValueError("capacity_frames must be >= 1")
         self.config = bus_config
         self.capacity = int(capacity_frames)
         self.backoff_s = (float(backoff_s[0]), float(backoff_s[1]))
+        if poll_interval_s is None:
+            # slcan: python-can parses the serial stream byte by byte and a pty or
+            # USB-serial buffer holds only a few frames: never let it fill
+            poll_interval_s = 0.0 if bus_config.interface == "slcan" else 0.01
         self.poll_interval_s = float(poll_interval_s)
         self.counters = DriverCounters()
         self.frames_received = 0
@@ -272,6 +277,7 @@ class CanSource:
                 backoff = min(backoff * 2, self.backoff_s[1])
                 continue
             now = time.monotonic()
+            drain_start = now
             if msg is None:
                 if now >= next_state_check:
                     next_state_check = now + 1.0
@@ -315,9 +321,11 @@ class CanSource:
                     self._buf.extend(good)
                     self._cond.notify()
             if self._bus is not None and self.poll_interval_s > 0:
-                # let frames gather in the interface's queue (kernel socket buffer,
-                # adapter): fewer wake-ups; the drain above takes them all
-                if self._stop.wait(self.poll_interval_s):
+                # let frames gather in the interface's queue (kernel socket buffer):
+                # fewer wake-ups; the drain above takes them all. Only the rest of
+                # the interval: a slow drain is never followed by a full wait.
+                rest = self.poll_interval_s - (time.monotonic() - drain_start)
+                if rest > 0 and self._stop.wait(rest):
                     break
         self.cpu_s = time.thread_time() - cpu0
 
