@@ -136,8 +136,11 @@ def load_simulated_run(scenario, cache_dir: Path):
             LOG.warning("simulation cache %s unreadable (%s): simulating again", path, exc)
     LOG.info("simulating scenario %r (%.0f m, %.0f s of run; cached for the next time)", scenario.run.name,
              scenario.run_length_m, scenario.duration_s)
+    from edge.progress import Progress
+
     t0 = time.monotonic()
-    run = simulate_scenario(scenario)
+    with Progress(total=scenario.duration_s, label="simulating", unit="s of run") as bar:
+        run = simulate_scenario(scenario, progress=bar.update)
     LOG.info("simulated in %.1f s", time.monotonic() - t0)
     tmp = path.with_name(path.name + f".{os.getpid()}.tmp.npz")
     np.savez(tmp, counts=run.counts, scale=run.scale_mps2_per_count, rate=run.sample_rate_hz,
