@@ -49,6 +49,7 @@ delay compensated and decimated by R to ``sample_rate_hz``.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -409,57 +410,76 @@ class _Stepper:
         self.u, self.vel, self.acc, self.contact_d = u, vel, acc, d_prev
         return force
 
+    def _run_constant_linear(self, delta: np.ndarray, v: float, a: float) -> np.ndarray:
+        """The same Newmark step as ``_Stepper.run`` for a constant speed and the linear contact,
+        arranged for few calls per step (this is the inner loop of the impulse response).
 
-def _stepper_run_constant_linear(self, delta: np.ndarray, v: float, a: float) -> np.ndarray:
-    """The same Newmark step as ``_Stepper.run`` for a constant speed and the linear contact,
-    arranged for few calls per step (this is the inner loop of the impulse response).
-
-    With X_n = [u; u_t; u_tt] the predictors are P = [u~; v~] = B0 X_n and the update
-    X_{n+1} = E [u~; v~; a], so P_{n+1} = (B0 E) Y with Y = [u~; v~; a]: per step one sparse
-    product [-K -C] P, one banded solve, one axpy and one 2x3 by 3xn product.
-    """
-    mesh, dt = self.mesh, self.dt
-    n = mesh.n_dof
-    ir, iw = mesh.i_rail, mesh.i_wheel
-    b1, b2, hdt = dt, 0.25 * dt * dt, 0.5 * dt
-    if self.v_ref is None or abs(v - self.v_ref) > self.opt.speed_tolerance_mps \
-            or abs(a - self.a_ref) > self.opt.accel_tolerance_mps2:
-        self._factorise(v, a)
-    neg_kc = sp.hstack([-mesh.k(v, a), -mesh.c(v)]).tocsr()
-    b0 = np.array([[1.0, b1, b2], [0.0, 1.0, hdt]])
-    e_mat = np.array([[1.0, 0.0, b2], [0.0, 1.0, hdt], [0.0, 0.0, 1.0]])
-    bmat = b0 @ e_mat
-    ya = np.empty((3, n))
-    yb = np.empty((3, n))
-    np.dot(b0, np.stack([self.u, self.vel, self.acc]), out=ya[:2])
-    lu, piv, p, q = self.lu, self.piv, self.p, self.q
-    k_h = self.params.contact_stiffness_n_per_m
-    den = 1.0 - q * k_h
-    dgbtrs, daxpy = lapack.dgbtrs, blas.daxpy
-    matvec = neg_kc.dot
-    force = np.empty(len(delta))
-    for i in range(len(delta)):
-        row = ya[2]
-        row[:] = matvec(ya[:2].reshape(-1))
-        a0, _ = dgbtrs(lu, _KL, _KU, row, piv, overwrite_b=1)
-        d0 = (ya[0, ir] - ya[0, iw]) + b2 * (a0[ir] - a0[iw])
-        dl = delta[i]
-        d = (d0 + q * k_h * dl) / den
-        f = k_h * (d + dl)
-        a0 = daxpy(p, a0, a=f)
-        if a0 is not row:
-            row[:] = a0
-        np.dot(bmat, ya, out=yb[:2])
-        ya, yb = yb, ya
-        force[i] = f
-    # back to X = [u; u_t; u_tt]: the last Y is in yb (before the swap it was ya)
-    x = e_mat @ yb
-    self.u, self.vel, self.acc = x[0].copy(), x[1].copy(), x[2].copy()
-    self.v_rhs = None  # the banded RHS matrices were not (re)built here
-    return force
+        With X_n = [u; u_t; u_tt] the predictors are P = [u~; v~] = B0 X_n and the update
+        X_{n+1} = E [u~; v~; a], so P_{n+1} = (B0 E) Y with Y = [u~; v~; a]: per step one sparse
+        product [-K -C] P, one banded solve, one axpy and one 2x3 by 3xn product.
+        """
+        mesh, dt = self.mesh, self.dt
+        n = mesh.n_dof
+        ir, iw = mesh.i_rail, mesh.i_wheel
+        b1, b2, hdt = dt, 0.25 * dt * dt, 0.5 * dt
+        if self.v_ref is None or abs(v - self.v_ref) > self.opt.speed_tolerance_mps \
+                or abs(a - self.a_ref) > self.opt.accel_tolerance_mps2:
+            self._factorise(v, a)
+        neg_kc = sp.hstack([-mesh.k(v, a), -mesh.c(v)]).tocsr()
+        b0 = np.array([[1.0, b1, b2], [0.0, 1.0, hdt]])
+        e_mat = np.array([[1.0, 0.0, b2], [0.0, 1.0, hdt], [0.0, 0.0, 1.0]])
+        bmat = b0 @ e_mat
+        ya = np.empty((3, n))
+        yb = np.empty((3, n))
+        np.dot(b0, np.stack([self.u, self.vel, self.acc]), out=ya[:2])
+        lu, piv, p, q = self.lu, self.piv, self.p, self.q
+        k_h = self.params.contact_stiffness_n_per_m
+        den = 1.0 - q * k_h
+        dgbtrs, daxpy = lapack.dgbtrs, blas.daxpy
+        matvec_into = _csr_matvec_into(neg_kc)
+        force = np.empty(len(delta))
+        for i in range(len(delta)):
+            row = ya[2]
+            row[:] = 0.0
+            matvec_into(ya[:2].reshape(-1), row)
+            a0, _ = dgbtrs(lu, _KL, _KU, row, piv, overwrite_b=1)
+            d0 = (ya[0, ir] - ya[0, iw]) + b2 * (a0[ir] - a0[iw])
+            dl = delta[i]
+            d = (d0 + q * k_h * dl) / den
+            f = k_h * (d + dl)
+            a0 = daxpy(p, a0, a=f)
+            if a0 is not row:
+                row[:] = a0
+            np.dot(bmat, ya, out=yb[:2])
+            ya, yb = yb, ya
+            force[i] = f
+        # back to X = [u; u_t; u_tt]: the last Y is in yb (before the swap it was ya)
+        x = e_mat @ yb
+        self.u, self.vel, self.acc = x[0].copy(), x[1].copy(), x[2].copy()
+        self.v_rhs = None  # the banded RHS matrices were not (re)built here
+        return force
 
 
-_Stepper._run_constant_linear = _stepper_run_constant_linear
+def _csr_matvec_into(a: sp.csr_matrix):
+    """y += a @ x into a given y. scipy's public ``a.dot`` spends ~5 us per call in Python
+    checks and a fresh result array, a third of a time step here, so the compiled kernel
+    is called directly when this scipy has it (private API; the public path otherwise)."""
+    try:
+        from scipy.sparse import _sparsetools
+        kernel = _sparsetools.csr_matvec
+    except (ImportError, AttributeError):
+        kernel = None
+    n_rows, n_cols = a.shape
+    indptr, indices, data = a.indptr, a.indices, a.data
+    if kernel is not None:
+        def into(x, y):
+            kernel(n_rows, n_cols, indptr, indices, data, x, y)
+    else:
+        def into(x, y):
+            y += a.dot(x)
+    return into
+
+
 
 
 def _impulse_response(mesh: _Mesh, params: VehicleTrack, opt: ModelOptions, dt: float,
@@ -471,7 +491,7 @@ def _impulse_response(mesh: _Mesh, params: VehicleTrack, opt: ModelOptions, dt: 
     near the internal Nyquist frequency, undamped numerically and removed by the
     decimation anyway), falls below ``impulse_tolerance`` x the filtered total.
     """
-    st = _Stepper(mesh, params, replace_opt(opt, contact="linear"), dt)
+    st = _Stepper(mesh, params, dataclasses.replace(opt, contact="linear"), dt)
     block = 1024
     chunks = []
     total = 0.0
@@ -489,11 +509,6 @@ def _impulse_response(mesh: _Mesh, params: VehicleTrack, opt: ModelOptions, dt: 
         if (e <= opt.impulse_tolerance * total and n_done > 2 * block) or n_done >= max_steps:
             break
     return np.concatenate(chunks), st.factorisations
-
-
-def replace_opt(opt: ModelOptions, **changes) -> ModelOptions:
-    from dataclasses import replace
-    return replace(opt, **changes)
 
 
 def _decimation_filter(ratio: int, opt: ModelOptions, internal_rate_hz: float, out_rate_hz: float) -> np.ndarray:
