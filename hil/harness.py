@@ -115,6 +115,87 @@ def load_run_scenario(name: str | None, length_m: float | None = None):
     return sc
 
 
+@dataclass
+class LoadedRun:
+    """A simulated run read back from `roughlog sim --out DIR` (DIR/raw.mcap + DIR/truth.csv),
+    with the attributes of `sim.run.SimRun` the harness uses."""
+
+    scenario: Any
+    counts: np.ndarray
+    scale_mps2_per_count: float
+    sample_rate_hz: float
+    true_sample_rate_hz: float
+    first_counter: int
+    gps: Any
+    truth_distance_m: np.ndarray
+    truth_roughness_m: np.ndarray
+
+
+@dataclass
+class _Lines:
+    lines: list
+
+
+def load_sim_dir(path: str | Path) -> LoadedRun:
+    """Read a run written by `roughlog sim --out DIR` (ValueError naming what is wrong).
+
+    Samples must be contiguous (a simulated recording has no gaps); NMEA receive
+    times come back on the run's clock (the simulator's monotonic base subtracted).
+    """
+    from edge import rawlog
+    from sim.run import MONOTONIC_BASE_S, read_truth_csv
+    from sim.scenario import Scenario
+
+    d = Path(path)
+    raw, truth = d / "raw.mcap", d / "truth.csv"
+    for f in (raw, truth):
+        if not f.is_file():
+            raise ValueError(f"{d}: no {f.name} (expected the output of `roughlog sim --out {d}`)")
+    blocks, lines = [], []
+    meta = None
+    reader = rawlog.RawReader(raw)
+    for item in reader:
+        if isinstance(item, rawlog.RunMetadata) and meta is None:
+            meta = item
+        elif isinstance(item, rawlog.AccelBlock):
+            blocks.append(item)
+        elif isinstance(item, rawlog.NmeaMessage):
+            lines.append((item.receive_monotonic_ns * 1e-9 - MONOTONIC_BASE_S, item.text))
+    if meta is None or "scenario" not in (meta.extra or {}):
+        raise ValueError(f"{raw}: no scenario in its metadata (not written by `roughlog sim`)")
+    if not blocks:
+        raise ValueError(f"{raw}: no accelerometer samples")
+    blocks.sort(key=lambda b: b.first_counter)
+    for a, b in zip(blocks, blocks[1:]):
+        if b.first_counter != a.first_counter + a.n_samples:
+            raise ValueError(f"{raw}: samples not contiguous at counter {a.first_counter + a.n_samples}")
+    scenario = Scenario.from_mapping(_drop_none(meta.extra["scenario"]), source=str(raw))
+    dist, rough = read_truth_csv(truth)
+    nominal = float(meta.sample_rate_hz)
+    # epochs: a new one whenever a sentence carries a new UTC time (VTG has none)
+    epoch, last_time, out = -1, None, []
+    for t, text in sorted(lines, key=lambda x: x[0]):
+        f = text.split(",")
+        kind = f[0][-3:] if f else ""
+        tm = f[1] if kind in ("RMC", "GGA", "GNS") and len(f) > 1 else None
+        if tm is not None and tm != last_time:
+            epoch += 1
+            last_time = tm
+        out.append(_NmeaLine(text, t, max(epoch, 0)))
+    return LoadedRun(scenario=scenario, counts=np.concatenate([b.counts for b in blocks]),
+                     scale_mps2_per_count=float(blocks[0].scale_mps2_per_count[0]), sample_rate_hz=nominal,
+                     true_sample_rate_hz=nominal * (1 + scenario.acquisition.clock_error_ppm * 1e-6),
+                     first_counter=int(blocks[0].first_counter), gps=_Lines(out),
+                     truth_distance_m=dist, truth_roughness_m=rough)
+
+
+@dataclass(frozen=True)
+class _NmeaLine:
+    text: str
+    receive_time_s: float
+    fix_index: int
+
+
 def _drop_none(obj: Any) -> Any:
     if isinstance(obj, dict):
         return {k: _drop_none(v) for k, v in obj.items() if v is not None}
@@ -395,6 +476,9 @@ def run_hil(opts: HilOptions, run: Any = None, log: Log = lambda s: None, cleanu
 
     t_wall0 = time.monotonic()
     bus = best_bus() if opts.bus == "auto" else opts.bus
+    if run is None and opts.scenario is not None and Path(opts.scenario).is_dir():
+        log(f"loading the simulated run in {opts.scenario} ...")
+        run = load_sim_dir(opts.scenario)
     if run is None:
         sc = load_run_scenario(opts.scenario, opts.length_m)
         log(f"simulating {sc.run.name} ({sc.run_length_m:g} m, {sc.duration_s:.1f} s) ...")
@@ -749,7 +833,7 @@ def _compare(records: list[dict], run: Any, tolerance_db: float, segment_length_
     return out, total
 
 
-__all__ = ["HilOptions", "HilReport", "SectionReport", "run_hil", "daemon_config", "to_toml",
+__all__ = ["HilOptions", "HilReport", "SectionReport", "run_hil", "daemon_config", "to_toml", "load_sim_dir",
            "read_summaries", "read_raw", "load_run_scenario"]
 
 

@@ -135,3 +135,26 @@ def test_fault_spec_parsing():
     for bad in ("drop", "busoff=2", "outage=-1:3", "badcs=1.5", "x=1"):
         with pytest.raises(ValueError):
             HilFaults.parse(bad)
+
+
+def test_a_run_written_by_roughlog_sim_loads_back_as_simulated(tmp_path, paper_run):
+    """`roughlog hil DIR` plays what `roughlog sim --out DIR` wrote: the same counts and
+    NMEA lines (with their times) as the simulation in memory."""
+    import numpy as np
+
+    from hil.harness import load_sim_dir
+    from sim.run import write_scenario
+
+    write_scenario(paper_run.scenario, tmp_path)
+    loaded = load_sim_dir(tmp_path)
+    np.testing.assert_array_equal(loaded.counts, paper_run.counts)
+    assert loaded.first_counter == paper_run.first_counter
+    assert loaded.scale_mps2_per_count == pytest.approx(paper_run.scale_mps2_per_count)
+    assert loaded.sample_rate_hz == paper_run.sample_rate_hz
+    sim_lines = [(round(x.receive_time_s, 6), x.text, x.fix_index) for x in paper_run.gps.lines]
+    got = [(round(x.receive_time_s, 6), x.text, x.fix_index) for x in loaded.gps.lines]
+    assert got == sim_lines
+    np.testing.assert_allclose(loaded.truth_distance_m, paper_run.truth_distance_m, atol=1e-6)
+    np.testing.assert_allclose(loaded.truth_roughness_m, paper_run.truth_roughness_m, rtol=1e-6, atol=1e-15)
+    with pytest.raises(ValueError, match="raw.mcap"):
+        load_sim_dir(tmp_path / "nowhere")

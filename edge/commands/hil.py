@@ -18,7 +18,8 @@ from pathlib import Path
 
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("scenario", nargs="?", default=None,
-                        help="built-in scenario name or scenario TOML file (default: paper)")
+                        help="built-in scenario name, scenario TOML file, or a directory written by "
+                             "`roughlog sim --out DIR` (its raw.mcap and truth.csv are played) (default: paper)")
     parser.add_argument("--bus", default="auto", choices=("auto", "slcan", "udp_multicast", "vcan", "virtual"),
                         help="how the emulated ADC reaches the daemon (default: the best this machine has: "
                              "vcan0, else udp_multicast in a private network namespace (root), else slcan on a pty)")
@@ -67,16 +68,25 @@ def run(args: argparse.Namespace) -> int:
 
     log = (lambda s: print(s, file=sys.stderr, flush=True))
     matrix = args.faults in ("matrix", "matrix-short")
+    loaded = None
     try:
         faults = HilFaults() if matrix else HilFaults.parse(args.faults)
-        sc = load_run_scenario(args.scenario, args.length_m)
+        if args.scenario is not None and Path(args.scenario).is_dir():
+            if matrix or args.length_m is not None or args.duration_s is not None:
+                raise ValueError("a run directory is played as it is: no --faults matrix, --length-m or --duration-s")
+            from hil.harness import load_sim_dir
+
+            loaded = load_sim_dir(args.scenario)
+            sc = loaded.scenario
+        else:
+            sc = load_run_scenario(args.scenario, args.length_m)
         length_m = args.length_m
-        if args.duration_s is not None:
+        if args.duration_s is not None and not Path(str(args.scenario)).is_dir():
             if sc.speed.profile != "constant":
                 raise ValueError("--duration-s needs a constant-speed scenario")
             length_m = float(args.duration_s) * float(sc.speed.speed_mps)
             sc = load_run_scenario(args.scenario, length_m)
-    except ValueError as exc:
+    except (ValueError, OSError) as exc:
         print(f"roughlog hil: {exc}", file=sys.stderr)
         return 2
     bus = best_bus() if args.bus == "auto" else args.bus
@@ -101,7 +111,7 @@ def run(args: argparse.Namespace) -> int:
         else:
             print(format_matrix(rows))
         return 0 if rows and all(r.passed for r in rows) else 1
-    report = run_hil(opts, log=log)
+    report = run_hil(opts, run=loaded, log=log)
     if args.json:
         print(json.dumps(report.to_json(), default=str))
     else:
