@@ -383,6 +383,12 @@ def config_from_mapping(mapping: dict, source: str = "configuration") -> DaemonC
                                           sensor_id=ch.string("sensor_id", None)))
             ch.finish()
 
+    scales = {c.scale_mps2_per_count for c in channels}
+    if len(scales) > 1:
+        # the drivers carry one scale per sample block (drivers.types.SampleBlock)
+        checker.problem(f"channels[].scale_mps2_per_count = {sorted(scales, key=str)}: must be the same for "
+                        f"every channel, or left out on all (then the ADC's own scale is used)")
+
     # [vehicle_track] then [derivation] (which carries the VehicleTrack)
     vt_known = {f.name for f in dataclasses.fields(VehicleTrack)}
     vehicle_track = _dataclass_from_table(checker, "vehicle_track", top.raw("vehicle_track", {}), VehicleTrack,

@@ -293,6 +293,8 @@ class Daemon:
         self.records_duplicate = 0
         self.records_pending: collections.deque = collections.deque(maxlen=100000)
         self.records_lost = 0
+        self._scale_override = next((c.scale_mps2_per_count for c in config.channels
+                                     if c.scale_mps2_per_count is not None), None)
         self._rate_hist: collections.deque = collections.deque(maxlen=512)  # > 10 s of blocks
         self._chainage_m: float | None = None
         self._threads: list[threading.Thread] = []
@@ -475,6 +477,9 @@ class Daemon:
         self._sources_done.set()
 
     def _offer_block(self, block) -> None:
+        if self._scale_override is not None and block.scale_mps2_per_count != self._scale_override:
+            # the sensor's own calibration (channels[].scale_mps2_per_count) replaces the ADC's
+            block = dataclasses.replace(block, scale_mps2_per_count=self._scale_override)
         if not self.adc_q.put(block):
             self._overflow_ranges.append((block.first_counter, block.end_counter))
             self.samples_dropped_queue += block.n_samples

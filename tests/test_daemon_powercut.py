@@ -97,7 +97,10 @@ def powercut_run(tmp_path: Path, scenario_text: str | None, n_kills: int, seed: 
     # 1. every raw file is a valid MCAP, for the standard reader
     assert not list(data.rglob("*.partial")) and not list(data.rglob("*.recovering"))
     raw_files = sorted((data / "raw").glob("*.mcap"))
-    assert len(raw_files) >= n_kills + 1
+    # one file per daemon life, but a life cut before its first chunk left nothing measured
+    # (its file is removed at recovery, and says so)
+    empty = log.count(": empty (")
+    assert len(raw_files) + empty >= n_kills + 1, (len(raw_files), empty)
     for p in raw_files:
         with open(p, "rb") as f:
             reader = make_reader(f)
