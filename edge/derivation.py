@@ -44,7 +44,7 @@ from edge.spectra import SegmentSpectra
 SCHEMA_VERSION = 1
 MODES = ("paper", "inverse")
 _EPS_M = 1e-9          # positions within 1 nm of a segment boundary count as on it
-_CHUNK = 8192          # input samples processed at a time (bounds the buffer)
+_CHUNK = 8192          # most input samples processed at a time (bounds the buffer)
 _F_MISSING, _F_GPS, _F_REVERSE = 1, 2, 4
 
 
@@ -470,7 +470,9 @@ class SectionDeriver:
             self.prewhitening._tables()  # build the response tables now, not in the stream
             self._prev_cells = None
             self._q_overlap_half = abs(cfg.segment_overlap - 0.5) < 1e-12 and nc % 2 == 0
-        cap = self._cap_seg + 2 * _CHUNK + self._pw._nfft + 16
+        # samples staged before they are processed: about 0.8 s (bounded latency), at most _CHUNK
+        self._chunk = int(min(_CHUNK, max(256, 1 << int(math.ceil(math.log2(0.8 * self.fs))))))
+        cap = self._cap_seg + 2 * self._chunk + self._pw._nfft + 16
         self._cap = cap
         c = self.n_channels
         self._pos = np.zeros(cap)
@@ -490,10 +492,10 @@ class SectionDeriver:
         self._g_next: int | None = None
         self._acc: dict[int, _SectionAccumulator] = {}
         self._flushed = False
-        self._st_a = np.zeros((_CHUNK, c))
-        self._st_p = np.zeros(_CHUNK)
-        self._st_v = np.zeros(_CHUNK, dtype=bool)
-        self._st_u = np.full(_CHUNK, np.nan)
+        self._st_a = np.zeros((self._chunk, c))
+        self._st_p = np.zeros(self._chunk)
+        self._st_v = np.zeros(self._chunk, dtype=bool)
+        self._st_u = np.full(self._chunk, np.nan)
         self._st_has_u = False
         self._st_n = 0
 
@@ -550,7 +552,7 @@ class SectionDeriver:
         # stage small blocks into chunks: the per-chunk cost is then amortised over many blocks
         s = 0
         while s < n:
-            take = min(n - s, _CHUNK - self._st_n)
+            take = min(n - s, self._chunk - self._st_n)
             sl = slice(self._st_n, self._st_n + take)
             self._st_a[sl] = a[s:s + take]
             self._st_p[sl] = p[s:s + take]
@@ -560,7 +562,7 @@ class SectionDeriver:
                 self._st_has_u = True
             self._st_n += take
             s += take
-            if self._st_n == _CHUNK:
+            if self._st_n == self._chunk:
                 out.extend(self._ingest_stage())
         return out
 

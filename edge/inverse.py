@@ -228,8 +228,9 @@ class StreamingPrewhitener:
         self.n_channels = int(n_channels)
         m = design.taps.size
         self._m = m
-        # a long FFT block amortises the per-call cost (latency: one block, 1.5 s at 10 kHz)
-        self._nfft = 1 << int(math.ceil(math.log2(max(8 * m, 16384))))
+        # a long FFT block amortises the per-call cost; about 1.6 s of samples at most
+        # (latency: D plus one block, 1.6 s at 10 kHz and at 1.34 kHz alike)
+        self._nfft = 1 << int(math.ceil(math.log2(max(8 * m, 1.6 * design.sample_rate_hz, 256))))
         self._block = self._nfft - (m - 1)
         self._taps_f = sfft.rfft(design.taps, self._nfft)[None, :]
         self._zi = None
