@@ -981,7 +981,8 @@ class SectionDeriver:
             vp = vp[:1] * 0 + vp.mean()  # steady speed: one response for the whole segment
         kap = self._kappa
         valid = np.zeros(self._n_lines, dtype=bool)
-        k_hi = min(self._f_top / v_hi, 0.25 / self._dx)
+        f_hi = self._f_top if self.config.max_frequency_hz is None else min(self._f_top, self.config.max_frequency_hz)
+        k_hi = min(f_hi / v_hi, 0.25 / self._dx)
         valid[self._first_line:] = kap[self._first_line:] <= k_hi
         k = np.nonzero(valid)[0]
         r = np.zeros_like(p)

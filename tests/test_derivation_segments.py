@@ -302,3 +302,20 @@ def test_stream_survives_a_messy_run(seed):
         jsonschema.validate(s.record(), SCHEMA)
     idx = [s.index for s in out if s.channel == 0]
     assert idx == sorted(idx) and len(set(idx)) == len(idx)
+
+
+@pytest.mark.parametrize("mode", ["paper", "inverse"])
+def test_antialias_cutoff_limits_bands(mode):
+    # lines above max_frequency_hz (an anti-alias filter's pass band) are not valid: at
+    # 10 m/s and 300 Hz that is 30 cycles/m, so bands with an upper edge above it are null
+    fs = 5000.0
+    n = int(12 * fs)
+    secs = derive_sections(noise(n), fs, np.arange(n) * 10 / fs,
+                           DerivationConfig(mode=mode, max_frequency_hz=300.0))
+    full = [s for s in secs if s.segments_used == 10]
+    assert full
+    from edge.bands import exact_centres_cpm
+    hi = exact_centres_cpm(full[0].bands_m) * 10 ** 0.05
+    for s in full:
+        assert np.all(np.isnan(s.levels_db[hi > 30.0]))
+        assert np.all(np.isfinite(s.levels_db[hi <= 30.0]))
