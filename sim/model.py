@@ -38,9 +38,10 @@ more than ``accel_tolerance_mps2``) from the speed it was factorised at.
 At constant speed with the linear contact the discrete scheme is linear and
 time-invariant with the roughness as its one input, so its output is exactly the
 convolution of the roughness samples with the scheme's own impulse response
-(computed by the same stepping until its tail energy falls below
-``impulse_tolerance``); ``method="auto"`` uses that (FFT convolution), giving the
-same numbers as step-by-step integration to ~1e-9 at a fraction of the cost.
+(computed by the same stepping until the energy of its decimation-filtered tail
+falls below ``impulse_tolerance``); ``method="auto"`` uses that (FFT convolution),
+matching step-by-step integration to ~4e-5 rms relative (bench/sim.py --validation)
+at a fraction of the cost.
 
 Output: the wheel's (axle box's) vertical acceleration F/m_w at the internal rate
 is low-pass filtered by a linear-phase FIR (Kaiser beta 8, cut-off 0.42 f_s) with its
