@@ -175,8 +175,11 @@ def fault_matrix(duration_s: float, short: bool = False) -> list[FaultCase]:
                   "daemon repairs every swap; nothing lost; bands as clean"),
         FaultCase("bus-off", HilFaults(adc=AdcFaults(bus_off_at_s=q, bus_off_s=0.5)),
                   "the 0.5 s gap is counted lost; segments over it discarded 'missing-samples'; the rest derived"),
+        # the rate is measured on the (timewarped) receive clock: played at 1x so that the
+        # scheduler's jitter is not multiplied by the speedup
         FaultCase("clock-200ppm", HilFaults(clock=AdcClock(drift_ppm=200.0, jitter_s=0.001)),
-                  "daemon measures the ADC rate 200 ppm fast; bands within tolerance"),
+                  "daemon measures the ADC rate 200 ppm fast (±80 ppm); bands within tolerance",
+                  max_speedup=1.0),
         FaultCase("adc-below-min-rate", HilFaults(adc=AdcFaults(rate_divisor=10)),
                   "the ADC announces 1 kHz: flagged 'below-min-rate', no section derived from it as valid"),
         FaultCase("daemon-configured-below-min-rate", HilFaults(daemon_rate_hz=1000.0),
@@ -207,7 +210,7 @@ def fault_matrix(duration_s: float, short: bool = False) -> list[FaultCase]:
                   checks=("frames-lost", "frames-duplicated", "frames-reordered", "bad-nmea-checksums")),
         FaultCase("bus-off+clock-200ppm+gps-outage", timing,
                   "; ".join(by[n].expect for n in ("bus-off", "clock-200ppm", "gps-outage")),
-                  checks=("bus-off", "clock-200ppm", "gps-outage")),
+                  checks=("bus-off", "clock-200ppm", "gps-outage"), max_speedup=1.0),
         by["adc-below-min-rate"],
         by["daemon-configured-below-min-rate"],
         by["daemon-killed-restarted"],

@@ -914,7 +914,9 @@ def check_expectation(case: str, report: HilReport, alone: bool = True) -> None:
         ppm = [v for v in find_values(st, "rate_offset_ppm") if isinstance(v, (int, float))]
         need(bool(ppm), "the daemon's status reports the ADC's rate offset (rate_offset_ppm)")
         if ppm:
-            need(abs(ppm[-1] - 200.0) < 50.0, f"the daemon measures the ADC 200 ppm fast, it says {ppm[-1]:.1f} ppm")
+            # ±80 ppm: what a fit over a ~9 s run resolves with ms scheduling jitter (clean
+            # runs printed 6 to 53 ppm); still far from 0, so a daemon assuming the nominal rate fails
+            need(abs(ppm[-1] - 200.0) < 80.0, f"the daemon measures the ADC 200 ppm fast (±80), it says {ppm[-1]:.1f} ppm")
         need(checked or not alone, "sections compared with the truth")
     elif case == "adc-below-min-rate":
         errors = " ".join(str(e) for e in (st.get("last_errors") or []))
