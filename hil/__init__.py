@@ -1,1 +1,14 @@
-"""roughlog hardware-in-the-loop harness."""
+"""Hardware in the loop: the simulated tram played to the real daemon (docs/hil.md).
+
+- `hil.emulators`: the ADC (paced by its own clock, through `drivers.can_adc`) and
+  the GPS receiver (NMEA on a pty), with their fault hooks;
+- `hil.slcan_adapter`: an slcan (Lawicel) USB-CAN adapter on a pty;
+- `hil.netns`: a private network namespace for python-can ``udp_multicast``; vcan0 probe;
+- `hil.rigs`: the transports for a daemon in its own process, the daemon process,
+  its sd_notify socket;
+- `hil.harness`: `run_hil`, the checks, the fault matrix (`roughlog hil`);
+- `hil.faults`: ``--faults`` specs and the matrix cases;
+- `hil.timewarp`: the daemon's monotonic clock scaled for ``--speedup``;
+- `hil.receiver`: the daemon's CAN receive path alone (bench/hil.py);
+- `hil.ptypair`: the pseudo-terminal pair.
+"""
