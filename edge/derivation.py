@@ -487,7 +487,12 @@ class SectionDeriver:
         self._in = 0          # global count of samples fed
         self._hw = -math.inf  # high-water position
         self._last_valid = None
-        self._last_bad = -1   # global index of the last missing sample (start counts as one)
+        self._last_bad = -1   # global index ending the last long gap (the start counts as one)
+        self._gap_run = 0     # length of a run of missing samples still open at the chunk end
+        # runs of missing samples up to 50 ms are filled without waiting for G to settle:
+        # measured, a 10 ms gap changes the following sections' levels by < 0.001 dB and a
+        # 100 ms gap by 0.045 dB (docs/derivation.md)
+        self._gap_free = int(0.05 * self.fs)
         self._settle = self.prewhitening.settle_samples
         self._g_next: int | None = None
         self._acc: dict[int, _SectionAccumulator] = {}
@@ -601,18 +606,40 @@ class SectionDeriver:
                 self._last_valid = a[first].copy() if first is not None else np.zeros(self.n_channels)
             filled = np.where(idx[:, None] >= 0, a[np.maximum(idx, 0)], self._last_valid[None, :])
             a = filled
-            last_bad = int(gidx[np.nonzero(~v)[0][-1]])
+            # runs of missing samples; only a run longer than _gap_free samples leaves a
+            # disturbance in G's memory worth waiting for (a short one is a small impulse)
+            inv = (~v).astype(np.int8)
+            edges = np.diff(np.r_[0, inv, 0])
+            starts = np.nonzero(edges == 1)[0]
+            ends = np.nonzero(edges == -1)[0]  # exclusive
+            lengths = ends - starts
+            if starts.size and starts[0] == 0:
+                lengths[0] += self._gap_run
+            long_ends = ends[lengths > self._gap_free]
+            last_bad = int(gidx[long_ends[-1] - 1]) if long_ends.size else None
+            self._gap_run = int(lengths[-1]) if ends.size and ends[-1] == n else 0
+            if self._gap_run > self._gap_free:
+                last_bad = max(last_bad or -1, g0 + n - 1)
         else:
             last_bad = None
+            long_ends = np.zeros(0, dtype=np.intp)
+            self._gap_run = 0
         if np.any(v):
             self._last_valid = a[np.nonzero(v)[0][-1]].copy()
-        # settling after the start and after every missing sample
+        # settling after the start and after every long run of missing samples; the missing
+        # samples themselves are always flagged
         if last_bad is None and self._last_bad + self._settle < g0:
-            flags = np.zeros(n, dtype=np.uint8)  # the common case: nothing missing lately
+            flags = np.zeros(n, dtype=np.uint8)  # the common case: nothing long missing lately
         else:
-            bad_idx = np.where(~v, gidx, -1)
-            bad_idx = np.maximum(np.maximum.accumulate(bad_idx), self._last_bad)
-            flags = np.where(gidx - bad_idx <= self._settle, _F_MISSING, 0).astype(np.uint8)
+            anchor = np.full(n, -1, dtype=np.int64)
+            if long_ends.size:
+                anchor[long_ends - 1] = gidx[long_ends - 1]
+            if self._gap_run > self._gap_free:
+                anchor[n - 1] = g0 + n - 1
+            anchor = np.maximum(np.maximum.accumulate(anchor), self._last_bad)
+            flags = np.where(gidx - anchor <= self._settle, _F_MISSING, 0).astype(np.uint8)
+        if not np.all(v):
+            flags[~v] |= _F_MISSING
         if last_bad is not None:
             self._last_bad = max(self._last_bad, last_bad)
         # positions: NaN -> held (gps-gap), backward jitter held, reversing flagged

@@ -115,19 +115,42 @@ def test_missing_samples_discard_exactly_the_segments_that_hold_them():
     assert secs[1].segments_used == 10 and secs[3].segments_used == 10
 
 
-def test_missing_samples_with_prewhitening_discard_the_settling_too():
+def test_missing_samples_with_prewhitening_discard_the_settling_after_a_long_gap():
+    # a gap longer than 50 ms: every segment overlapping [gap, gap end + settling] goes;
+    # a short gap: only the segments that hold it
     n = int(200 / 10 * FS)
     pos = np.arange(n) * 10 / FS
-    valid = np.ones(n, dtype=bool)
-    k = int(101.0 / 10 * FS)
-    valid[k:k + 5] = False
-    d = SectionDeriver(FS, DerivationConfig(), 1)
-    secs = by_index(d.feed(noise(n), pos, valid=valid) + d.flush())
-    settle_m = d.prewhitening.settle_samples / FS * 10
-    n_missing = sum(s.segments_discarded.get("missing-samples", 0) for s in secs.values() if s.index >= 4)
-    # every segment overlapping [101 m, 101 m + settle] and no other
-    expected = len([g for g in range(40, 100) if 2 * g < 101 + settle_m + 0.01 and 2 * g + 4 > 101])
-    assert n_missing == expected
+    for gap_s, long_gap in ((0.0025, False), (0.2, True)):
+        valid = np.ones(n, dtype=bool)
+        k = int(101.0 / 10 * FS)
+        m = int(gap_s * FS)
+        valid[k:k + m] = False
+        d = SectionDeriver(FS, DerivationConfig(), 1)
+        secs = by_index(d.feed(noise(n), pos, valid=valid) + d.flush())
+        settle_m = d.prewhitening.settle_samples / FS * 10 if long_gap else 0.0
+        end_m = 101 + gap_s * 10
+        n_missing = sum(s.segments_discarded.get("missing-samples", 0) for s in secs.values() if s.index >= 4)
+        expected = len([g for g in range(40, 100) if 2 * g < end_m + settle_m + 0.01 and 2 * g + 4 > 101])
+        assert n_missing == expected, (gap_s, n_missing, expected)
+
+
+def test_short_gap_leaves_the_following_sections_unchanged():
+    # the measurement behind the 50 ms rule: a 10 ms gap, filled by holding the last
+    # value, changes no band of the sections after it by more than 0.01 dB
+    from sim.freqdomain import constant_speed_record, random_profile
+    fs = 10000.0
+    x, r = random_profile(160.0, 0.001, seed=3)
+    rec = constant_speed_record(x, r, 10.0, fs, pad_m=20.0)
+    a = rec.accel_mps2 + 9.81
+    ref = by_index(derive_sections(a, fs, rec.position_m))
+    valid = np.ones(a.size, dtype=bool)
+    k = int(81.0 / 10 * fs)
+    valid[k:k + 100] = False
+    got = by_index(derive_sections(a, fs, rec.position_m, valid=valid))
+    assert got[4].segments_discarded == {"missing-samples": 1} and got[3].segments_discarded == {"missing-samples": 1}
+    for i in (5, 6):
+        assert got[i].segments_used == 10
+        np.testing.assert_allclose(got[i].levels_db, ref[i].levels_db, atol=0.01)
 
 
 def test_gps_gap_and_jump():
