@@ -145,8 +145,9 @@ class CanSource:
         the drain began (frames gather in the kernel socket buffer meanwhile), so
         it wakes about 1 / poll_interval_s times a second instead of once per
         frame; 0 = wake for every frame. Default 10 ms, 0 for slcan (its serial
-        buffer is small and python-can's parsing of it is slow). The receive times then jitter by up to this much,
-        which the timeline's clock fit takes (it uses the least-delayed arrivals).
+        buffer is small and python-can's parsing of it is slow). The receive time given with each frame is the interface's own timestamp
+        (kernel receive time on SocketCAN) mapped onto the monotonic clock, when it
+        is plausible, else the time of the drain.
 
     Use as a context manager, or `start()` / `stop()`. `get_batch()` returns the
     frames received so far.
@@ -301,6 +302,19 @@ class CanSource:
                     got.append((time.monotonic(), m))
             except Exception as exc:  # noqa: BLE001 - handled at the next blocking recv
                 self.last_error = f"recv: {type(exc).__name__}: {exc}"
+            # The interface's own receive timestamp (the kernel's for SocketCAN and
+            # udp_multicast, the sender's for virtual) is when the frame really
+            # arrived; the drain may come up to poll_interval_s later. It is on the
+            # wall clock: mapped onto the monotonic clock through their offset now,
+            # and used only when plausible (a wall-clock step makes it not).
+            wall_minus_mono = time.time() - time.monotonic()
+            mono_now = time.monotonic()
+            for i, (t_drain, m) in enumerate(got):
+                ts = m.timestamp
+                if ts:
+                    t_if = ts - wall_minus_mono
+                    if mono_now - 2.0 <= t_if <= t_drain + 1e-3:
+                        got[i] = (t_if, m)
             good = []
             for item in got:
                 m = item[1]
