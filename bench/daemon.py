@@ -68,6 +68,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--minutes", type=float, default=60.0, help="minutes of run time (default 60)")
     ap.add_argument("--speedup", type=float, default=10.0, help="times faster than real time (default 10)")
+    ap.add_argument("--config", metavar="FILE", help="daemon TOML whose [storage]/[derivation]/... tables apply")
     ap.add_argument("--trace", action="store_true",
                     help="also print the Python allocations that grew most from minute 1 (tracemalloc; slower)")
     ap.add_argument("--data-dir", help="where the daemon writes (default: a temporary directory, removed)")
@@ -108,14 +109,14 @@ def main(argv: list[str] | None = None) -> int:
 
     data_dir = Path(args.data_dir) if args.data_dir else Path(tempfile.mkdtemp(prefix="roughlog-bench-"))
     tram = SimulatedTram(run, args.speedup, loop=True, lap_lines=laps_ns.__getitem__)
-    cfg = simulated_config(scenario, run, data_dir, tram, None)
+    cfg = simulated_config(scenario, run, data_dir, tram, args.config)
     daemon = Daemon(cfg, run_id="bench-line-4ch", speedup=args.speedup, source_label="sim")
     total_s = args.minutes * 60.0
     try:
         if args.trace:
             import tracemalloc
 
-            tracemalloc.start(8)
+            tracemalloc.start(4)
         daemon.start()
         tram.start()
         cpu0 = thread_cpu_s()
@@ -166,7 +167,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"run time {played / 60:.1f} min played in {wall:.0f} s wall ({played / wall:.1f}x real time), "
           f"{status['sections_done']} section records, {adc['frames_in']} CAN frames, "
           f"frames lost {adc['frames_lost']}, ADC queue dropped {adc['queue_dropped']}, "
-          f"raw dropped {status['disk']['raw_dropped']}")
+          f"raw dropped {status['disk']['raw_dropped']}, queue high water: ADC {status['queues']['adc_high_water']}"
+          f" blocks, storage {status['queues']['storage_high_water']} items")
     print("daemon CPU by thread (s): " + ", ".join(f"{n} {v:.1f}" for n, v in sorted(per_thread.items(),
                                                                                       key=lambda x: -x[1])))
     print(f"daemon CPU share at real-time pace: {100 * cpu_daemon / played:.2f} % of one core "
