@@ -22,7 +22,7 @@ Each matrix case pairs one fault with its expected outcome (`expect` in
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 from hil.emulators import AdcClock, AdcFaults, GpsFaults
 

@@ -33,9 +33,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import os
 import shutil
-import signal
 import tempfile
 import time
 from dataclasses import dataclass, field

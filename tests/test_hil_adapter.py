@@ -9,7 +9,6 @@ import sys
 import time
 
 import can
-import pytest
 
 from hil.netns import MULTICAST_GROUP_V4, MULTICAST_PORT, NetNamespace, vcan_status
 from hil.slcan_adapter import SlcanAdapter, encode_frame, open_host_bus
