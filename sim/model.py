@@ -464,21 +464,31 @@ class _Stepper:
 def _csr_matvec_into(a: sp.csr_matrix):
     """y += a @ x into a given y. scipy's public ``a.dot`` spends ~5 us per call in Python
     checks and a fresh result array, a third of a time step here, so the compiled kernel
-    is called directly when this scipy has it (private API; the public path otherwise)."""
+    is called directly when this scipy has it (private API; the public path otherwise).
+    The private kernel is tried once against ``a.dot`` on a test vector: a scipy whose
+    kernel is gone, renamed, has another signature or another result falls back to the
+    public path instead of failing (or silently differing) in the time loop."""
+    n_rows, n_cols = a.shape
+    indptr, indices, data = a.indptr, a.indices, a.data
+
+    def public(x, y):
+        y += a.dot(x)
+
     try:
         from scipy.sparse import _sparsetools
         kernel = _sparsetools.csr_matvec
-    except (ImportError, AttributeError):
-        kernel = None
-    n_rows, n_cols = a.shape
-    indptr, indices, data = a.indptr, a.indices, a.data
-    if kernel is not None:
-        def into(x, y):
+
+        def private(x, y):
             kernel(n_rows, n_cols, indptr, indices, data, x, y)
-    else:
-        def into(x, y):
-            y += a.dot(x)
-    return into
+
+        x_test = np.linspace(-1.0, 1.0, n_cols)
+        y_test = np.ones(n_rows)
+        private(x_test, y_test)
+        if not np.allclose(y_test, 1.0 + a.dot(x_test), rtol=1e-12, atol=1e-12 * (1.0 + float(np.abs(data).sum()))):
+            return public
+    except (ImportError, AttributeError, TypeError, ValueError):
+        return public
+    return private
 
 
 

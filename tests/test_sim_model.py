@@ -164,3 +164,45 @@ def test_result_fields_and_grid(paper_profile):
 def test_bad_input_refused_by_name(paper_profile, call, word):
     with pytest.raises(ParameterError, match=word):
         call(paper_profile)
+
+
+@pytest.mark.parametrize("fake_kernel_name", ["missing", "other_signature", "wrong_result"])
+def test_private_sparse_kernel_falls_back_to_the_public_product(monkeypatch, fake_kernel_name):
+    """The private scipy kernel used in the time loop: a fake one that is gone, takes
+    other arguments or computes something else gives way to the public a.dot."""
+    import types
+
+    import scipy.sparse as sp
+
+    from sim.model import _csr_matvec_into
+
+    # a fake scipy.sparse._sparsetools as sim.model imports it; scipy's own modules keep the real one
+    fake_sparsetools = types.ModuleType("fake_sparsetools")
+    if fake_kernel_name == "other_signature":
+        def fake_kernel(*args):
+            raise TypeError("fake: csr_matvec() takes other arguments")
+        fake_sparsetools.csr_matvec = fake_kernel
+    elif fake_kernel_name == "wrong_result":
+        fake_sparsetools.csr_matvec = lambda nr, nc, ip, ix, d, x, y: y.__iadd__(1.0)
+    monkeypatch.setattr(sp, "_sparsetools", fake_sparsetools)
+    a = sp.random(30, 40, density=0.2, format="csr", random_state=3)
+    x = np.random.default_rng(0).standard_normal(40)
+    y = np.full(30, 2.0)
+    into = _csr_matvec_into(a)
+    into(x, y)
+    np.testing.assert_allclose(y, 2.0 + a @ x, rtol=1e-13, atol=1e-13)
+    assert into.__name__ == "public"
+
+
+def test_private_sparse_kernel_is_used_when_it_agrees():
+    import scipy.sparse as sp
+
+    from sim.model import _csr_matvec_into
+
+    a = sp.random(30, 40, density=0.2, format="csr", random_state=4)
+    x = np.random.default_rng(1).standard_normal(40)
+    y = np.zeros(30)
+    into = _csr_matvec_into(a)
+    into(x, y)
+    np.testing.assert_allclose(y, a @ x, rtol=1e-13, atol=1e-13)
+    assert into.__name__ == "private"
