@@ -235,8 +235,7 @@ class SerialAdcDecoder:
     def _set_config(self, cfg: AdcConfig) -> list[SampleBlock]:
         self.last_config_frame = cfg
         old = self.config
-        if old is not None and (old.n_channels, old.sample_rate_hz, old.scale_mps2_per_count) == (
-                cfg.n_channels, cfg.sample_rate_hz, cfg.scale_mps2_per_count):
+        if cfg.same_format(old):
             return []
         out = self._seq.flush(old.n_channels, self._meta()) if old is not None else []
         if old is not None:

@@ -61,6 +61,12 @@ class AdcConfig:
         """Largest representable acceleration, m/s² (32767 counts)."""
         return 32767.0 * self.scale_mps2_per_count
 
+    def same_format(self, other: "AdcConfig | None") -> bool:
+        """Whether `other` describes samples the same way (channels, rate, scale):
+        a heartbeat that does not change them does not split the sample stream."""
+        return other is not None and (self.n_channels, self.sample_rate_hz, self.scale_mps2_per_count) == (
+            other.n_channels, other.sample_rate_hz, other.scale_mps2_per_count)
+
 
 @dataclass(frozen=True, eq=False)
 class SampleBlock:
