@@ -179,23 +179,30 @@ class Pipeline:
             self.counts["samples"] += pb.block.n_samples
         return out
 
-    def _centre(self, chainage_m: float) -> tuple[float | None, float | None]:
-        """Latitude/longitude where the vehicle was at chainage_m (interpolated), or (None, None)."""
+    def _histories(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """(position_m, utc_s) sorted by position, and the (utc_s, lat, lon) fixes, as
+        arrays; None while there are fewer than two of either."""
+        if len(self._pos_hist) < 2 or len(self._fix_hist) < 2:
+            return None
+        ph = np.array(self._pos_hist)
+        order = np.argsort(ph[:, 0], kind="stable")
+        return ph[order, 0], ph[order, 1], np.array(self._fix_hist)
+
+    def _centre(self, chainage_m: float, hist) -> tuple[float | None, float | None]:
+        """Latitude/longitude where the vehicle was at chainage_m (interpolated), or (None, None).
+
+        `hist`: `self._histories()`, built once for all records of a batch."""
         if self._chainage is not None:
             # on a route: the route's own point (a run over it both ways has no single
             # position -> time mapping to interpolate)
             lat, lon = self._chainage.route.point_at(chainage_m)
             return float(lat), float(lon)
-        if len(self._pos_hist) < 2 or len(self._fix_hist) < 2:
+        if hist is None:
             return None, None
-        ph = np.array(self._pos_hist)
-        p, u = ph[:, 0], ph[:, 1]
-        order = np.argsort(p, kind="stable")
-        p, u = p[order], u[order]
+        p, u, fh = hist
         if not (p[0] <= chainage_m <= p[-1]):
             return None, None
         t = float(np.interp(chainage_m, p, u))
-        fh = np.array(self._fix_hist)
         if not (fh[0, 0] <= t <= fh[-1, 0]):
             return None, None
         return float(np.interp(t, fh[:, 0], fh[:, 1])), float(np.interp(t, fh[:, 0], fh[:, 2]))
@@ -204,6 +211,9 @@ class Pipeline:
         out = []
         origin = self.config.section_origin_m
         ref = "route" if self._chainage is not None else "run"
+        # the histories as arrays once per batch, the centre once per section (not per channel)
+        hist = self._histories() if sections and self._chainage is None else None
+        centres: dict[tuple[float, float], tuple[float | None, float | None]] = {}
         for s in sections:
             # with a route: edge.route_sections.RouteSection (a Section and its pass's direction)
             direction = getattr(s, "direction", None)
@@ -211,7 +221,9 @@ class Pipeline:
             c = self.meta.channel(int(s.channel))
             start = float(s.chainage_start_m) + origin
             end = float(s.chainage_end_m) + origin
-            lat, lon = self._centre(0.5 * (start + end))
+            if (start, end) not in centres:
+                centres[(start, end)] = self._centre(0.5 * (start + end), hist)
+            lat, lon = centres[(start, end)]
             rec = s.record(vehicle_id=self.meta.vehicle_id, sensor_id=self.meta.sensor_id, run_id=self.meta.run_id,
                            axle_box=c.axle_box, rail=c.rail, chainage_ref=ref, direction=direction,
                            lat_deg=lat, lon_deg=lon)
