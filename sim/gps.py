@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from edge.route import Route, ecef_to_geodetic, geodetic_to_ecef
+from edge.route import WGS84_A_M, WGS84_F, Route, ecef_to_geodetic, geodetic_to_ecef
 from sim.scenario import GpsConfig, RouteConfig, ScenarioError
 
 KNOTS_PER_MPS = 3600.0 / 1852.0
@@ -153,8 +153,13 @@ def _course_deg(route: Route, chainage_m: np.ndarray) -> np.ndarray:
 
 
 def _offset_deg(lat_deg: np.ndarray, east_m: np.ndarray, north_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Small east/north offsets [m] to degrees (local radii of curvature of WGS84)."""
-    a, e2 = 6378137.0, 6.69437999014e-3
+    """Small east/north offsets [m] to (Δlat, Δlon) [degrees].
+
+    Δφ = north / M, Δλ = east / (N cos φ), with the WGS84 meridian radius
+    M = a (1 − e²) / (1 − e² sin²φ)^{3/2} and prime-vertical radius
+    N = a / sqrt(1 − e² sin²φ) [m] (the ellipsoid of `edge.route`).
+    """
+    a, e2 = WGS84_A_M, WGS84_F * (2.0 - WGS84_F)
     s = np.sin(np.radians(lat_deg))
     n_radius = a / np.sqrt(1 - e2 * s * s)
     m_radius = a * (1 - e2) / (1 - e2 * s * s) ** 1.5
