@@ -268,18 +268,23 @@ class RouteSectionDeriver:
         return self._mirror_n * self._hop + self._sec_len
 
     def _note_off_route(self, pos: np.ndarray, off: np.ndarray) -> None:
+        """Track the off-route stretches in deriver position u [m]: a stretch starts at
+        the last finite u before the first off-route sample and ends at the next finite u."""
         fin = np.isfinite(pos)
-        # walk the transitions only (a handful per block)
         if off.any() or self._off_since_u is not None:
-            for idx in np.flatnonzero(off | fin):
-                if off[idx] and not fin[idx]:
-                    if self._off_since_u is None:
-                        self._off_since_u = self._last_u if math.isfinite(self._last_u) else -math.inf
-                elif fin[idx]:
-                    if self._off_since_u is not None:
-                        self._off_spans.append((self._off_since_u, float(pos[idx])))
-                        self._off_since_u = None
-                    self._last_u = float(pos[idx])
+            # samples that can change the state: off the route (True) or positioned (False);
+            # unpositioned for another reason (a GPS gap) leaves it as it is. Only the
+            # transitions are walked in Python (a handful per block), not every sample.
+            idx = np.flatnonzero((off & ~fin) | fin)
+            is_off = ~fin[idx]
+            was_off = np.r_[self._off_since_u is not None, is_off[:-1]]
+            for t in np.flatnonzero(is_off != was_off):
+                if is_off[t]:
+                    last_u = float(pos[idx[t - 1]]) if t > 0 else self._last_u
+                    self._off_since_u = last_u if math.isfinite(last_u) else -math.inf
+                else:
+                    self._off_spans.append((self._off_since_u, float(pos[idx[t]])))
+                    self._off_since_u = None
         if fin.any():
             self._last_u = float(pos[np.flatnonzero(fin)[-1]])
         # forget stretches no open section can reach any more
