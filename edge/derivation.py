@@ -469,6 +469,7 @@ class SectionDeriver:
             self._f_top = min(self.prewhitening.top_hz, 0.45 * self.fs)
             self.prewhitening._tables()  # build the response tables now, not in the stream
             self._prev_cells = None
+            self._cell_work = np.zeros((self.n_channels, nc))
             self._q_overlap_half = abs(cfg.segment_overlap - 0.5) < 1e-12 and nc % 2 == 0
         # samples staged before they are processed: about 0.8 s (bounded latency), at most _CHUNK
         self._chunk = int(min(_CHUNK, max(256, 1 << int(math.ceil(math.log2(0.8 * self.fs))))))
@@ -577,7 +578,9 @@ class SectionDeriver:
         if m == 0:
             return []
         u = self._st_u[:m].copy() if self._st_has_u else None
-        return self._ingest(self._st_a[:m].copy(), self._st_p[:m].copy(), self._st_v[:m].copy(), u)
+        # views of the staging buffers: _ingest copies what it keeps (and copies a before
+        # filling missing samples), and the stage is refilled only after it returns
+        return self._ingest(self._st_a[:m], self._st_p[:m], self._st_v[:m], u)
 
     def flush(self) -> list[Section]:
         """End of the run: finish the pre-whitening, emit the sections still open."""
@@ -674,14 +677,16 @@ class SectionDeriver:
         self._in += n
         if self._nw_buf is not None and np.isfinite(pe[-1]):
             self._standstill_noise(a, pe, v & np.isfinite(p))
-        # pre-whiten (aligned output, with latency)
-        y = self._pw.process_cf(a.T)
+        # pre-whiten (aligned output, with latency); one channel-first copy serves both the
+        # filter and the raw buffer (transposed copies are the slow kind)
+        a_cf = np.ascontiguousarray(a.T)
+        y = self._pw.process_cf(a_cf)
         # store metadata for positioned samples (unpositioned samples before any fix are dropped)
         keep = np.isfinite(pe)
         if not np.all(keep):
             # these samples lie before the first position of the run: nothing can contain them
             first = int(np.argmax(keep)) if np.any(keep) else n
-            a, pe, flags, gidx_k = a[first:], pe[first:], flags[first:], gidx[first:]
+            a_cf, pe, flags, gidx_k = a_cf[:, first:], pe[first:], flags[first:], gidx[first:]
             u = None if u is None else u[first:]
             if self._n == 0:
                 self._base = int(gidx_k[0]) if gidx_k.size else self._in
@@ -693,7 +698,7 @@ class SectionDeriver:
             sl = slice(self._n, self._n + m)
             self._pos[sl] = pe
             self._flags[sl] = flags
-            self._raw[:, sl] = a.T
+            self._raw[:, sl] = a_cf
             self._utc[sl] = np.nan if u is None else u
             self._n += m
         self._store_y(y)
@@ -816,19 +821,21 @@ class SectionDeriver:
 
     def _crossing_time(self, x: float, i: int) -> tuple[float, float]:
         """Sample-clock time and UTC at which position x is crossed, between rows i-1 and i."""
+        # Python floats (item) rather than NumPy scalars: the same IEEE arithmetic, less overhead
         pos = self._pos
         if i <= 0:
             j = 0.0
         elif i >= self._n:
             j = float(self._n - 1)
         else:
-            p0, p1 = pos[i - 1], pos[i]
+            p0, p1 = pos.item(i - 1), pos.item(i)
             frac = (x - p0) / (p1 - p0) if p1 > p0 else 1.0
             j = (i - 1) + min(max(frac, 0.0), 1.0)
         jf = int(math.floor(j))
         jc = min(jf + 1, self._n - 1)
-        u = self._utc[jf] + (self._utc[jc] - self._utc[jf]) * (j - jf)
-        return (self._base + j) / self.fs, float(u)
+        uf = self._utc.item(jf)
+        u = uf + (self._utc.item(jc) - uf) * (j - jf)
+        return (self._base + j) / self.fs, u
 
     def _resolve(self, g: int, i0: int, i1: int) -> list[Section]:
         l = self._l
@@ -869,7 +876,7 @@ class SectionDeriver:
             p, r, valid, _v = self._spectra.periodograms(self._y[:, i0:i1])
             noise = self._paper_noise(nseg, valid) if self._noise_available() else None
         raw = self._raw[:, i0:i1]
-        mean = raw.mean(axis=1)
+        mean = np.add.reduce(raw, axis=1) / nseg  # ndarray.mean's arithmetic, without its wrapper
         ms = np.maximum(np.einsum("ij,ij->i", raw, raw) / nseg - mean * mean, 0.0)
         out: list[Section] = []
         for i in sections:
@@ -974,57 +981,78 @@ class SectionDeriver:
         l = self._l
         x0 = g * self._step
         b = min(i1 + 1, self._n)
-        half = self._nc // 2
+        nc = self._nc
+        half = nc // 2
         prev = self._prev_cells
+        cells = self._cell_work  # (C, nc), reused: the window and the FFT work on it
         if prev is not None and prev[0] == g - 1 and self._q_overlap_half:
             # 50 % overlap: the first half of this segment's cells is the second half of the
             # previous segment's (cell means are local integrals): compute only the new half
             xm = x0 + l / 2
             im = int(np.searchsorted(self._pos[:self._n], xm - _EPS_M, "left"))
             a = max(im - 1, 0)
-            c2, e2 = cell_means(self._pos[a:b], self._y[:, a:b], xm, self._dx, self._nc - half,
+            c2, e2 = cell_means(self._pos[a:b], self._y[:, a:b], xm, self._dx, nc - half,
                                 return_edge_index=True)
-            cells = np.concatenate([prev[1], c2], axis=1)
-            edge_t = np.concatenate([prev[2], (e2[1:] + a + self._base) / self.fs])
+            cells[:, :half] = prev[1]
+            cells[:, half:] = c2
+            e2 += a
+            e2 += self._base
+            e2 /= self.fs
+            edge_t = np.concatenate([prev[2], e2[1:]])
+            self._prev_cells = (g, c2, edge_t[half:])  # neither is written to below
         else:
             a = max(i0 - 1, 0)
-            cells, edge_idx = cell_means(self._pos[a:b], self._y[:, a:b], x0, self._dx, self._nc,
+            c_all, edge_idx = cell_means(self._pos[a:b], self._y[:, a:b], x0, self._dx, nc,
                                          return_edge_index=True)
+            cells[:] = c_all
             edge_t = (edge_idx + a + self._base) / self.fs
-        self._prev_cells = (g, cells[:, half:].copy(), edge_t[half:].copy())
-        cells -= cells.mean(axis=1, keepdims=True)
+            self._prev_cells = (g, c_all[:, half:], edge_t[half:])
+        cells -= np.add.reduce(cells, axis=1, keepdims=True) / nc  # the mean, as ndarray.mean
         cells *= self._cell_window
-        spec = sfft.rfft(cells, axis=-1)[:, :self._cell_lines]
-        p = np.zeros((cells.shape[0], self._n_lines))
-        p[:, :self._cell_lines] = (spec.real ** 2 + spec.imag ** 2) * self._cell_scale[:self._cell_lines]
+        cl = self._cell_lines
+        spec = sfft.rfft(cells, axis=-1)[:, :cl]
+        n_ch = cells.shape[0]
+        p = np.zeros((n_ch, self._n_lines))
+        pk = spec.real ** 2
+        pk += spec.imag ** 2
+        np.multiply(pk, self._cell_scale[:cl], out=p[:, :cl])
         v1, va, v2 = kin[0], kin[1], kin[2]
         # the speed over each of 32 stretches of the segment, from the times its cell edges
         # are crossed (the response is averaged over distance with these)
-        te = edge_t[:: self._nc // 32]
-        vp = (l / 32) / np.maximum(np.diff(te), 1e-12)
+        vp = (l / 32) / np.maximum(np.diff(edge_t[:: nc // 32]), 1e-12)
         vp = np.where(np.isfinite(vp) & (vp > 0), vp, va)
-        v_hi = max(float(vp.max()), v1, v2)
-        if vp.max() - vp.min() <= 1e-3 * vp.mean():
+        vp_max, vp_min = float(vp.max()), float(vp.min())
+        v_hi = max(vp_max, v1, v2)
+        if vp_max - vp_min <= 1e-3 * vp.mean():
             vp = vp[:1] * 0 + vp.mean()  # steady speed: one response for the whole segment
         kap = self._kappa
         valid = np.zeros(self._n_lines, dtype=bool)
         f_hi = self._f_top if self.config.max_frequency_hz is None else min(self._f_top, self.config.max_frequency_hz)
         k_hi = min(f_hi / v_hi, 0.25 / self._dx)
-        valid[self._first_line:] = kap[self._first_line:] <= k_hi
-        k = np.nonzero(valid)[0]
-        r = np.zeros_like(p)
-        noise = np.zeros((cells.shape[0], self._n_lines)) if self._noise_available() else None
-        if k.size:
-            f = np.outer(vp, kap[k])                          # (8, lines)
-            gh2, h2 = self.prewhitening.gh_h_magnitude_sq_fast(f)
+        # lines first_line .. k_last are at or below k_hi (kappa is increasing)
+        k_last = int(np.searchsorted(kap, k_hi, "right")) - 1
+        r = np.zeros((n_ch, self._n_lines))
+        want_noise = self._noise_available()
+        noise = np.zeros((n_ch, self._n_lines)) if want_noise else None
+        if k_last >= self._first_line:
+            k = np.arange(self._first_line, k_last + 1)
+            f = np.outer(vp, kap[k])                          # (stretches, lines)
+            if want_noise:
+                gh2, h2 = self.prewhitening.gh_h_magnitude_sq_fast(f)
+            else:
+                gh2, h2 = self.prewhitening.gh_magnitude_sq_fast(f), None
             # where G no longer inverts H (below its corner) its memory mixes stretches of
             # different speed: such lines are not valid
-            ok = gh2.min(axis=0) >= self.config.inverse_min_response
-            valid[k[~ok]] = False
-            gh2, h2, f, k = gh2[:, ok], h2[:, ok], f[:, ok], k[ok]
+            ok = (gh2.min(axis=0) if gh2.shape[0] > 1 else gh2[0]) >= self.config.inverse_min_response
+            if not ok.all():
+                gh2, f, k = gh2[:, ok], f[:, ok], k[ok]
+                if h2 is not None:
+                    h2 = h2[:, ok]
+            valid[k] = True
             s4 = np.sinc(f / self.fs) ** 2
             s4 *= s4
-            resp = np.mean(gh2 * s4, axis=0) * self._sinc2_cell[k]
+            gs = gh2 * s4
+            resp = (np.add.reduce(gs, axis=0) / gs.shape[0]) * self._sinc2_cell[k]  # as np.mean
             r[:, k] = p[:, k] / resp
             if noise is not None:
                 g2 = gh2 / h2

@@ -35,6 +35,11 @@ from scipy import signal
 from edge.params import VehicleTrack
 from edge.receptance import transfer
 
+try:  # the compiled kernel behind scipy.signal.sosfilt (in place on (signals, n), zi (signals, sections, 2))
+    from scipy.signal._sosfilt import _sosfilt as _sosfilt_kernel
+except ImportError:  # pragma: no cover
+    _sosfilt_kernel = None
+
 _TABLE_POINTS = 1 << 17  # fine grid for |G_2 H|^2: fs / 2^17 spacing (0.076 Hz at 10 kHz)
 
 
@@ -84,6 +89,19 @@ class Prewhitening:
         i = j.astype(np.intp)
         w = j - i
         return gh[i] + (gh[i + 1] - gh[i]) * w, h2[i] + (h2[i + 1] - h2[i]) * w
+
+    def gh_magnitude_sq_fast(self, freq_hz):
+        """|G H|^2 alone, as the first value of `gh_h_magnitude_sq_fast` (the same arithmetic)."""
+        gh = self._tables()[0]
+        j = np.clip(np.asarray(freq_hz, dtype=float) * (_TABLE_POINTS / self.sample_rate_hz), 0, gh.size - 1.000001)
+        i = j.astype(np.intp)
+        j -= i
+        g0 = np.take(gh, i)
+        out = np.take(gh, i + 1)
+        out -= g0
+        out *= j
+        out += g0
+        return out
 
     @property
     def is_identity(self) -> bool:
@@ -233,6 +251,7 @@ class StreamingPrewhitener:
         self._nfft = 1 << int(math.ceil(math.log2(max(8 * m, 1.6 * design.sample_rate_hz, 256))))
         self._block = self._nfft - (m - 1)
         self._taps_f = sfft.rfft(design.taps, self._nfft)[None, :]
+        self._sos = np.ascontiguousarray(design.sos, dtype=float)
         self._zi = None
         # FIR input window (channel-first): the last M-1 IIR outputs, then up to `block` new ones
         self._buf = np.zeros((self.n_channels, self._nfft))
@@ -246,8 +265,16 @@ class StreamingPrewhitener:
     def _iir(self, at: np.ndarray) -> np.ndarray:
         if self._zi is None:
             self._a0 = at[:, :1].copy()
-            self._zi = np.zeros((self.design.sos.shape[0], self.n_channels, 2))
-        u, self._zi = signal.sosfilt(self.design.sos, at - self._a0, axis=-1, zi=self._zi)
+            # scipy's kernel keeps its state as (signals, sections, 2)
+            self._zi = np.zeros((self.n_channels, self.design.sos.shape[0], 2))
+        u = at - self._a0  # a fresh C-contiguous (C, n) array, filtered in place
+        if _sosfilt_kernel is not None:
+            # the kernel scipy.signal.sosfilt runs, called directly on our own array: the
+            # same arithmetic without the wrapper's copies of x and zi (about 10 % of G)
+            _sosfilt_kernel(self._sos, u, self._zi)
+        else:  # pragma: no cover - a scipy without the private kernel
+            u, zi = signal.sosfilt(self._sos, u, axis=-1, zi=np.moveaxis(self._zi, 1, 0))
+            self._zi = np.ascontiguousarray(np.moveaxis(zi, 0, 1))
         return u
 
     def _run_fir(self) -> np.ndarray:
@@ -343,23 +370,36 @@ def cell_means(x_m: np.ndarray, y: np.ndarray, x0_m: float, dx_m: float, n_cells
     ndarray (C, n_cells), and with return_edge_index the fractional sample index at
     which each cell edge is crossed (n_cells + 1,).
     """
-    h = np.diff(x_m)
+    # the same arithmetic as the straightforward form, with fewer temporaries (this runs per
+    # segment in inverse mode): np.take for the gathers, maximum/minimum for the clips
+    n = x_m.size
+    h = x_m[1:] - x_m[:-1]
     seg = y[:, 1:] + y[:, :-1]
     seg *= 0.5 * h
-    cum = np.empty((y.shape[0], x_m.size))
+    cum = np.empty((y.shape[0], n))
     cum[:, 0] = 0.0
     np.cumsum(seg, axis=1, out=cum[:, 1:])
-    edges = x0_m + np.arange(n_cells + 1) * dx_m
+    edges = np.arange(n_cells + 1) * dx_m
+    edges += x0_m
     # interval m with x_m <= e < x_{m+1} (h > 0 there); clamp into range
-    m = np.searchsorted(x_m, edges, side="right") - 1
-    np.clip(m, 0, x_m.size - 2, out=m)
-    hm = h[m]
-    t = (edges - x_m[m]) / np.where(hm > 0, hm, 1.0)
-    np.clip(t, 0.0, 1.0, out=t)
-    y0 = y[:, m]
-    dy = y[:, m + 1] - y0
-    ycum = cum[:, m] + hm * t * (y0 + dy * (0.5 * t))
-    means = np.diff(ycum, axis=1) / dx_m
+    m = np.searchsorted(x_m, edges, side="right")
+    m -= 1
+    np.maximum(m, 0, out=m)
+    np.minimum(m, n - 2, out=m)
+    hm = np.take(h, m)
+    t = edges - np.take(x_m, m)
+    t /= np.where(hm > 0, hm, 1.0)
+    np.maximum(t, 0.0, out=t)
+    np.minimum(t, 1.0, out=t)
+    y0 = np.take(y, m, axis=1)
+    dy = np.take(y, m + 1, axis=1)
+    dy -= y0
+    dy *= 0.5 * t
+    dy += y0
+    dy *= hm * t
+    dy += np.take(cum, m, axis=1)
+    means = dy[:, 1:] - dy[:, :-1]
+    means /= dx_m
     if return_edge_index:
         return means, m + t
     return means

@@ -58,6 +58,7 @@ class SegmentSpectra:
         self.pw = prewhitening
         self.max_frequency_hz = max_frequency_hz
         self._cache: OrderedDict[int, tuple] = OrderedDict()
+        self._work: np.ndarray | None = None  # (C, >= N) scratch for the windowed segment
 
     def _for_length(self, n: int):
         hit = self._cache.get(n)
@@ -111,13 +112,20 @@ class SegmentSpectra:
         w, scale, k_max, valid, conv, v = self._for_length(n)
         # the mean is removed before the FFT (as scipy's detrend="constant"): an offset (the
         # leaky integrator turns a sensor offset into a large constant) would otherwise leave
-        # its rounding error on the weak lines
-        yd = y - y.mean(axis=1, keepdims=True)
+        # its rounding error on the weak lines. np.add.reduce / n is ndarray.mean's arithmetic;
+        # the windowed copy goes into a reused work array (this runs once per segment)
+        work = self._work
+        if work is None or work.shape[0] != c or work.shape[1] < n:
+            work = self._work = np.empty((c, max(n, 1024)))
+        yd = work[:, :n]
+        np.subtract(y, np.add.reduce(y, axis=1, keepdims=True) / n, out=yd)
         yd *= w
         spec = sfft.rfft(yd, axis=-1)[:, :k_max]
-        pk = (spec.real ** 2 + spec.imag ** 2) * scale
         p = np.zeros((c, self.n_lines))
-        p[:, :k_max] = pk
+        pk = p[:, :k_max]
+        np.multiply(spec.real, spec.real, out=pk)
+        pk += spec.imag ** 2
+        pk *= scale
         r = np.zeros((c, self.n_lines))
-        r[:, :k_max] = pk * conv  # conv is 0 on the lines that are not valid
+        np.multiply(pk, conv, out=r[:, :k_max])  # conv is 0 on the lines that are not valid
         return p, r, valid, v
