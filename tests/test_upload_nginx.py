@@ -148,8 +148,13 @@ def test_basic_credentials_in_url_are_used_and_never_shown(tmp_path, nginx, capl
     with Outbox(tmp_path / "ob") as ob, caplog.at_level(logging.DEBUG):
         ob.scan([tmp_path / "data"])
         up = Uploader(UploadConfig(base_url=url, **FAST), ob, VEHICLE)
-        up.run_pass()
+        r = up.run_pass()
         blob = caplog.text + json.dumps(up.status())
+    assert r.uploaded == len(files) and r.failed == 0
+    assert nginx.files() == expected_remote(files, VEHICLE, "/nope")
+    # used: every request carried them (nginx's combined log: "addr - remote_user [time] ...")
+    requests = (nginx.prefix / "access.log").read_text().splitlines()
+    assert requests and all(ln.split()[2] == "fleet" for ln in requests), requests
     assert "pa55w0rd" not in blob and "fleet" not in blob
 
 
