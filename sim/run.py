@@ -21,10 +21,9 @@ received `acquisition.latency_s` after its last sample; NMEA lines as sim.gps sa
 
 from __future__ import annotations
 
-import csv
 import math
 import os
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass
 from typing import Callable, Iterator
 
 import numpy as np

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from edge import rawlog
-from edge.commands.compare import compare_records, truth_levels_db
+from edge.commands.compare import truth_levels_db
 from edge.commands.replay import replay_files
 from edge.pipeline import PipelineConfig
 from sim.run import read_truth_csv, simulate_scenario, write_scenario

@@ -20,7 +20,7 @@ import logging
 import sys
 import threading
 import tomllib
-from dataclasses import asdict, fields, replace
+from dataclasses import fields
 from pathlib import Path
 
 
