@@ -1,8 +1,10 @@
 """Benchmark of the derivation: 4 channels at 10 kHz fed in 100 ms blocks on one core.
 
-Prints samples per second (channel-samples), the real-time factor and the peak of the
-derivation's own allocations (tracemalloc, in a separate short pass so the timing is
-not slowed by tracing). Run: python bench/derive.py [--seconds S]
+Prints samples per second (channel-samples) and the real-time factor per mode (CPU time
+of this process), the cost ratio inverse / paper measured in the same run, whether each
+mode meets the goal (>= 500x), and the peak of the derivation's own allocations
+(tracemalloc, in a separate short pass so the timing is not slowed by tracing).
+Run: python bench/derive.py [--seconds S]
 """
 
 from __future__ import annotations
@@ -21,6 +23,9 @@ sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != _HERE]
 import numpy as np
 
 from edge.derivation import DerivationConfig, SectionDeriver
+
+
+GOAL_RTF = 500.0  # issue 2 / issue 9: real-time factor for 4 channels at 10 kHz on one core
 
 
 def _blocks(seconds: float, fs: float, n_ch: int, speed_mps: float, block_s: float, seed: int = 0):
@@ -188,8 +193,11 @@ def main() -> int:
         print(f"derive [{name}]: {args.seconds:.0f} s of {n_ch} ch x {fs:.0f} Hz at {args.speed:g} m/s in "
               f"{cpu:.2f} s CPU: {samples / cpu:,.0f} samples/s, real-time factor {args.seconds / cpu:,.0f}x, "
               f"{n_sec} section records")
-    print(f"derive cost ratio inverse / paper (pre-whitened): "
-          f"{cpus['inverse'] / cpus['paper, pre-whitened (default)']:.2f}")
+    paper_cpu, inverse_cpu = cpus["paper, pre-whitened (default)"], cpus["inverse"]
+    print(f"derive cost ratio inverse / paper (pre-whitened): {inverse_cpu / paper_cpu:.2f}")
+    rtf = {"paper (pre-whitened)": args.seconds / paper_cpu, "inverse": args.seconds / inverse_cpu}
+    verdict = ", ".join(f"{name} {x:,.0f}x {'meets' if x >= GOAL_RTF else 'MISSES'}" for name, x in rtf.items())
+    print(f"derive goal: >= {GOAL_RTF:.0f}x real time for 4 ch x 10 kHz on one core: {verdict}")
     _, _, peak_short = run(10.0, fs, n_ch, args.speed, DerivationConfig(), trace=True)
     _, _, peak_long = run(60.0, fs, n_ch, args.speed, DerivationConfig(), trace=True)
     print(f"derive peak memory (tracemalloc, own allocations): {peak_short / 1e6:.2f} MB for 10 s, "

@@ -917,7 +917,13 @@ class SectionDeriver:
     def _standstill_noise(self, a: np.ndarray, pe: np.ndarray, v: np.ndarray) -> None:
         """Feed the standstill noise estimator: runs of valid samples without movement."""
         n = a.shape[0]
-        still = v & np.r_[True, np.diff(pe) <= 1e-4]
+        steps = np.diff(pe)
+        if n >= 2 and steps.min() > 1e-4:
+            # moving throughout (the common case): no run of still samples survives the
+            # chunk, so the loop below would end with an empty window; skip it
+            self._nw_fill = 0
+            return
+        still = v & np.r_[True, steps <= 1e-4]
         if self._nw_fill and (not still[0] or abs(pe[0] - self._nw_pos) > 1e-3):
             self._nw_fill = 0
         i = 0
