@@ -56,7 +56,7 @@ import time
 import urllib.parse
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any, Callable, Iterable
 
 from edge.params import ParameterError
 
@@ -358,20 +358,29 @@ def _utc_iso(t: float | None) -> str | None:
     return _dt.datetime.fromtimestamp(t, _dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
 
 
-def file_sha256(path: str | os.PathLike, chunk_bytes: int = _CHUNK_BYTES) -> tuple[str, int]:
-    """(hex SHA-256, size in bytes) of a file, read through one fixed buffer."""
+def _sha256_stream(readinto: Callable[[bytearray], int | None], chunk_bytes: int,
+                   account: Callable[[int], None] | None = None) -> tuple[str, int]:
+    """(hex SHA-256, bytes read) of a stream read through one fixed buffer of
+    `chunk_bytes` (fixed memory whatever the size); `account(n)` after each read."""
     h = hashlib.sha256()
     buf = bytearray(chunk_bytes)
     view = memoryview(buf)
     size = 0
-    with open(path, "rb", buffering=0) as f:
-        while True:
-            n = f.readinto(buf)
-            if not n:
-                break
-            h.update(view[:n])
-            size += n
+    while True:
+        n = readinto(buf)
+        if not n:
+            break
+        h.update(view[:n])
+        size += n
+        if account is not None:
+            account(n)
     return h.hexdigest(), size
+
+
+def file_sha256(path: str | os.PathLike, chunk_bytes: int = _CHUNK_BYTES) -> tuple[str, int]:
+    """(hex SHA-256, size in bytes) of a file, read through one fixed buffer."""
+    with open(path, "rb", buffering=0) as f:
+        return _sha256_stream(f.readinto, chunk_bytes)
 
 
 def file_kind(name: str) -> str | None:
@@ -979,21 +988,11 @@ class Uploader:
             if resp.status != 200:
                 resp.read()
                 _raise_for_status("GET (verify)", where, resp.status, resp.reason)
-            h = hashlib.sha256()
             throttle = _Throttle(self.config.bandwidth_bytes_per_s, stop)
-            buf = bytearray(_chunk_for(self.config.bandwidth_bytes_per_s))
-            view = memoryview(buf)
-            got = 0
-            while True:
-                n = resp.readinto(buf)
-                if not n:
-                    break
-                h.update(view[:n])
-                got += n
-                throttle.account(n)
+            server_hash, got = _sha256_stream(resp.readinto, _chunk_for(self.config.bandwidth_bytes_per_s),
+                                              throttle.account)
             if got != e.size:
                 raise FileRejected(f"verify {where}: read back {got} bytes, sent {e.size}")
-            server_hash = h.hexdigest()
         if server_hash != e.sha256:
             raise HashMismatch(f"verify {where}: SHA-256 on the server {server_hash[:16]}... differs from "
                                f"the file's {e.sha256[:16]}...; will send it again")
