@@ -309,4 +309,6 @@ def test_gzipped_summaries_are_read(tmp_path, random_records):
         f.write(plain.read_text())
     a = aggregate_files([plain], progress=False)
     b = aggregate_files([gz], progress=False)
+    # both empty would be equal too: the plain file must aggregate to sections and RMS rows
+    assert {r["kind"] for r in a} == {"section", "rms"}
     assert a == b
