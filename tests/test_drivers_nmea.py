@@ -307,3 +307,26 @@ def test_nmea_command_on_a_live_pty(capsys):
     lines = [json.loads(l) for l in capsys.readouterr().out.splitlines()]
     assert rc == 0 and len(lines) - 1 == 25 and lines[-1]["summary"]["valid_fixes"] == 25
     assert lines[0]["speed_mps"] == pytest.approx(round(0.69 * KNOT_MPS, 3))
+
+
+def test_nmea_command_stops_after_count_fixes_file_and_live_pty(capsys):
+    from edge.cli import main
+    assert main(["nmea", str(CAPTURES / "bu353s4.log"), "--json", "--count", "3"]) == 0
+    assert len(capsys.readouterr().out.splitlines()) - 1 == 3
+    master, slave, path = _pty()
+    data = _receiver_bytes(CAPTURES / "bu353s4.log")
+
+    def feed():
+        time.sleep(0.3)
+        os.write(master, data)   # all at once: the end-of-stream flush has fixes left to give
+
+    th = threading.Thread(target=feed)
+    th.start()
+    try:
+        rc = main(["nmea", path, "--duration", "1.5", "--json", "--count", "3"])
+    finally:
+        th.join()
+        os.close(master)
+        os.close(slave)
+    lines = capsys.readouterr().out.splitlines()
+    assert rc == 0 and len(lines) - 1 == 3, lines

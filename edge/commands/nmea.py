@@ -77,16 +77,17 @@ def run(args: argparse.Namespace) -> int:
     n_valid = 0
 
     def emit(fixes) -> bool:
+        """Print fixes up to --count in all; False once it is reached (so the
+        end-of-stream flush after a live source's loop prints no more)."""
         nonlocal n_fix, n_valid
         for f in fixes:
-            n_fix += 1
-            n_valid += int(f.valid)
-            if args.valid_only and not f.valid:
-                continue
-            out.write((json.dumps(_fix_dict(f)) if args.json else _fix_line(f)) + "\n")
             if args.count is not None and n_fix >= args.count:
                 return False
-        return True
+            n_fix += 1
+            n_valid += int(f.valid)
+            if not (args.valid_only and not f.valid):
+                out.write((json.dumps(_fix_dict(f)) if args.json else _fix_line(f)) + "\n")
+        return args.count is None or n_fix < args.count
 
     src = args.source
     try:
