@@ -101,7 +101,6 @@ def run(args: argparse.Namespace) -> int:
     t_end = None if args.duration is None else t0 + args.duration
     next_report = t0 + args.interval
     last_effective = math.nan
-    ok_any = False
     (source or serial_reader).start()
     out = sys.stdout
     if not args.json:
@@ -134,7 +133,6 @@ def run(args: argparse.Namespace) -> int:
             if now >= next_report:
                 dt = now - win_t0
                 last_effective = win.n_valid / dt if dt > 0 else math.nan
-                ok_any = ok_any or totals.n_valid > 0
                 _report(out, args, decoder, counters, source or serial_reader.reader, clock, totals,
                         last_effective, min_rate, now - t0)
                 win = _Totals()
