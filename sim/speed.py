@@ -178,6 +178,13 @@ class SpeedTable:
         return bool(np.all(self._v == self._v[0]))
 
     def state(self, t_s):
+        """(s_m, v_mps, a_mps2) at times t_s [s], vectorised; τ = t − t_i in knot interval i.
+
+        Time table: a_i = (v_{i+1} − v_i) / (t_{i+1} − t_i) [m/s²], v = v_i + a_i τ,
+        s = s_i + v_i τ + a_i τ²/2. Distance table: g_i = (v_{i+1} − v_i) / (s_{i+1} − s_i)
+        [1/s], so dv/dt = g v: v = v_i e^{g τ}, s = s_i + v_i (e^{g τ} − 1)/g, a = g v.
+        Past the last knot the last speed is held (a = 0).
+        """
         t = np.asarray(t_s, dtype=float)
         tk, sk, vk = self._t, self._s, self._v
         i = np.clip(np.searchsorted(tk, t, side="right") - 1, 0, len(tk) - 1)
@@ -200,6 +207,13 @@ class SpeedTable:
         return s, v, acc
 
     def time_to_distance(self, s_m):
+        """Time [s] at which distance s_m [m] is reached: the inverse of `state`.
+
+        With Δs = s − s_i in knot interval i: time table τ = 2 Δs / (v_i + √(v_i² + 2 a_i Δs))
+        (the root of s_i + v_i τ + a_i τ²/2 = s, in the form without cancellation);
+        distance table τ = ln(1 + g_i Δs / v_i) / g_i (Δs / v_i for g_i = 0).
+        Raises ValueError for a distance a table ending at standstill never reaches.
+        """
         s = _distance_arg(s_m)
         tk, sk, vk = self._t, self._s, self._v
         if vk[-1] == 0 and np.any(s > sk[-1]):
