@@ -170,6 +170,13 @@ class ClockFit:
         return np.array([p[1] for p in pts], np.int64), np.array([p[2] for p in pts])
 
     def _fit(self) -> None:
+        """Refit t = a + b (c − c_ref) [s] (b = 1 / rate, s per count) to the envelope points.
+
+        Least squares, three passes, each dropping the points more than
+        3 · 1.4826 · MAD (≥ 10 µs) above the median residual (late arrivals; the
+        envelope is the earliest). Under 3 points or 2 bins of counter span: the
+        nominal slope through the least delayed point.
+        """
         if not self._dirty:
             return
         self._dirty = False
@@ -493,6 +500,15 @@ class Timeline:
         return (max(self._offsets) + self.config.gps_latency_s) if self._offsets else math.nan
 
     def _positions(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """Position [m], speed [m/s] and off-route mask at monotonic times t [s].
+
+        Between the fixes a, b bracketing a sample (t_a ≤ t < t_b, Δt = t_b − t_a ≤
+        max_fix_gap_s, τ = t − t_a): with both speeds known, constant acceleration,
+        s = s_a + v_a τ + (v_b − v_a) τ² / (2 Δt), v = v_a + (v_b − v_a) τ / Δt;
+        otherwise linear in time. With a `chainage_fn` the same fraction of the way
+        is taken between the fixes' chainages, c = c_a + (c_b − c_a)(s − s_a)/(s_b − s_a).
+        NaN outside any such bracket; the speed is |v| (the sign is in the position).
+        """
         n = t.size
         pos = np.full(n, np.nan)
         spd = np.full(n, np.nan)
