@@ -172,8 +172,8 @@ class ClockFit:
     def _fit(self) -> None:
         """Refit t = a + b (c − c_ref) [s] (b = 1 / rate, s per count) to the envelope points.
 
-        Least squares, three passes, each dropping the points more than
-        3 · 1.4826 · MAD (≥ 10 µs) above the median residual (late arrivals; the
+        Least squares, up to three passes, each dropping the points more than
+        3 · max(1.4826 · MAD, 10 µs) above the median residual (late arrivals; the
         envelope is the earliest). Under 3 points or 2 bins of counter span: the
         nominal slope through the least delayed point.
         """
