@@ -141,9 +141,13 @@ class AdcInput:
         self.timescale = timescale
         n_channels = max(c.id for c in config.channels) + 1
         scale = next((c.scale_mps2_per_count for c in config.channels if c.scale_mps2_per_count), None)
+        # What the configuration says the ADC is. The decoder is given it only when the
+        # scale is configured too: otherwise it waits for the ADC's own configuration frame
+        # (its heartbeat) rather than decode counts with a guessed scale.
         expected = WireAdcConfig(adc_id=a.adc_id, sample_rate_hz=a.sample_rate_hz, n_channels=n_channels,
-                                 scale_mps2_per_count=scale or 9.80665 * 50.0 / 32768.0)
+                                 scale_mps2_per_count=scale or 1.0)
         self.expected = expected
+        decoder_config = expected if scale else None
         self.description: str
         if a.kind == "can":
             from drivers.can_adc import AdcDecoder
@@ -156,14 +160,14 @@ class AdcInput:
             bus_config = BusConfig(a.can.interface, a.can.channel, options)
             self.description = bus_config.describe()
             self.source = CanSource(bus_config, capacity_frames=65536, bus=bus)
-            self.decoder = AdcDecoder(a.adc_id, expected)
+            self.decoder = AdcDecoder(a.adc_id, decoder_config)
             self.counters = self.decoder.counters
             self.source.start()
         else:
             from drivers.serial_adc import SerialAdcReader
 
             self.description = f"serial:{a.serial.port}@{a.serial.baud}"
-            self.source = SerialAdcReader(a.serial.port, a.serial.baud, a.adc_id, expected)
+            self.source = SerialAdcReader(a.serial.port, a.serial.baud, a.adc_id, decoder_config)
             self.decoder = self.source.decoder
             self.counters = self.source.counters
             self.source.start()
@@ -293,6 +297,8 @@ class Daemon:
         self.records_duplicate = 0
         self.records_pending: collections.deque = collections.deque(maxlen=100000)
         self.records_lost = 0
+        self._raw_key: tuple | None = None
+        self._raw_early: collections.deque = collections.deque(maxlen=4096)
         self._scale_override = next((c.scale_mps2_per_count for c in config.channels
                                      if c.scale_mps2_per_count is not None), None)
         self._rate_hist: collections.deque = collections.deque(maxlen=512)  # > 10 s of blocks
@@ -651,10 +657,28 @@ class Daemon:
         if not self.quota.state.raw_recording:
             self.raw_skipped_full += 1
             return
-        w = self.raw.writer()
         if kind == "block":
-            w.write_sample_block(item[1], item[2])
-        elif kind == "nmea":
+            b = item[1]
+            key = (float(b.sample_rate_hz), int(b.n_channels), float(b.scale_mps2_per_count))
+            if key != self._raw_key:
+                # the file's metadata says what the ADC says (its configuration frame):
+                # a change starts a new file
+                first = self._raw_key is None
+                self._raw_key = key
+                self.raw.metadata = self._raw_metadata(b)
+                if self.raw.path is not None:
+                    self.raw.rotate()
+                if first:  # what came before the ADC's first block goes into the first file
+                    while self._raw_early:
+                        self._store(self._raw_early.popleft())
+            self.raw.writer().write_sample_block(b, item[2])
+            return
+        if self._raw_key is None:
+            # no file before the ADC has said what it is (rate, channels, scale)
+            self._raw_early.append(item)
+            return
+        w = self.raw.writer()
+        if kind == "nmea":
             w.write_nmea(item[2], int(item[1] * 1e9), item[3], source=self.config.gps.port)
         elif kind == "fix":
             f = item[1]
@@ -670,7 +694,7 @@ class Daemon:
                 self.records_written += 1
             else:
                 self.records_duplicate += 1
-            if self.raw is not None and self.quota.state.raw_recording:
+            if self.raw is not None and self.quota.state.raw_recording and self._raw_key is not None:
                 self.raw.writer().write_summary(rec, time.time_ns())
         except OSError as exc:
             # disk full or failing: keep the record (bounded) and retry, never drop it silently

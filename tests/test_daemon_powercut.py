@@ -120,9 +120,18 @@ def powercut_run(tmp_path: Path, scenario_text: str | None, n_kills: int, seed: 
     assert len(keys) == len(set(keys))
     assert len({r["run_id"] for r in records}) >= 2
     spans = sorted((_utc(r["time_start_utc"]), _utc(r["time_end_utc"])) for r in records if r["time_start_utc"])
-    hop_s = 20.0 / max(1.0, max(r["speed_mean_mps"] or 0 for r in records))
-    for (a0, a1), (b0, b1) in zip(spans, spans[1:]):
-        assert b0 - a0 > 0.5 * hop_s, f"two records over the same stretch: {(a0, a1)} and {(b0, b1)}"
+    v_max = max(1.0, max(r["speed_mean_mps"] or 0 for r in records))
+    hop_s = 20.0 / v_max
+    # within a run each section index is there once (the keys above); across runs (a restart)
+    # no two records may cover the same time beyond the sections' designed 2 m overlap
+    lives = {}
+    for r in records:
+        if r["time_start_utc"]:
+            a0, a1 = _utc(r["time_start_utc"]), _utc(r["time_end_utc"])
+            lives[r["run_id"]] = (min(a0, lives.get(r["run_id"], (a0, a1))[0]), max(a1, lives.get(r["run_id"], (a0, a1))[1]))
+    ordered = sorted(lives.values())
+    for (a0, a1), (b0, b1) in zip(ordered, ordered[1:]):
+        assert b0 >= a1 - 2.0 / v_max - 0.05, f"two daemon lives reported the same stretch: {(a0, a1)} and {(b0, b1)}"
     # 4. nothing missing but what was in flight at a kill: every hole contains a kill
     start_utc = sim.start_utc_ns / 1e9
     kills_utc = [start_utc + k for k in kills_run_s]
