@@ -33,10 +33,14 @@ def _blocks(seconds: float, fs: float, n_ch: int, speed_mps: float, block_s: flo
     n_block = int(round(block_s * fs))
     base = rng.standard_normal((n_block * 8, n_ch))  # reused: the cost is the derivation's, not the generator's
     n_blocks = int(round(seconds / block_s))
+    # positions: one add per block into a reused array (the generator's own cost is kept
+    # out of the timing as far as it can be; the deriver copies what it keeps)
+    step = np.arange(n_block) * (speed_mps / fs)
+    pos = np.empty(n_block)
     for b in range(n_blocks):
         k = b % 8
         a = base[k * n_block:(k + 1) * n_block]
-        pos = (b * n_block + np.arange(n_block)) * (speed_mps / fs)
+        np.add(step, b * n_block * (speed_mps / fs), out=pos)
         yield a, pos
 
 
