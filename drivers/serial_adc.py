@@ -151,18 +151,13 @@ class SerialAdcDecoder:
                     pos = nbuf
                 break
             (blen,) = _LEN.unpack_from(buf, pos + 2)
-            if blen < HEADER_LEN or blen > MAX_BODY:
-                c.frames_in += 1
-                c.bad_length += 1
-                c.resyncs += 1
-                c.bytes_discarded += 1
-                pos += 1
-                continue
             end = pos + 4 + blen + 4
-            if end > nbuf:
+            bad_length = blen < HEADER_LEN or blen > MAX_BODY
+            if not bad_length and end > nbuf:
                 if not final:
                     break  # torn so far: wait for the rest
-                # end of stream: a torn frame; look for frames inside it
+                bad_length = True  # end of stream: a torn frame; look for frames inside it
+            if bad_length:
                 c.frames_in += 1
                 c.bad_length += 1
                 c.resyncs += 1
