@@ -56,7 +56,6 @@ import pynmea2
 from .serial_io import SerialReader
 
 TALKERS = frozenset({"GP", "GN", "GL", "GA", "BD", "GB", "QZ", "GI", "GQ"})
-POSITION_TYPES = frozenset({"RMC", "GGA", "GNS"})
 KNOT_MPS = 1852.0 / 3600.0
 _VALID_MODES = frozenset("ADFRP")
 _INVALID_RMC_MODES = frozenset("NEMSV")

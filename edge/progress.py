@@ -91,7 +91,6 @@ class Progress:
         self.count: float = 0
         self._start_s = clock()
         self._last_draw_s: float | None = None
-        self._drawn = False
         self._closed = False
 
     # -- public -----------------------------------------------------------------
@@ -162,7 +161,6 @@ class Progress:
             # so a shorter line leaves no remnants of a longer one.
             self.stream.write("\r" + line + "\x1b[K" + ("\n" if final else ""))
             self.stream.flush()
-            self._drawn = True
         except (OSError, ValueError):
             # The terminal went away (closed, hung up): keep working, stop drawing.
             self.enabled = False
