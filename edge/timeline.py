@@ -417,11 +417,12 @@ class Timeline:
             except (ValueError, ArithmeticError):
                 ch = math.nan
         if self._fx:
-            t0, s0, v0, _, la0, lo0 = self._fx[-1]
+            prev = self._fx[-1]
+            t0, s0, v0, _, la0, lo0 = prev
             dt = t - t0
             geo = float(haversine_m(la0, lo0, fix.lat_deg, fix.lon_deg))
+            ds = self._increment(prev, t, v, fix.lat_deg, fix.lon_deg, geo_m=geo)
             if dt <= self.config.max_fix_gap_s and math.isfinite(v0) and math.isfinite(v):
-                ds = 0.5 * (v0 + v) * dt
                 self._check_speed_m += abs(ds)
                 self._check_geo_m += geo
                 self._check_t_s += dt
@@ -434,7 +435,6 @@ class Timeline:
                 if dt > self.config.max_fix_gap_s:
                     self.counts["fix_gaps"] += 1
                 self._check_speed_m = self._check_geo_m = self._check_t_s = 0.0
-                ds = self._direction * geo
             s = s0 + ds
         else:
             s = 0.0
@@ -486,13 +486,21 @@ class Timeline:
             fx[i] = (t, fx[i - 1][1] + self._increment(fx[i - 1], t, v, la, lo), v, ch, la, lo)
         self._fx_arr = None
 
-    def _increment(self, prev, t: float, v: float, lat: float, lon: float) -> float:
-        """Signed distance from fix `prev` to a fix (t, v, lat, lon), m."""
+    def _increment(self, prev, t: float, v: float, lat: float, lon: float, geo_m: float | None = None) -> float:
+        """Signed distance from fix `prev` to a fix (t [s], v [m/s], lat, lon [deg]), m.
+
+        Trapezoidal integral of the signed speeds, ½ (v_prev + v) Δt, when both are
+        known and Δt ≤ max_fix_gap_s; otherwise the great-circle distance (`geo_m`
+        if the caller has it) with the current direction's sign. One rule for a new
+        fix and for re-signing fixes after a reversal.
+        """
         t0, _, v0, _, la0, lo0 = prev
         dt = t - t0
         if dt <= self.config.max_fix_gap_s and math.isfinite(v0) and math.isfinite(v):
             return 0.5 * (v0 + v) * dt
-        return self._direction * float(haversine_m(la0, lo0, lat, lon))
+        if geo_m is None:
+            geo_m = float(haversine_m(la0, lo0, lat, lon))
+        return self._direction * geo_m
 
     # ------------------------------------------------------------------ output
     def _utc_offset(self) -> float:
