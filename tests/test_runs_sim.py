@@ -172,3 +172,13 @@ def test_replay_continues_a_rotated_series(tmp_path):
         assert a["segments_used"] == b["segments_used"]
         np.testing.assert_allclose(np.array(a["levels_db"], dtype=float), np.array(b["levels_db"], dtype=float),
                                    rtol=0, atol=1e-9)
+
+
+def test_sim_to_an_unwritable_place_is_said_not_a_traceback(tmp_path, capsys):
+    from edge.cli import main
+
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a directory\n")
+    assert main(["sim", "--out", str(blocker / "run"), "--no-progress"]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("roughlog sim: cannot write") and "a-file" in err and "Traceback" not in err

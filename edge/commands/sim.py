@@ -5,7 +5,7 @@ Writes DIR/raw.mcap (raw MCAP format 1, docs/formats/raw-mcap.md), DIR/truth.csv
 of the run) and DIR/route.geojson (the route the GPS fixes lie on). SCENARIO is a
 TOML file or a built-in name (docs/scenario.md); none = the paper's scenario.
 
-Exit status: 0 done, 2 bad scenario.
+Exit status: 0 done, 1 the output cannot be written, 2 bad scenario.
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "  roughlog sim --out run1                    # the paper's 30.5 m at 10 m/s\n"
         "  roughlog sim paper-accel --out run2\n"
         "  roughlog sim my-scenario.toml --out run3 --json\n"
-        "exit status: 0 done, 2 bad scenario")
+        "exit status: 0 done, 1 the output cannot be written, 2 bad scenario")
     parser.add_argument("scenario", nargs="?", default=None, metavar="SCENARIO",
                         help="scenario TOML file or built-in name (default: paper)")
     parser.add_argument("--out", required=True, metavar="DIR", help="output directory (created if needed)")
@@ -50,6 +50,10 @@ def run(args: argparse.Namespace) -> int:
     except ScenarioError as exc:
         print(f"roughlog sim: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:  # --out not writable, disk full: said, not a traceback
+        print(f"roughlog sim: cannot write {args.out}: {exc.strerror or exc}"
+              + (f" ({exc.filename})" if exc.filename else ""), file=sys.stderr)
+        return 1
     report = {"scenario": scenario.run.name, **report}
     if args.json:
         print(json.dumps(report, indent=2))
