@@ -182,3 +182,14 @@ def test_sim_to_an_unwritable_place_is_said_not_a_traceback(tmp_path, capsys):
     assert main(["sim", "--out", str(blocker / "run"), "--no-progress"]) == 1
     err = capsys.readouterr().err
     assert err.startswith("roughlog sim: cannot write") and "a-file" in err and "Traceback" not in err
+
+
+def test_replay_to_an_unwritable_place_is_said_not_a_traceback(tmp_path, capsys):
+    from edge.cli import main
+
+    write_scenario(load_scenario("paper"), tmp_path / "run")
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a directory\n")
+    assert main(["replay", str(tmp_path / "run" / "raw.mcap"), "--out", str(blocker / "out"), "--no-progress"]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("roughlog replay: cannot write") and "Traceback" not in err

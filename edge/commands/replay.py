@@ -14,7 +14,7 @@ key, TOML value, e.g. `--set prewhiten=false --set v_min_mps=3.0`), or
 `--config FILE` with a `[derivation]` table. `--section-origin-m X` lays the
 section grid from chainage X.
 
-Exit status: 0 done, 1 a file could not be read at all, 2 bad options.
+Exit status: 0 done, 1 a file could not be read at all or the output not written, 2 bad options.
 """
 
 from __future__ import annotations
@@ -35,7 +35,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "  roughlog replay run1/raw.mcap --out run1\n"
         "  roughlog replay /var/lib/roughlog/raw/*.mcap --out /tmp/replayed --route line4.geojson\n"
         "  roughlog replay run1/raw.mcap --out run1 --set prewhiten=false --section-origin-m 5\n"
-        "exit status: 0 done, 1 a file could not be read, 2 bad options")
+        "exit status: 0 done, 1 a file could not be read or the output not written, 2 bad options")
     parser.add_argument("raw", nargs="+", metavar="RAW.mcap", help="raw recordings, in order")
     parser.add_argument("--out", required=True, metavar="DIR", help="output directory (DIR/summaries.jsonl)")
     parser.add_argument("--config", metavar="FILE", help="TOML file whose [derivation] table sets the derivation")
@@ -148,11 +148,15 @@ def run(args: argparse.Namespace) -> int:
         if not os.path.isfile(p):
             print(f"roughlog replay: {p}: no such file", file=sys.stderr)
             return 1
-    os.makedirs(args.out, exist_ok=True)
     out_path = os.path.join(args.out, "summaries.jsonl")
     report = ReplayReport()
     total = sum(os.path.getsize(p) for p in args.raw)
     tmp = out_path + ".part"
+    try:
+        os.makedirs(args.out, exist_ok=True)
+    except OSError as exc:  # --out under a file, read-only: said, not a traceback
+        print(f"roughlog replay: cannot write {args.out}: {exc.strerror or exc}", file=sys.stderr)
+        return 1
     try:
         with Progress(total=total, label="replay", unit="B", enabled=False if args.no_progress else None) as bar, \
                 open(tmp, "w", encoding="utf-8") as f:
