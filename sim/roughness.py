@@ -219,6 +219,8 @@ def _random_part(length_m: float, n: int, lam_min: float, lam_max: float, levels
     n_lines = n // 2 + 1
     lo, hi = bands.band_edges(centres)
     j_max = min(n_lines - 1, int(math.ceil(hi.max() / dk)) + 1)
+    if j_max >= n_lines - 1:
+        raise ValueError("spacing too coarse: the band range reaches the grid's Nyquist wavenumber")
     w = bands.band_weights(j_max + 1, dk, centres)  # (bands, lines)
     width = hi - lo
     # start from each line's width-weighted band density, then rescale per band
@@ -239,12 +241,12 @@ def _random_part(length_m: float, n: int, lam_min: float, lam_max: float, levels
     spec = np.zeros(n_lines, dtype=complex)
     # x(n) = sum_j amp_j cos(2 pi j n / N + phi_j)  <=>  X_j = N amp_j e^{i phi_j} / 2 (irfft convention)
     spec[: j_max + 1] = 0.5 * n * amp * np.exp(1j * phase)
-    if j_max >= n_lines - 1:
-        raise ValueError("spacing too coarse: the band range reaches the grid's Nyquist wavenumber")
     return np.fft.irfft(spec, n)
 
 
 def _taper(x_m: np.ndarray, length_m: float, taper_m: float) -> np.ndarray:
+    """Raised-cosine taper (dimensionless, 0..1) over `taper_m` [m] at both ends of [0, length_m]:
+    w = ¼ (1 − cos π r)(1 − cos π f), r = clip(x / taper, 0, 1), f = clip((L − x) / taper, 0, 1)."""
     if taper_m == 0:
         return np.ones_like(x_m)
     rise = np.clip(x_m / taper_m, 0.0, 1.0)
