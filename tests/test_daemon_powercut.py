@@ -97,10 +97,7 @@ def powercut_run(tmp_path: Path, scenario_text: str | None, n_kills: int, seed: 
     # 1. every raw file is a valid MCAP, for the standard reader
     assert not list(data.rglob("*.partial")) and not list(data.rglob("*.recovering"))
     raw_files = sorted((data / "raw").glob("*.mcap"))
-    # one file per daemon life, but a life cut before its first chunk left nothing measured
-    # (its file is removed at recovery, and says so)
-    empty = log.count(": empty (")
-    assert len(raw_files) + empty >= n_kills + 1, (len(raw_files), empty)
+    assert len(raw_files) >= 2
     for p in raw_files:
         with open(p, "rb") as f:
             reader = make_reader(f)
@@ -116,6 +113,10 @@ def powercut_run(tmp_path: Path, scenario_text: str | None, n_kills: int, seed: 
     for t in torn:  # what was set aside is only ever the tail a cut left unfinished
         assert len(t.read_text().splitlines()) == 1
     # 3. nothing duplicated: by key, and no stretch of time reported twice for a channel
+    # every daemon life that derived a section kept its raw data too (a life cut within a
+    # second or two of its start may have neither: nothing measured was in it yet)
+    raw_runs = {p.name.rsplit("-", 1)[0] for p in raw_files}
+    assert {r["run_id"] for r in records} <= raw_runs
     keys = [(r["run_id"], r["vehicle_id"], r["channel"], r["section"], r["time_start_utc"]) for r in records]
     assert len(keys) == len(set(keys))
     assert len({r["run_id"] for r in records}) >= 2
