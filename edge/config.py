@@ -143,6 +143,7 @@ class DaemonConfig:
     status: StatusConfig
     upload: Any | None  # edge.upload.UploadConfig, None when [upload] is absent or disabled
     source: str = "defaults"
+    route: Any | None = None  # edge.route.Route from [route] file: chainage along the line, else distance run
 
     @property
     def min_sample_rate_hz(self) -> float:
@@ -435,6 +436,20 @@ def config_from_mapping(mapping: dict, source: str = "configuration") -> DaemonC
     status = StatusConfig(socket=Path(socket_path))
     s.finish()
 
+    # [route]: the line's chainage (docs/route.md); read now so a bad file stops the start
+    rt = top.table("route")
+    route_file = rt.string("file", None)
+    off_route_m = rt.number("off_route_m", 20.0, lo=0.0, lo_open=True, hi=10_000.0, unit="m")
+    rt.finish()
+    route = None
+    if route_file:
+        from edge.route import Route
+
+        try:
+            route = Route.from_file(route_file, off_route_m=off_route_m)
+        except (OSError, ValueError) as exc:
+            checker.problem(f"route.file = {route_file!r}: {exc}")
+
     # [upload] (owned by edge.upload; absent or enabled = false: no upload)
     upload = None
     upload_raw = top.raw("upload", None)
@@ -472,7 +487,8 @@ def config_from_mapping(mapping: dict, source: str = "configuration") -> DaemonC
     if checker.problems:
         raise ConfigError(checker.problems, source)
     return DaemonConfig(vehicle_id=vehicle_id, adc=adc, gps=gps, channels=tuple(channels), derivation=derivation,
-                        storage=storage, queues=queues, status=status, upload=upload, source=source)
+                        storage=storage, queues=queues, status=status, upload=upload, source=source,
+                        route=route)
 
 
 def load_config(path: str | Path | None = None) -> DaemonConfig:

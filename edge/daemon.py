@@ -412,7 +412,7 @@ class Daemon:
                             channels=tuple(ChannelMeta(c.id, c.axle_box, c.side) for c in cfg.channels))
         pcfg = PipelineConfig(derivation=cfg.derivation,
                               timeline=TimelineConfig(min_rate_hz=cfg.min_sample_rate_hz))
-        return Pipeline(meta, sample_rate_hz, n_channels, pcfg)
+        return Pipeline(meta, sample_rate_hz, n_channels, pcfg, route=cfg.route)
 
     def _pipeline_for(self, block):
         """The pipeline for this block's (or ADC config's) rate and channel count, rebuilt when they change."""

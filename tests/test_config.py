@@ -114,3 +114,25 @@ def test_bad_configuration_stops_the_daemon_before_it_starts(tmp_path):
     assert "storage.fsync_interval_s = -1" in r.stderr
     assert "derivation.v_max_mps = 0" in r.stderr
     assert not data.exists()
+
+
+def test_route_file_gives_the_pipeline_route_chainage(tmp_path):
+    from edge.pipeline import Pipeline, PipelineMeta
+
+    route_csv = tmp_path / "line.csv"
+    route_csv.write_text("latitude,longitude\n52.2000,0.1200\n52.2000,0.1300\n52.2050,0.1400\n")
+    cfg = config_from_mapping({"route": {"file": str(route_csv), "off_route_m": 15.0}})
+    assert cfg.route is not None
+    assert cfg.route.length_m == pytest.approx(682.0 + 872.0, rel=0.05)  # ~682 m east, then ~872 m NE
+    assert config_from_mapping({}).route is None
+    # the daemon hands it to the pipeline, whose records then say chainage_ref "route"
+    pipe = Pipeline(PipelineMeta(), 10000.0, 1, route=cfg.route)
+    assert pipe._chainage is not None and pipe._chainage.route is cfg.route
+
+
+def test_bad_route_file_is_a_named_problem(tmp_path):
+    with pytest.raises(ConfigError) as exc:
+        config_from_mapping({"route": {"file": str(tmp_path / "missing.geojson"), "off_route_m": -1}})
+    text = "\n".join(exc.value.problems)
+    assert "route.file" in text and "missing.geojson" in text
+    assert "route.off_route_m" in text
