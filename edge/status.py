@@ -12,6 +12,7 @@ reads.
 from __future__ import annotations
 
 import json
+import math
 import os
 import socket
 import stat
@@ -75,7 +76,7 @@ class StatusServer:
                 continue
             try:
                 conn.settimeout(2.0)
-                payload = json.dumps(self._snapshot(), default=_json_default, allow_nan=False)
+                payload = json.dumps(json_safe(self._snapshot()), allow_nan=False)
                 conn.sendall(payload.encode() + b"\n")
                 self.served += 1
             except Exception as exc:  # a client that hangs up, or a snapshot that fails: keep serving
@@ -98,13 +99,19 @@ class StatusServer:
             pass
 
 
-def _json_default(obj: Any) -> Any:
-    if isinstance(obj, Path):
-        return str(obj)
-    if hasattr(obj, "item"):  # numpy scalars
-        return obj.item()
-    if hasattr(obj, "tolist"):
-        return obj.tolist()
+def json_safe(obj: Any) -> Any:
+    """`obj` with NaN/inf floats as None (JSON has no NaN: an unknown value is null),
+    numpy scalars and arrays as Python values, paths and other objects as strings."""
+    if isinstance(obj, dict):
+        return {str(k): json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    if isinstance(obj, bool) or obj is None or isinstance(obj, (int, str)):
+        return obj
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if hasattr(obj, "tolist"):  # numpy scalars and arrays
+        return json_safe(obj.tolist())
     return str(obj)
 
 

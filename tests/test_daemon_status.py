@@ -59,3 +59,23 @@ def test_stale_socket_replaced_and_failing_snapshot_survived(tmp_path):
         srv.close()
     with pytest.raises(OSError):
         query_status(path, timeout_s=0.5)
+
+
+def test_status_with_unknown_values_is_still_valid_json(tmp_path):
+    # a NaN (e.g. no rate estimate yet) must reach the client as null, not break the server
+    import json
+    import numpy as np
+
+    from edge.status import StatusServer, query_status
+
+    snap = {"rate_hz": float("nan"), "ppm": np.float64("inf"), "lost": np.int64(3), "arr": np.array([1.0, np.nan]),
+            "path": tmp_path}
+    server = StatusServer(tmp_path / "s.sock", lambda: snap, log=lambda m: None)
+    server.start()
+    try:
+        got = query_status(tmp_path / "s.sock", timeout_s=2.0)
+    finally:
+        server.close()
+    assert got == {"rate_hz": None, "ppm": None, "lost": 3, "arr": [1.0, None], "path": str(tmp_path)}
+    assert server.errors == 0
+    json.dumps(got, allow_nan=False)
