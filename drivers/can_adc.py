@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import math
 import struct
+from collections import deque
 from typing import Iterable, Sequence
 
 import numpy as np
@@ -194,14 +195,21 @@ class AdcDecoder:
     config : AdcConfig or None
         The expected configuration (from the daemon's config). The ADC's own
         configuration frame overrides it (`counters.config_changes`). Sample frames
-        before any configuration is known are counted `frames_unconfigured`.
+        before any configuration is known are held (at most `max_unconfigured_frames`,
+        the newest) and decoded when the first configuration frame arrives, so a
+        daemon started between two heartbeats loses nothing that arrived; while held,
+        and if dropped from the hold or never configured, they count as
+        `frames_unconfigured`.
     reorder_window_frames, hold_s, max_gap_slots :
         see `drivers.sequencer.Sequencer`.
+    max_unconfigured_frames : int
+        Bound of the hold for frames before the first configuration (4096 frames:
+        2.9 s of 4 channels at 10 kHz on CAN FD, several 1 s heartbeats).
     """
 
     def __init__(self, adc_id: int = 0, config: AdcConfig | None = None, *,
                  reorder_window_frames: int = 8, hold_s: float = 0.05,
-                 max_gap_slots: int = 20000) -> None:
+                 max_gap_slots: int = 20000, max_unconfigured_frames: int = 4096) -> None:
         self.adc_id = _check_adc_id(adc_id)
         if config is not None and config.adc_id != self.adc_id:
             raise ValueError(f"config.adc_id {config.adc_id} != decoder adc_id {adc_id}")
@@ -211,6 +219,8 @@ class AdcDecoder:
         kw = dict(reorder_window_frames=reorder_window_frames, hold_s=hold_s,
                   max_gap_slots=max_gap_slots)
         self._seq = {False: Sequencer(16, self.counters, **kw), True: Sequencer(32, self.counters, **kw)}
+        # (is_fd, payload, receive time) of sample frames seen before any configuration
+        self._unconfigured: deque[tuple[bool, bytes, float]] = deque(maxlen=int(max_unconfigured_frames))
 
     def _meta(self) -> dict:
         c = self.config
@@ -234,7 +244,18 @@ class AdcDecoder:
         if old is not None:
             self.counters.config_changes += 1
         self.config = cfg
+        if self._unconfigured:
+            out += self._decode_held()
         return out
+
+    def _decode_held(self) -> list[SampleBlock]:
+        """Decode the frames held before the first configuration (they move from
+        `frames_unconfigured` to whatever the sequencer makes of them)."""
+        held = list(self._unconfigured)
+        self._unconfigured.clear()
+        self.counters.frames_unconfigured -= len(held)
+        is_fd = np.array([h[0] for h in held], bool)
+        return self._samples(~is_fd, is_fd, [h[1] for h in held], np.array([h[2] for h in held], np.float64))
 
     def decode_messages(self, msgs: Sequence, rx_s: Sequence[float] | np.ndarray | None = None
                         ) -> list[SampleBlock]:
@@ -312,6 +333,7 @@ class AdcDecoder:
                 continue
             if self.config is None:
                 self.counters.frames_unconfigured += int(idx.size)
+                self._unconfigured.extend((fd, bytes(datas[i]), float(rx_s[i])) for i in idx.tolist())
                 continue
             nch = self.config.n_channels
             k = nv_total // nch

@@ -69,6 +69,29 @@ def test_slots_per_frame_and_refusals():
         decode_config_payload(encode_config_payload(AdcConfig(0, 1e4, 2, 0.1))[:4] + b"\0\0\xc0\x7f")
 
 
+def test_frames_before_the_first_configuration_are_held_and_decoded_when_it_arrives():
+    # a daemon (re)started between two heartbeats must not lose what arrived before one
+    x = _counts(7 * 50, 4, 3)
+    enc = AdcEncoder(AdcConfig(0, 10000.0, 4, 0.00123), fd=True, first_counter=100)
+    msgs = enc.feed(x)
+    dec = AdcDecoder(0, None)
+    assert dec.decode_messages(msgs[:30], rx_s=np.arange(30) * 7e-4) == []
+    assert dec.counters.frames_unconfigured == 30 and dec.counters.consistent()
+    blocks = dec.decode_messages([enc.config_message()] + msgs[30:], rx_s=np.arange(51) * 7e-4 + 0.021)
+    blocks += dec.flush()
+    counters, samples, valid = concat_blocks(blocks)
+    assert counters.tolist() == list(range(100, 100 + 350)) and valid.all()
+    np.testing.assert_array_equal(samples, x)
+    assert dec.counters.frames_unconfigured == 0 and dec.counters.frames_ok == 50 and dec.counters.consistent()
+    # the hold is bounded: beyond it the oldest frames stay counted as unconfigured
+    dec = AdcDecoder(0, None, max_unconfigured_frames=10)
+    dec.decode_messages(msgs[:30], rx_s=np.arange(30) * 7e-4)
+    blocks = dec.decode_messages([enc.config_message()], rx_s=[0.03]) + dec.flush()
+    counters, _, valid = concat_blocks(blocks)
+    assert counters[valid].min() == 100 + 7 * 20 and dec.counters.frames_unconfigured == 20
+    assert dec.counters.consistent()
+
+
 # ---------------------------------------------------------------- the recorded stream
 def _damaged_order(nf, rng, lost_frac=0.01, dup_frac=0.005, n_swaps=6):
     frames = list(range(nf))
@@ -135,7 +158,7 @@ def test_unknown_id_wrong_length_error_frames_are_counted_and_skipped():
     assert v.all() and cnt.size == 45
 
 
-def test_config_change_flushes_and_unconfigured_frames_are_counted():
+def test_config_change_flushes_and_unconfigured_frames_are_held_until_configured():
     enc = AdcEncoder(AdcConfig(0, 10000.0, 2, 0.01), fd=True)
     dec = AdcDecoder(0)
     early = enc.feed(_counts(30, 2))
@@ -143,7 +166,8 @@ def test_config_change_flushes_and_unconfigured_frames_are_counted():
     assert dec.counters.frames_unconfigured == 2
     out = dec.decode_messages([enc.config_message()] + enc.feed(_counts(30, 2)), [0.1] * 3)
     out += dec.flush()
-    assert sum(b.n_samples for b in out) == 30 and out[0].first_counter == 30
+    assert sum(b.n_samples for b in out) == 60 and out[0].first_counter == 0
+    assert dec.counters.frames_unconfigured == 0
     enc2 = AdcEncoder(AdcConfig(0, 5000.0, 3, 0.02), fd=True, first_counter=100)
     out = dec.decode_messages([enc2.config_message()] + enc2.feed(_counts(20, 3)), [0.2] * 3) + dec.flush()
     assert dec.counters.config_changes == 1 and out[-1].n_channels == 3 and out[-1].sample_rate_hz == 5000.0
