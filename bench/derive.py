@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import statistics
 import time
 import tracemalloc
 
@@ -176,6 +177,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--seconds", type=float, default=120.0, help="simulated run length [s] (default 120)")
     ap.add_argument("--speed", type=float, default=10.0, help="constant speed [m/s] (default 10)")
+    ap.add_argument("--repeat", type=int, default=5, help="rounds of the three modes; the best is reported (default 5)")
     ap.add_argument("--accuracy", action="store_true",
                     help="also print the round-trip error per band, speed and mode")
     ap.add_argument("--modes", action="store_true",
@@ -187,16 +189,26 @@ def main() -> int:
     # one core: the derivation is single-threaded; keep BLAS/FFT threads out of it
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     fs, n_ch = 10000.0, 4
-    cpus = {}
-    for name, cfg in (("paper, pre-whitened (default)", DerivationConfig()),
-                      ("paper, as written (no pre-whitening)", DerivationConfig(prewhiten=False)),
-                      ("inverse", DerivationConfig(mode="inverse"))):
-        cpu, n_sec, _ = run(args.seconds, fs, n_ch, args.speed, cfg, trace=False)
-        cpus[name] = cpu
+    modes = (("paper, pre-whitened (default)", DerivationConfig()),
+             ("paper, as written (no pre-whitening)", DerivationConfig(prewhiten=False)),
+             ("inverse", DerivationConfig(mode="inverse")))
+    # the modes interleaved, --repeat rounds: a shared machine slows single runs by up
+    # to ~40 %, so the best round is the figure (as timeit does) and the median is shown
+    runs: dict[str, list[float]] = {name: [] for name, _ in modes}
+    n_secs: dict[str, int] = {}
+    for _ in range(args.repeat):
+        for name, cfg in modes:
+            cpu, n_sec, _ = run(args.seconds, fs, n_ch, args.speed, cfg, trace=False)
+            runs[name].append(cpu)
+            n_secs[name] = n_sec
+    cpus = {name: min(v) for name, v in runs.items()}
+    for name, _ in modes:
+        cpu = cpus[name]
         samples = args.seconds * fs * n_ch
         print(f"derive [{name}]: {args.seconds:.0f} s of {n_ch} ch x {fs:.0f} Hz at {args.speed:g} m/s in "
-              f"{cpu:.2f} s CPU: {samples / cpu:,.0f} samples/s, real-time factor {args.seconds / cpu:,.0f}x, "
-              f"{n_sec} section records")
+              f"{cpu:.2f} s CPU (best of {args.repeat}; median {statistics.median(runs[name]):.2f} s): "
+              f"{samples / cpu:,.0f} samples/s, real-time factor {args.seconds / cpu:,.0f}x "
+              f"(median {args.seconds / statistics.median(runs[name]):,.0f}x), {n_secs[name]} section records")
     paper_cpu, inverse_cpu = cpus["paper, pre-whitened (default)"], cpus["inverse"]
     print(f"derive cost ratio inverse / paper (pre-whitened): {inverse_cpu / paper_cpu:.2f}")
     rtf = {"paper (pre-whitened)": args.seconds / paper_cpu, "inverse": args.seconds / inverse_cpu}
