@@ -101,12 +101,13 @@ class SerialAdcDecoder:
     once in `counters.frames_in` and once in its disposition (see
     `DriverCounters.consistent`); bytes skipped while searching for a sync word are
     `bytes_discarded`, each restart of the search after a failed candidate is a
-    `resync`.
+    `resync`. Sample frames before the first configuration frame are held (at most
+    `max_unconfigured_frames`) and decoded when it arrives.
     """
 
     def __init__(self, adc_id: int = 0, config: AdcConfig | None = None, *,
                  reorder_window_frames: int = 4, hold_s: float = 0.1,
-                 max_gap_slots: int = 20000) -> None:
+                 max_gap_slots: int = 20000, max_unconfigured_frames: int = 1024) -> None:
         self.adc_id = int(adc_id)
         self.config = config
         self.last_config_frame: AdcConfig | None = None
@@ -115,6 +116,9 @@ class SerialAdcDecoder:
         self._seq = Sequencer(32, self.counters, reorder_window_frames=reorder_window_frames,
                               hold_s=hold_s, max_gap_slots=max_gap_slots)
         self._buf = bytearray()
+        # (counter, samples (k, nch), receive time) of sample frames before any configuration:
+        # decoded when the first configuration frame arrives (as drivers.can_adc does)
+        self._unconfigured: collections.deque = collections.deque(maxlen=int(max_unconfigured_frames))
 
     def _meta(self) -> dict:
         c = self.config
@@ -199,6 +203,7 @@ class SerialAdcDecoder:
                 continue
             if self.config is None:
                 c.frames_unconfigured += 1
+                self._unconfigured.append((counter, np.frombuffer(payload, "<i2").reshape(-1, nch), rx_s))
                 continue
             if nch != self.config.n_channels:
                 c.bad_config += 1
@@ -236,7 +241,24 @@ class SerialAdcDecoder:
         if old is not None:
             self.counters.config_changes += 1
         self.config = cfg
+        if self._unconfigured:
+            out += self._decode_held()
         return out
+
+    def _decode_held(self) -> list[SampleBlock]:
+        """Decode the frames held before the first configuration (they move from
+        `frames_unconfigured` to what the sequencer makes of them, or `bad_config`
+        when their channel count is not the configuration's)."""
+        held = list(self._unconfigured)
+        self._unconfigured.clear()
+        c = self.counters
+        c.frames_unconfigured -= len(held)
+        nch = self.config.n_channels
+        fit = [h for h in held if h[1].shape[1] == nch]
+        c.bad_config += len(held) - len(fit)
+        wire = [h[0] for h in fit]
+        vals = [h[1].astype(np.int16) for h in fit]
+        return self._push(wire, [v.shape[0] for v in vals], vals, [h[2] for h in fit])
 
     def poll(self, now_s: float) -> list[SampleBlock]:
         """Release frames held for reordering longer than `hold_s`."""

@@ -62,6 +62,21 @@ def test_clean_stream_round_trip_in_any_chunking():
     assert dec.counters.consistent() and dec.counters.bytes_discarded == 0
 
 
+def test_frames_before_the_first_configuration_are_held_and_decoded_when_it_arrives():
+    # a reader started between two configuration frames must not lose what arrived first
+    enc = SerialAdcEncoder(CFG, slots_per_frame=50, first_counter=500)
+    x = _counts(1000)
+    stream = enc.feed(x)  # 20 frames of equal length: the first half of the bytes is 10 whole frames
+    half = len(stream) // 2
+    dec = SerialAdcDecoder(3)
+    assert dec.feed(stream[:half], 0.0) == []
+    assert dec.counters.frames_unconfigured == 10 and dec.counters.consistent()
+    blocks = dec.feed(enc.config_frame() + stream[half:], 0.1) + dec.flush()
+    cnt, s, v = concat_blocks(blocks)
+    assert v.all() and np.array_equal(s, x) and cnt[0] == 500
+    assert dec.counters.frames_unconfigured == 0 and dec.counters.consistent()
+
+
 def test_garbage_torn_and_corrupt_frames_resync_and_mark_gaps():
     rng = np.random.default_rng(2)
     enc = SerialAdcEncoder(CFG, slots_per_frame=50)
