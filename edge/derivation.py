@@ -46,6 +46,8 @@ MODES = ("paper", "inverse")
 _EPS_M = 1e-9          # positions within 1 nm of a segment boundary count as on it
 _CHUNK = 8192          # most input samples processed at a time (bounds the buffer)
 _F_MISSING, _F_GPS, _F_REVERSE = 1, 2, 4
+_STRETCHES = 32        # inverse mode: stretches of a segment with their own speed in the response
+_BATCH = 16            # inverse mode: most segments resampled and transformed together (bounds memory)
 
 
 class SampleRateError(ParameterError):
@@ -468,9 +470,14 @@ class SectionDeriver:
             self._sinc2_cell = np.sinc(kap * self._dx) ** 2
             self._f_top = min(self.prewhitening.top_hz, 0.45 * self.fs)
             self.prewhitening._tables()  # build the response tables now, not in the stream
-            self._prev_cells = None
-            self._cell_work = np.zeros((self.n_channels, nc))
-            self._q_overlap_half = abs(cfg.segment_overlap - 0.5) < 1e-12 and nc % 2 == 0
+            # segments start on one global grid of cells when the segment step is a whole
+            # number of cells (2048 cells per 4 m at 50 % overlap: 1024 per step); then a run
+            # of consecutive segments is resampled once and the overlap is not recomputed
+            cps = nc * (1.0 - cfg.segment_overlap)
+            self._cells_per_step = int(round(cps)) if abs(cps - round(cps)) < 1e-9 and round(cps) >= 1 else None
+            self._cell_cache = None   # (first global cell, cells (C, m), edge times (m + 1,)) for the next segment
+            # stretch boundaries (cell indices) over which the speed is taken for the response
+            self._stretch_cells = np.round(np.arange(_STRETCHES + 1) * (nc / _STRETCHES)).astype(np.intp)
         # samples staged before they are processed: about 0.8 s (bounded latency), at most _CHUNK
         self._chunk = int(min(_CHUNK, max(256, 1 << int(math.ceil(math.log2(0.8 * self.fs))))))
         cap = self._cap_seg + 2 * self._chunk + self._pw._nfft + 16
@@ -497,6 +504,9 @@ class SectionDeriver:
         self._settle = self.prewhitening.settle_samples
         self._g_next: int | None = None
         self._acc: dict[int, _SectionAccumulator] = {}
+        # inverse mode: kept segments waiting to be transformed together, in order; every
+        # discard, skip and the end of each resolve pass first completes them
+        self._pending: list[tuple] = []
         self._flushed = False
         self._st_a = np.zeros((self._chunk, c))
         self._st_p = np.zeros(self._chunk)
@@ -784,6 +794,7 @@ class SectionDeriver:
                 self._g_next = g + 1
                 continue
             break
+        out.extend(self._flush_pending())  # before the rows they read are dropped
         # drop samples no open segment needs
         if self._n and self._g_next is not None:
             x0 = self._g_next * self._step
@@ -806,7 +817,7 @@ class SectionDeriver:
         """The position jumped far past the next segment: count gps-gap in open sections only."""
         g_new = int(math.floor((landing_m - self._l) / self._step)) + 1
         g_new = max(g_new, self._g_next + 1)
-        out: list[Section] = []
+        out = self._flush_pending()
         for i in sorted(list(self._acc)):
             acc = self._acc[i]
             first, last = i * self._q, i * self._q + self._k - 1
@@ -870,16 +881,25 @@ class SectionDeriver:
         sections = self._sections_of(g)
         if len(sections) == 0:
             return []  # a segment between sections (hop > section length)
-        if self._inverse:
-            p, r, valid, noise = self._inverse_periodograms(g, i0, i1, kin)
-        else:
-            p, r, valid, _v = self._spectra.periodograms(self._y[:, i0:i1])
-            noise = self._paper_noise(nseg, valid) if self._noise_available() else None
         raw = self._raw[:, i0:i1]
         mean = np.add.reduce(raw, axis=1) / nseg  # ndarray.mean's arithmetic, without its wrapper
         ms = np.maximum(np.einsum("ij,ij->i", raw, raw) / nseg - mean * mean, 0.0)
+        if self._inverse:
+            out: list[Section] = []
+            if self._pending and self._pending[-1][0] != g - 1:
+                out.extend(self._flush_pending())
+            self._pending.append((g, i0, i1, kin, ms))
+            if len(self._pending) >= _BATCH or self._cells_per_step is None:
+                out.extend(self._flush_pending())
+            return out
+        p, r, valid, _v = self._spectra.periodograms(self._y[:, i0:i1])
+        noise = self._paper_noise(nseg, valid) if self._noise_available() else None
+        return self._accumulate(g, p, r, valid, noise, ms, kin)
+
+    def _accumulate(self, g: int, p, r, valid, noise, ms, kin) -> list[Section]:
+        """Add one kept segment's periodograms to its sections; emit those it completes."""
         out: list[Section] = []
-        for i in sections:
+        for i in self._sections_of(g):
             acc = self._acc_for(i)
             acc.used += 1
             acc.sum_r += r
@@ -894,6 +914,17 @@ class SectionDeriver:
             acc.resolved += 1
             if g == i * self._q + self._k - 1:
                 out.extend(self._emit(self._acc.pop(i), flushed=False))
+        return out
+
+    def _flush_pending(self) -> list[Section]:
+        """Inverse mode: transform the waiting kept segments together and add them, in order."""
+        if not self._pending:
+            return []
+        pending, self._pending = self._pending, []
+        p, r, valid, noise = self._inverse_batch(pending)
+        out: list[Section] = []
+        for j, (g, _i0, _i1, kin, ms) in enumerate(pending):
+            out.extend(self._accumulate(g, p[j], r[j], valid[j], None if noise is None else noise[j], ms, kin))
         return out
 
     def _noise_available(self) -> bool:
@@ -972,99 +1003,123 @@ class SectionDeriver:
             out[:, k] = v * self._noise_at(f) / (h.real ** 2 + h.imag ** 2)
         return out
 
-    def _inverse_periodograms(self, g: int, i0: int, i1: int, kin):
-        """Inverse mode: cells in distance from the pre-whitened samples, Welch in distance.
+    def _inverse_cells(self, pending) -> tuple[np.ndarray, np.ndarray, int]:
+        """Cell means of the pre-whitened samples over a run of consecutive kept segments.
+
+        Returns (cells (C, m), edge times (m + 1,) [s, sample clock], cells per step): the
+        segment j of the run holds cells j * step .. j * step + nc - 1. On the global grid
+        (the step a whole number of cells) the cells the previous run's last segment shares
+        with this run's first are taken from the cache, not recomputed (cell means are local
+        integrals); otherwise the run is one segment on its own grid.
+        """
+        nc, dx = self._nc, self._dx
+        cps = self._cells_per_step
+        g_first, g_last = pending[0][0], pending[-1][0]
+        n = self._n
+        pos = self._pos[:n]
+        b = min(pending[-1][2] + 1, n)
+        if cps is None:  # one segment, its own grid from its start
+            i0 = pending[0][1]
+            a = max(i0 - 1, 0)
+            cells, edge_idx = cell_means(pos[a:b], self._y[:, a:b], g_first * self._step, dx, nc,
+                                         return_edge_index=True)
+            return cells, (edge_idx + (a + self._base)) / self.fs, 0
+        k0 = g_first * cps
+        k_end = g_last * cps + nc
+        cache = self._cell_cache
+        reuse = 0
+        if cache is not None and cache[0] <= k0 < cache[0] + cache[1].shape[1]:
+            reuse = min(cache[0] + cache[1].shape[1], k_end) - k0
+        k_new = k0 + reuse
+        x_new = k_new * dx
+        a = max(int(np.searchsorted(pos, x_new - _EPS_M, "left")) - 1, 0)
+        c_new, e_new = cell_means(pos[a:b], self._y[:, a:b], x_new, dx, k_end - k_new, return_edge_index=True)
+        e_new += a + self._base
+        e_new /= self.fs
+        if reuse:
+            off = k0 - cache[0]
+            cells = np.concatenate([cache[1][:, off:off + reuse], c_new], axis=1)
+            edge_t = np.concatenate([cache[2][off:off + reuse], e_new])
+        else:
+            cells, edge_t = c_new, e_new
+        keep = nc - cps  # what the next segment shares with the last of this run
+        if keep > 0:
+            self._cell_cache = (k_end - keep, cells[:, -keep:].copy(), edge_t[-keep - 1:].copy())
+        else:
+            self._cell_cache = None
+        return cells, edge_t, cps
+
+    def _inverse_batch(self, pending):
+        """Inverse mode: periodograms in distance of a run of consecutive kept segments.
 
         The pre-whitened y ~ delta(x(t)) is averaged onto cells of width dx (edge.inverse.
-        cell_means), Hann-windowed over the segment's cells, and its periodogram in
-        distance divided by the mean over the segment's length of the response the cell
-        values carry: |G H|^2 at f = kappa v(s) (G ~ 1/H is not exact near its corner and
-        top) times sinc^4(kappa v(s)/f_s) (linear interpolation of samples) times
+        cell_means), each segment's cells Hann-windowed and their periodogram in distance
+        divided by the mean over the segment's length of the response the cell values
+        carry: |G H|^2 at f = kappa v(s) (G ~ 1/H is not exact near its corner and top)
+        times sinc^4(kappa v(s)/f_s) (linear interpolation of samples) times
         sinc^2(kappa dx) (the cell average), with v(s) the mean speed over each of 32
-        equal stretches of the segment (from the times their ends are crossed). A line is valid up to the lowest of the cell
-        Nyquist / 2 and top / v_max (the band where G inverts H).
+        equal stretches of the segment (from the times their ends are crossed). A line is
+        valid up to the lowest of the cell Nyquist / 2 and top / v_max (the band where G
+        inverts H), and only where |G H|^2 >= inverse_min_response on every stretch.
+
+        Returns (p (B, C, L), r (B, C, L), valid (B, L), noise (B, C, L) or None), B the
+        number of segments, L the number of lines.
         """
-        l = self._l
-        x0 = g * self._step
-        b = min(i1 + 1, self._n)
-        nc = self._nc
-        half = nc // 2
-        prev = self._prev_cells
-        cells = self._cell_work  # (C, nc), reused: the window and the FFT work on it
-        if prev is not None and prev[0] == g - 1 and self._q_overlap_half:
-            # 50 % overlap: the first half of this segment's cells is the second half of the
-            # previous segment's (cell means are local integrals): compute only the new half
-            xm = x0 + l / 2
-            im = int(np.searchsorted(self._pos[:self._n], xm - _EPS_M, "left"))
-            a = max(im - 1, 0)
-            c2, e2 = cell_means(self._pos[a:b], self._y[:, a:b], xm, self._dx, nc - half,
-                                return_edge_index=True)
-            cells[:, :half] = prev[1]
-            cells[:, half:] = c2
-            e2 += a
-            e2 += self._base
-            e2 /= self.fs
-            edge_t = np.concatenate([prev[2], e2[1:]])
-            self._prev_cells = (g, c2, edge_t[half:])  # neither is written to below
-        else:
-            a = max(i0 - 1, 0)
-            c_all, edge_idx = cell_means(self._pos[a:b], self._y[:, a:b], x0, self._dx, nc,
-                                         return_edge_index=True)
-            cells[:] = c_all
-            edge_t = (edge_idx + a + self._base) / self.fs
-            self._prev_cells = (g, c_all[:, half:], edge_t[half:])
-        cells -= np.add.reduce(cells, axis=1, keepdims=True) / nc  # the mean, as ndarray.mean
-        cells *= self._cell_window
-        cl = self._cell_lines
-        spec = sfft.rfft(cells, axis=-1)[:, :cl]
+        l, nc, dx = self._l, self._nc, self._dx
+        n_b = len(pending)
+        cells, edge_t, cps = self._inverse_cells(pending)
         n_ch = cells.shape[0]
-        p = np.zeros((n_ch, self._n_lines))
+        # (B, C, nc): segment j is cells j*cps .. j*cps + nc - 1
+        x = np.empty((n_b, n_ch, nc))
+        for j in range(n_b):  # B <= _BATCH copies (a strided view costs more to set up)
+            x[j] = cells[:, j * cps: j * cps + nc]
+        x -= np.add.reduce(x, axis=2, keepdims=True) / nc  # the mean, as ndarray.mean
+        x *= self._cell_window
+        cl = self._cell_lines
+        spec = sfft.rfft(x, axis=-1)[..., :cl]
+        p = np.zeros((n_b, n_ch, self._n_lines))
         pk = spec.real ** 2
         pk += spec.imag ** 2
-        np.multiply(pk, self._cell_scale[:cl], out=p[:, :cl])
-        v1, va, v2 = kin[0], kin[1], kin[2]
-        # the speed over each of 32 stretches of the segment, from the times its cell edges
-        # are crossed (the response is averaged over distance with these)
-        vp = (l / 32) / np.maximum(np.diff(edge_t[:: nc // 32]), 1e-12)
-        vp = np.where(np.isfinite(vp) & (vp > 0), vp, va)
-        vp_max, vp_min = float(vp.max()), float(vp.min())
-        v_hi = max(vp_max, v1, v2)
-        if vp_max - vp_min <= 1e-3 * vp.mean():
-            vp = vp[:1] * 0 + vp.mean()  # steady speed: one response for the whole segment
+        np.multiply(pk, self._cell_scale[:cl], out=p[..., :cl])
+        # the speed over each stretch of each segment, from the times its edges are crossed
+        sb = self._stretch_cells
+        t_edges = edge_t[np.arange(n_b)[:, None] * cps + sb[None, :]]      # (B, stretches + 1)
+        vp = (np.diff(sb) * dx)[None, :] / np.maximum(np.diff(t_edges, axis=1), 1e-12)
+        kin = np.array([q[3][:3] for q in pending])                           # (B, 3): v1, va, v2
+        vp = np.where(np.isfinite(vp) & (vp > 0), vp, kin[:, 1:2])
+        vp_max, vp_min = vp.max(axis=1), vp.min(axis=1)
+        v_hi = np.maximum(vp_max, np.maximum(kin[:, 0], kin[:, 2]))
+        if np.all(vp_max - vp_min <= 1e-3 * vp_min):
+            vp = np.add.reduce(vp, axis=1, keepdims=True) / vp.shape[1]  # steady speed: one response per segment
         kap = self._kappa
-        valid = np.zeros(self._n_lines, dtype=bool)
         f_hi = self._f_top if self.config.max_frequency_hz is None else min(self._f_top, self.config.max_frequency_hz)
-        k_hi = min(f_hi / v_hi, 0.25 / self._dx)
+        k_hi = np.minimum(f_hi / v_hi, 0.25 / dx)
         # lines first_line .. k_last are at or below k_hi (kappa is increasing)
-        k_last = int(np.searchsorted(kap, k_hi, "right")) - 1
-        r = np.zeros((n_ch, self._n_lines))
+        k_last = np.searchsorted(kap, k_hi, "right") - 1
+        valid = np.zeros((n_b, self._n_lines), dtype=bool)
+        r = np.zeros((n_b, n_ch, self._n_lines))
         want_noise = self._noise_available()
-        noise = np.zeros((n_ch, self._n_lines)) if want_noise else None
-        if k_last >= self._first_line:
-            k = np.arange(self._first_line, k_last + 1)
-            f = np.outer(vp, kap[k])                          # (stretches, lines)
-            if want_noise:
-                gh2, h2 = self.prewhitening.gh_h_magnitude_sq_fast(f)
-            else:
-                gh2, h2 = self.prewhitening.gh_magnitude_sq_fast(f), None
+        noise = np.zeros((n_b, n_ch, self._n_lines)) if want_noise else None
+        top = int(k_last.max())
+        if top >= self._first_line:
+            ks = slice(self._first_line, top + 1)  # lines first_line .. top (a view, not a gather)
+            f = vp[:, :, None] * kap[ks]                                       # (B, stretches, lines)
+            gh2, gs, gn = self.prewhitening.response_fast(f, noise=want_noise)
             # where G no longer inverts H (below its corner) its memory mixes stretches of
             # different speed: such lines are not valid
-            ok = (gh2.min(axis=0) if gh2.shape[0] > 1 else gh2[0]) >= self.config.inverse_min_response
-            if not ok.all():
-                gh2, f, k = gh2[:, ok], f[:, ok], k[ok]
-                if h2 is not None:
-                    h2 = h2[:, ok]
-            valid[k] = True
-            s4 = np.sinc(f / self.fs) ** 2
-            s4 *= s4
-            gs = gh2 * s4
-            resp = (np.add.reduce(gs, axis=0) / gs.shape[0]) * self._sinc2_cell[k]  # as np.mean
-            r[:, k] = p[:, k] / resp
+            ok = gh2.min(axis=1) >= self.config.inverse_min_response
+            ok &= np.arange(self._first_line, top + 1)[None, :] <= k_last[:, None]
+            valid[:, ks] = ok
+            resp = np.add.reduce(gs, axis=1) / gs.shape[1]  # as np.mean over the stretches
+            resp *= self._sinc2_cell[ks]
+            resp[~ok] = 1.0
+            rk = r[:, :, ks]
+            np.divide(p[:, :, ks], resp[:, None, :], out=rk, where=ok[:, None, :])
             if noise is not None:
-                g2 = gh2 / h2
-                na = self._noise_at(f)  # (C, stretches, lines)
-                noise[:, k] = np.mean(vp[None, :, None] * na * (g2 * s4)[None], axis=1) \
-                    * (self._sinc2_cell[k] / resp)[None, :]
+                na = self._noise_at(f)                                         # (C, B, stretches, lines)
+                nk = np.add.reduce(vp[None, :, :, None] * na * gn[None], axis=2) / gs.shape[1]
+                nk *= (self._sinc2_cell[ks] / resp)[None]
+                np.copyto(noise[:, :, ks], nk.transpose(1, 0, 2), where=ok[:, None, :])
         return p, r, valid, noise
 
     @staticmethod
@@ -1085,7 +1140,7 @@ class SectionDeriver:
             acc.u1 = max(acc.u1, u1)
 
     def _add_discard(self, g: int, reason: str, kin) -> list[Section]:
-        out: list[Section] = []
+        out = self._flush_pending()  # the kept segments before it first (sections emit in order)
         for i in self._sections_of(g):
             acc = self._acc_for(i)
             acc.discard(reason)

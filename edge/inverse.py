@@ -66,42 +66,49 @@ class Prewhitening:
     top_hz: float
     params: VehicleTrack
     _table: np.ndarray = field(repr=False)
-    _gh_table: np.ndarray | None = field(default=None, repr=False)
-    _h_table: np.ndarray | None = field(default=None, repr=False)
+    _fast: tuple | None = field(default=None, repr=False)
 
-    def _tables(self):
-        # built on first use (inverse mode only): |G H|^2 and |H|^2 on the fine grid
-        if self._gh_table is None:
+    def _tables(self) -> tuple:
+        """Tables on the grid f_i = i f_s / 2^17 (built on first use, inverse mode only).
+
+        (|G H|^2, |G H|^2 sinc^4(f/f_s), |G|^2 sinc^4(f/f_s)): the response G leaves, that
+        response times the linear interpolation's sinc^4, and the gain of G on white noise
+        times the same sinc^4.
+        """
+        if self._fast is None:
             ft = np.arange(_TABLE_POINTS // 2 + 1) * self.sample_rate_hz / _TABLE_POINTS
             h = transfer(2 * np.pi * ft, self.params)
-            object.__setattr__(self, "_h_table", h.real ** 2 + h.imag ** 2)
-            object.__setattr__(self, "_gh_table", self.gh_magnitude_sq(ft))
-        return self._gh_table, self._h_table
+            h2 = h.real ** 2 + h.imag ** 2
+            gh = self.gh_magnitude_sq(ft)
+            s4 = np.sinc(ft / self.sample_rate_hz) ** 4
+            g2 = np.empty_like(gh)
+            np.divide(gh, h2, out=g2, where=h2 > 0)
+            g2[0] = g2[1]  # H(0) = 0: the limit from above (never used below G's corner)
+            object.__setattr__(self, "_fast", (gh, gh * s4, g2 * s4))
+        return self._fast
 
-    def gh_h_magnitude_sq_fast(self, freq_hz):
-        """(|G H|^2, |H|^2) by linear interpolation in tables of spacing f_s / 2^17.
+    def response_fast(self, freq_hz, noise: bool = False):
+        """(|G H|^2, |G H|^2 s4, |G|^2 s4 or None) at freq_hz, s4 = sinc^4(f / f_s).
 
-        For the inverse mode's response averages, where a relative error of 1e-3 near the
-        corner of G_1 (below 1 Hz) does not matter; elsewhere below 1e-5.
+        Linear interpolation in tables of spacing f_s / 2^17 (0.076 Hz at 10 kHz), one index
+        computation for all three: for the inverse mode's response averages, where a
+        relative error of 1e-3 near the corner of G_1 (below 1 Hz) does not matter;
+        elsewhere below 1e-5. Frequencies outside [0, f_s/2] are clamped.
         """
-        gh, h2 = self._tables()
-        j = np.clip(np.asarray(freq_hz, dtype=float) * (_TABLE_POINTS / self.sample_rate_hz), 0, gh.size - 1.000001)
-        i = j.astype(np.intp)
-        w = j - i
-        return gh[i] + (gh[i + 1] - gh[i]) * w, h2[i] + (h2[i + 1] - h2[i]) * w
-
-    def gh_magnitude_sq_fast(self, freq_hz):
-        """|G H|^2 alone, as the first value of `gh_h_magnitude_sq_fast` (the same arithmetic)."""
-        gh = self._tables()[0]
-        j = np.clip(np.asarray(freq_hz, dtype=float) * (_TABLE_POINTS / self.sample_rate_hz), 0, gh.size - 1.000001)
+        tables = self._tables()
+        j = np.asarray(freq_hz, dtype=float) * (_TABLE_POINTS / self.sample_rate_hz)
+        np.clip(j, 0, tables[0].size - 1.000001, out=j)
         i = j.astype(np.intp)
         j -= i
-        g0 = np.take(gh, i)
-        out = np.take(gh, i + 1)
-        out -= g0
-        out *= j
-        out += g0
-        return out
+        out = []
+        for t in (tables if noise else tables[:2]):
+            lo = np.take(t, i)
+            v = np.take(t, i + 1)
+            v -= lo
+            v *= j
+            v += lo
+            out.append(v)
+        return out[0], out[1], (out[2] if noise else None)
 
     @property
     def is_identity(self) -> bool:
@@ -370,36 +377,48 @@ def cell_means(x_m: np.ndarray, y: np.ndarray, x0_m: float, dx_m: float, n_cells
     ndarray (C, n_cells), and with return_edge_index the fractional sample index at
     which each cell edge is crossed (n_cells + 1,).
     """
-    # the same arithmetic as the straightforward form, with fewer temporaries (this runs per
-    # segment in inverse mode): np.take for the gathers, maximum/minimum for the clips
+    # Each cell's integral is S_k - L_k + L_{k+1}: S_k the trapezoids of the intervals j
+    # whose end x_{j+1} falls in cell k (one weighted bincount per channel, no running
+    # sum), L_k the part of the interval m_k holding edge e_k that lies before e_k. Cell
+    # membership comes from one integer array (the cell of each sample), so the two
+    # terms agree even where a sample sits on an edge.
     n = x_m.size
+    n_ch = y.shape[0]
     h = x_m[1:] - x_m[:-1]
-    seg = y[:, 1:] + y[:, :-1]
-    seg *= 0.5 * h
-    cum = np.empty((y.shape[0], n))
-    cum[:, 0] = 0.0
-    np.cumsum(seg, axis=1, out=cum[:, 1:])
-    edges = np.arange(n_cells + 1) * dx_m
-    edges += x0_m
-    # interval m with x_m <= e < x_{m+1} (h > 0 there); clamp into range
-    m = np.searchsorted(x_m, edges, side="right")
-    m -= 1
+    q = x_m - x0_m
+    q *= 1.0 / dx_m
+    np.clip(q, -1.0, n_cells, out=q)
+    idx = np.floor(q).astype(np.intp)          # cell of each sample (-1 before, n_cells after)
+    idx += 1                                   # bins 0 (before) .. n_cells + 1 (after)
+    per_bin = np.bincount(idx, minlength=n_cells + 2)
+    m = np.cumsum(per_bin[:n_cells + 1])       # samples before edge k ...
+    m -= 1                                     # ... the last of them: x_m <= e_k <= x_{m+1}
     np.maximum(m, 0, out=m)
     np.minimum(m, n - 2, out=m)
+    edges = np.arange(n_cells + 1) * dx_m
+    edges += x0_m
     hm = np.take(h, m)
     t = edges - np.take(x_m, m)
     t /= np.where(hm > 0, hm, 1.0)
     np.maximum(t, 0.0, out=t)
     np.minimum(t, 1.0, out=t)
-    y0 = np.take(y, m, axis=1)
-    dy = np.take(y, m + 1, axis=1)
-    dy -= y0
-    dy *= 0.5 * t
-    dy += y0
-    dy *= hm * t
-    dy += np.take(cum, m, axis=1)
-    means = dy[:, 1:] - dy[:, :-1]
-    means /= dx_m
+    beta = hm * t
+    alpha = beta * (1.0 - 0.5 * t)             # L_k = alpha y_m + beta y_{m+1}
+    beta *= 0.5 * t
+    lk = np.take(y, m, axis=1)
+    lk *= alpha
+    m += 1
+    y1 = np.take(y, m, axis=1)
+    m -= 1
+    y1 *= beta
+    lk += y1
+    means = lk[:, 1:] - lk[:, :-1]
+    bins = idx[1:]                             # interval j -> bin of its end sample
+    area = y[:, 1:] + y[:, :-1]
+    area *= 0.5 * h
+    for c in range(n_ch):
+        means[c] += np.bincount(bins, weights=area[c], minlength=n_cells + 2)[1:n_cells + 1]
+    means *= 1.0 / dx_m
     if return_edge_index:
         return means, m + t
     return means
