@@ -360,8 +360,9 @@ def cell_means(x_m: np.ndarray, y: np.ndarray, x0_m: float, dx_m: float, n_cells
     """Resample samples y(x) (x non-decreasing) onto n_cells cells of width dx from x0, anti-aliased.
 
     Each cell gets the mean over its width of the piecewise-linear interpolant of the
-    samples: c_k = (1/dx) int_{x0 + k dx}^{x0 + (k+1) dx} y(x) dx, computed exactly from the
-    cumulative trapezoid integral. The cell average is a boxcar of width dx in distance
+    samples: c_k = (1/dx) int_{x0 + k dx}^{x0 + (k+1) dx} y(x) dx, computed exactly (the
+    trapezoids of the sample intervals inside the cell plus the parts of the two intervals
+    holding its edges). The cell average is a boxcar of width dx in distance
     (response sinc(kappa dx)); the linear interpolation of samples spaced d apart adds
     sinc^2(kappa d). Intervals of zero length (the vehicle standing) contribute nothing.
 
