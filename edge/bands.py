@@ -128,18 +128,38 @@ def band_mean_squares(psd, line_spacing: float, centres) -> np.ndarray:
     p = np.asarray(psd, dtype=float)
     if p.ndim < 1 or p.shape[-1] < 1:
         raise ValueError("psd must have at least one line along its last axis")
-    c = np.atleast_1d(np.asarray(centres, dtype=float))
-    if not np.all(np.isfinite(c)) or np.any(c <= 0):
-        raise ValueError(f"centres must be finite and > 0, got {centres!r}")
-    n = p.shape[-1]
-    w = band_weights(n, line_spacing, c)
-    used = w > 0
-    bad = np.isnan(p)
-    out = np.where(bad, 0.0, p) @ w.T
-    invalid = (bad.astype(float) @ used.T.astype(float)) > 0
-    _, hi = band_edges(c)
-    invalid = invalid | (hi > (n - 0.5) * line_spacing)[(None,) * (p.ndim - 1)]
-    return np.where(invalid, np.nan, out)
+    return BandGrid(p.shape[-1], line_spacing, centres).mean_squares(p)
+
+
+class BandGrid:
+    """`band_mean_squares` on one fixed grid and set of bands, the weights computed once.
+
+    For a caller that sums many spectra on the same grid (the derivation, once per
+    section): `BandGrid(n_lines, line_spacing, centres).mean_squares(psd)` equals
+    `band_mean_squares(psd, line_spacing, centres)` for psd of n_lines lines.
+    """
+
+    def __init__(self, n_lines: int, line_spacing: float, centres):
+        c = np.atleast_1d(np.asarray(centres, dtype=float))
+        if not np.all(np.isfinite(c)) or np.any(c <= 0):
+            raise ValueError(f"centres must be finite and > 0, got {centres!r}")
+        self.n_lines = int(n_lines)
+        self._w_t = np.ascontiguousarray(band_weights(self.n_lines, line_spacing, c).T)  # (lines, bands)
+        self._used_t = (self._w_t > 0).astype(float)
+        _, hi = band_edges(c)
+        self._beyond = hi > (self.n_lines - 0.5) * line_spacing  # not covered by the grid
+
+    def mean_squares(self, psd) -> np.ndarray:
+        """Band mean squares of psd (..., n_lines); NaN where a band touches a NaN line."""
+        p = np.asarray(psd, dtype=float)
+        if p.ndim < 1 or p.shape[-1] != self.n_lines:
+            raise ValueError(f"psd must have {self.n_lines} lines along its last axis, got shape {p.shape}")
+        bad = np.isnan(p)
+        out = np.where(bad, 0.0, p) @ self._w_t
+        invalid = (bad.astype(float) @ self._used_t) > 0
+        invalid |= self._beyond
+        out[invalid] = np.nan
+        return out
 
 
 def level_db(mean_square_m2, ref: float = 1e-6) -> np.ndarray:

@@ -31,7 +31,7 @@ from datetime import datetime, timezone
 
 import numpy as np
 
-from edge.bands import (EXTENSIONS, band_edges, band_mean_squares, exact_centres_cpm, iso3095_limit_db,
+from edge.bands import (EXTENSIONS, BandGrid, band_edges, exact_centres_cpm, iso3095_limit_db,
                         level_db, nominal_wavelengths_m)
 from scipy import fft as sfft
 
@@ -418,6 +418,7 @@ class SectionDeriver:
         lo, hi = band_edges(self._centres)
         self._n_lines = int(math.ceil(hi[-1] * l + 0.5)) + 1
         self._first_line = max(int(math.floor(lo[0] * l + 0.5)), 1)
+        self._band_grid = BandGrid(self._n_lines, 1.0 / l, self._centres)
         self.limit_db = iso3095_limit_db(self.bands_m, cfg.iso3095_extension)
         if cfg.prewhiten:
             top = min(0.45 * self.fs, 2.0 * cfg.v_max_mps * hi[-1])
@@ -1160,14 +1161,14 @@ class SectionDeriver:
             p = acc.sum_p / acc.used
             r[:, ~acc.valid] = np.nan
             p[:, ~acc.valid] = np.nan
-            ms = band_mean_squares(r, 1.0 / self._l, self._centres)
+            ms = self._band_grid.mean_squares(r)
             snr = None
             if acc.noise_segments == acc.used:
                 # the noise's share of each band: report only bands the data support, with
                 # the expected noise power taken off
                 nz = acc.sum_n / acc.used
                 nz[:, ~acc.valid] = np.nan
-                ms_n = band_mean_squares(nz, 1.0 / self._l, self._centres)
+                ms_n = self._band_grid.mean_squares(nz)
                 with np.errstate(divide="ignore", invalid="ignore"):
                     snr = 10.0 * np.log10(ms / ms_n)
                 ok = snr >= cfg.snr_min_db
