@@ -85,8 +85,9 @@ def accuracy() -> None:
     print("round trip (frequency-domain synthesis, 10 kHz): worst |derived - actual| per band [dB] "
           "over complete sections")
     print("mode                      v(m/s) sections  " + " ".join(f"{b:>6g}" for b in bands) + "   worst")
-    for name, cfg in (("pre-whitened (default)", DerivationConfig()),
-                      ("as written (no pre-whit.)", DerivationConfig(prewhiten=False))):
+    for name, cfg in (("inverse (default)", DerivationConfig(mode="inverse")),
+                      ("paper, pre-whitened", DerivationConfig(mode="paper")),
+                      ("paper, as written", DerivationConfig(mode="paper", prewhiten=False))):
         for v in (5.0, 10.0, 20.0):
             rec = profile_record(prof, v, 10000.0)
             errs = []
@@ -189,9 +190,9 @@ def main() -> int:
     # one core: the derivation is single-threaded; keep BLAS/FFT threads out of it
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     fs, n_ch = 10000.0, 4
-    modes = (("paper, pre-whitened (default)", DerivationConfig()),
-             ("paper, as written (no pre-whitening)", DerivationConfig(prewhiten=False)),
-             ("inverse", DerivationConfig(mode="inverse")))
+    modes = (("paper, pre-whitened", DerivationConfig(mode="paper")),
+             ("paper, as written (no pre-whitening)", DerivationConfig(mode="paper", prewhiten=False)),
+             ("inverse (default)", DerivationConfig(mode="inverse")))
     # the modes interleaved, --repeat rounds: a shared machine slows single runs by up
     # to ~40 %, so the best round is the figure (as timeit does) and the median is shown
     runs: dict[str, list[float]] = {name: [] for name, _ in modes}
@@ -209,15 +210,16 @@ def main() -> int:
               f"{cpu:.2f} s CPU (best of {args.repeat}; median {statistics.median(runs[name]):.2f} s): "
               f"{samples / cpu:,.0f} samples/s, real-time factor {args.seconds / cpu:,.0f}x "
               f"(median {args.seconds / statistics.median(runs[name]):,.0f}x), {n_secs[name]} section records")
-    paper_cpu, inverse_cpu = cpus["paper, pre-whitened (default)"], cpus["inverse"]
+    paper_cpu, inverse_cpu = cpus["paper, pre-whitened"], cpus["inverse (default)"]
     print(f"derive cost ratio inverse / paper (pre-whitened): {inverse_cpu / paper_cpu:.2f}")
     rtf = {"paper (pre-whitened)": args.seconds / paper_cpu, "inverse": args.seconds / inverse_cpu}
     verdict = ", ".join(f"{name} {x:,.0f}x {'meets' if x >= GOAL_RTF else 'MISSES'}" for name, x in rtf.items())
     print(f"derive goal: >= {GOAL_RTF:.0f}x real time for 4 ch x 10 kHz on one core: {verdict}")
-    _, _, peak_short = run(10.0, fs, n_ch, args.speed, DerivationConfig(), trace=True)
-    _, _, peak_long = run(60.0, fs, n_ch, args.speed, DerivationConfig(), trace=True)
-    print(f"derive peak memory (tracemalloc, own allocations): {peak_short / 1e6:.2f} MB for 10 s, "
-          f"{peak_long / 1e6:.2f} MB for 60 s")
+    for name, cfg in (("paper", DerivationConfig(mode="paper")), ("inverse", DerivationConfig(mode="inverse"))):
+        _, _, peak_short = run(10.0, fs, n_ch, args.speed, cfg, trace=True)
+        _, _, peak_long = run(60.0, fs, n_ch, args.speed, cfg, trace=True)
+        print(f"derive peak memory [{name}] (tracemalloc, own allocations): {peak_short / 1e6:.2f} MB for 10 s, "
+              f"{peak_long / 1e6:.2f} MB for 60 s")
     if args.accuracy:
         accuracy()
     return 0

@@ -64,13 +64,15 @@ class DerivationConfig:
         segments_per_section: K.
         section_hop_m: distance between section starts; a whole multiple of the
             segment step l_s (1 - overlap) [m].
-        v_min_mps: segments with an end speed or average speed below it are discarded.
-        smearing_max_pct: segments whose smearing exceeds it are discarded [%].
+        v_min_mps: segments with an end speed or average speed below it are discarded
+            (inverse mode: only while no noise estimate is known; docs/derivation.md).
+        smearing_max_pct: paper mode: segments whose smearing exceeds it are discarded [%].
         v_max_mps, lambda_min_m: the sampling-rate rule f_s >= 2 v_max / lambda_min.
         band_lambda_min_m, band_lambda_max_m: the one-third-octave bands reported [m].
-        mode: "paper" (segment spectra with each segment's average speed) or
-            "inverse" (the acceleration inverted in time, resampled onto uniform
-            distance cells, Welch in distance: no smearing; docs/derivation.md).
+        mode: "inverse" (the default: the acceleration inverted in time, resampled onto
+            uniform distance cells, Welch in distance: no smearing) or "paper" (segment
+            spectra with each segment's average speed, the method as published);
+            docs/derivation.md compares them.
         inverse_v_min_mps: the lowest average speed of a segment in inverse mode.
         inverse_cells_per_segment: distance cells per segment in inverse mode.
         inverse_min_response: in inverse mode a line is valid only where |G H|^2 at
@@ -110,7 +112,7 @@ class DerivationConfig:
     lambda_min_m: float = 0.03
     band_lambda_min_m: float = 0.02
     band_lambda_max_m: float = 1.0
-    mode: str = "paper"
+    mode: str = "inverse"
     inverse_v_min_mps: float = 0.25
     inverse_cells_per_segment: int = 2048
     inverse_min_response: float = 0.7
@@ -869,6 +871,11 @@ class SectionDeriver:
             if self._inverse:
                 if not (va >= self._v_floor):
                     reason = "low-speed"
+                elif not self._noise_available() and not (min(v1, v2, va) >= self.config.v_min_mps):
+                    # no noise estimate yet (none configured, no standstill measured): nothing
+                    # tells a slow segment's noise-amplified long bands from roughness, so the
+                    # paper's speed floor holds until one is known
+                    reason = "low-speed"
             elif not (min(v1, v2, va) >= self.config.v_min_mps):
                 reason = "low-speed"
             else:
@@ -949,7 +956,8 @@ class SectionDeriver:
     def _standstill_noise(self, a: np.ndarray, pe: np.ndarray, v: np.ndarray) -> None:
         """Feed the standstill noise estimator: runs of valid samples without movement."""
         n = a.shape[0]
-        steps = np.diff(pe)
+        with np.errstate(invalid="ignore"):  # -inf - -inf before the first position: NaN, not still
+            steps = np.diff(pe)
         if n >= 2 and steps.min() > 1e-4:
             # moving throughout (the common case): no run of still samples survives the
             # chunk, so the loop below would end with an empty window; skip it

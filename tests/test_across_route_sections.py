@@ -29,8 +29,8 @@ def synth(rail, direction, speed_mps):
     return rec.accel_mps2, chain
 
 
-def derive(accel, chain, speed, block=500, off_route=None, **kw):
-    der = RouteSectionDeriver(FS_HZ, DerivationConfig(), **kw)
+def derive(accel, chain, speed, block=500, off_route=None, mode="inverse", **kw):
+    der = RouteSectionDeriver(FS_HZ, DerivationConfig(mode=mode), **kw)
     out = []
     n = accel.size
     spd = np.full(n, speed) if np.isscalar(speed) else speed
@@ -89,8 +89,9 @@ def test_anchoring_removes_gps_noise_from_the_chainage(rail):
         assert sec.segments_used >= 9 and set(sec.segments_discarded) <= {"missing-samples"}, sec.segments_discarded
         assert 9.5 < sec.speed_min_mps <= sec.speed_max_mps < 10.5
     # the same chainage without the speed to anchor it: segment speeds from the noisy
-    # chainage alone are far off, and most segments are discarded for it
-    raw, _ = derive(accel, noisy_chain, np.full(chain.size, np.nan))
+    # chainage alone are far off, and most segments are discarded for it (the paper
+    # mode's smearing check; the inverse mode has none: it resamples what it is given)
+    raw, _ = derive(accel, noisy_chain, np.full(chain.size, np.nan), mode="paper")
     used = sum(s.section.segments_used for s in raw if s.index >= 3)
     lost = sum(n for s in raw if s.index >= 3 for r, n in s.section.segments_discarded.items()
                if r in ("smearing", "low-speed", "reversing"))

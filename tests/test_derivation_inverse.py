@@ -87,7 +87,7 @@ def test_paper_mode_smears_where_inverse_does_not(accelerating):
     # the corrugation's 0.1 m peak spreads into its neighbours by several dB
     prof, a, pos, lsb = accelerating
     s0 = CASES["1.0-8.4"]
-    cfg = DerivationConfig(noise_density_mps2_per_rthz=NOISE, adc_lsb_mps2=lsb, v_min_mps=0.5,
+    cfg = DerivationConfig(mode="paper", noise_density_mps2_per_rthz=NOISE, adc_lsb_mps2=lsb, v_min_mps=0.5,
                            smearing_max_pct=1e6)
     s = section_at(a, pos, s0, cfg)
     err = s.levels_db - truth(prof, s0, s0 + 22.0)

@@ -59,18 +59,21 @@ def test_round_trip_within_half_db_every_band_valid(profile, speed):
 def test_paper_procedure_as_written_misses_long_wavelengths(profile):
     # the measurement that motivates the pre-whitening: no pre-whitening, window leakage
     # of the omega^2-rising acceleration spectrum biases the long-wavelength bands
-    e = errors(profile, 20.0, DerivationConfig(prewhiten=False))
+    e = errors(profile, 20.0, DerivationConfig(mode="paper", prewhiten=False))
     worst_band = int(np.argmax(np.max(np.abs(e), axis=0)))
     assert np.max(np.abs(e)) > 1.0
     assert nominal_wavelengths_m()[worst_band] >= 0.25
 
 
-def test_nyquist_limits_bands_at_low_sample_rate(profile):
+@pytest.mark.parametrize("mode", ["inverse", "paper"])
+def test_nyquist_limits_bands_at_low_sample_rate(profile, mode):
     # 1400 Hz at 20 m/s: Nyquist wavenumber 35 cycles/m, so bands whose upper edge is
-    # above it (25 mm, 20 mm) are not valid, the rest are
+    # above it (31.5 mm, 25 mm, 20 mm) are not valid, the rest are, in both modes (the
+    # inverse mode needs G H ~ 1 up to 28 cycles/m = 560 Hz = 0.4 f_s there)
     fs = 1400.0
     rec = profile_record(profile, 20.0, fs, drop_above_nyquist=True)
-    sections = [s for s in derive_sections(rec.accel_mps2, fs, rec.position_m) if s.segments_used == 10]
+    sections = [s for s in derive_sections(rec.accel_mps2, fs, rec.position_m, DerivationConfig(mode=mode))
+                if s.segments_used == 10]
     assert sections
     bands = nominal_wavelengths_m()
     hi_edge = exact_centres_cpm(bands) * 10 ** 0.05

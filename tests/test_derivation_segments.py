@@ -1,5 +1,6 @@
 """Segmenter, discard reasons, kinematics, the fixed grid, bad input (issue 2)."""
 
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -86,7 +87,7 @@ def test_smearing_discarded_then_used_as_speed_rises():
     v0, acc = 4.0, 5.0
     t = np.arange(int(8.0 * FS)) / FS
     pos = v0 * t + acc * t * t / 2
-    secs = derive_sections(noise(t.size), FS, pos, NOPW)
+    secs = derive_sections(noise(t.size), FS, pos, dataclasses.replace(NOPW, mode="paper"))
     first = secs[0]
     # closed form per segment g (start 2g m): v1 = sqrt(v0^2 + 2 a 2g), v2 = sqrt(v1^2 + 2 a 4)
     expected = 0

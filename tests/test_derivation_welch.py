@@ -33,7 +33,7 @@ def derive_in_blocks(a, pos, block, config):
 @pytest.mark.parametrize("block", [1, 7, 1000, 4096, 50000, 120000])
 def test_streaming_periodogram_average_equals_scipy_welch(block):
     a, pos = record(2)
-    config = DerivationConfig()
+    config = DerivationConfig(mode="paper")
     d, sections = derive_in_blocks(a, pos, block, config)
     y = prewhiten(a, d.prewhitening)  # the one-shot reference of the signal that is windowed
     full = [s for s in sections if s.segments_used == 10]
@@ -48,7 +48,7 @@ def test_streaming_periodogram_average_equals_scipy_welch(block):
 
 def test_paper_as_written_windows_the_raw_acceleration():
     a, pos = record(1, seconds=8.0, seed=3)
-    d, sections = derive_in_blocks(a, pos, 1000, DerivationConfig(prewhiten=False))
+    d, sections = derive_in_blocks(a, pos, 1000, DerivationConfig(mode="paper", prewhiten=False))
     lines = np.arange(d._first_line, d._n_lines)
     full = [s for s in sections if s.segments_used == 10]
     assert full
@@ -71,7 +71,9 @@ def test_streaming_prewhitener_equals_one_shot(block):
     s = StreamingPrewhitener(design, 3)
     y = np.concatenate([s.process(x[i:i + block]) for i in range(0, len(x), block)] + [s.flush()])
     assert y.shape == x.shape
-    np.testing.assert_allclose(y, ref, rtol=0, atol=1e-12 * np.max(np.abs(ref)))
+    # rounding only (FFT overlap-save against direct convolution); G_2's gain near the top
+    # (it undoes G_1's bilinear warping, x20 at 0.45 f_s) scales it
+    np.testing.assert_allclose(y, ref, rtol=0, atol=1e-11 * np.max(np.abs(ref)))
 
 
 def test_prewhitening_inverts_h_in_the_band():

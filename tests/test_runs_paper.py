@@ -29,7 +29,7 @@ KEEP_ALL = dict(v_min_mps=0.1, smearing_max_pct=1e6)
 
 
 def _section(raw_dir, origin_m: float, **derivation):
-    cfg = PipelineConfig(derivation=dataclasses.replace(DerivationConfig(), **derivation), section_origin_m=origin_m)
+    cfg = PipelineConfig(derivation=dataclasses.replace(DerivationConfig(mode="paper"), **derivation), section_origin_m=origin_m)
     records = [r for r in replay_files([str(raw_dir / "raw.mcap")], cfg) if r["section"] == 0]
     assert len(records) == 1
     d, r = read_truth_csv(raw_dir / "truth.csv")
