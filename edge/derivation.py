@@ -1074,7 +1074,7 @@ class SectionDeriver:
         Returns (p (B, C, L), r (B, C, L), valid (B, L), noise (B, C, L) or None), B the
         number of segments, L the number of lines.
         """
-        l, nc, dx = self._l, self._nc, self._dx
+        nc, dx = self._nc, self._dx
         n_b = len(pending)
         cells, edge_t, cps = self._inverse_cells(pending)
         n_ch = cells.shape[0]
