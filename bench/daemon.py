@@ -31,7 +31,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-EMULATOR_THREADS = ("hil-adc", "hil-gps", "sim-laps", "MainThread")
+EMULATOR_THREADS = ("hil-adc", "hil-gps", "sim-laps", "MainThread", "drain-can", "drain-gps")
 
 
 def rss_bytes() -> int:
@@ -40,6 +40,88 @@ def rss_bytes() -> int:
             if line.startswith("VmRSS:"):
                 return int(line.split()[1]) * 1024
     return 0
+
+
+SAMPLE_WALL_S = 0.2
+#: the RSS "at" a moment is the median of the samples in this much run time before it:
+#: the level, not whichever in-flight buffer (a block, a chunk, a section's FFTs, all
+#: mmapped and given back at once) happened to be resident at that instant
+LEVEL_WINDOW_S = 30.0
+
+
+def level(samples: list[tuple[float, int]], at_s: float) -> int:
+    """Median RSS of the samples taken in the LEVEL_WINDOW_S of run time up to `at_s`."""
+    window = sorted(r for t, r in samples if at_s - LEVEL_WINDOW_S <= t <= at_s)
+    if not window:
+        window = [min(samples, key=lambda x: abs(x[0] - at_s))[1]]
+    return window[len(window) // 2]
+
+
+class Drain:
+    """The control run's bare reader: takes every CAN frame and NMEA byte off the emulators' bus and pty."""
+
+    def __init__(self, cfg) -> None:
+        import can
+
+        self.bus = can.Bus(interface="virtual", channel=cfg.adc.can.channel, receive_own_messages=False)
+        self.fd = os.open(cfg.gps.port, os.O_RDONLY | os.O_NONBLOCK | os.O_NOCTTY)
+        self.frames = 0
+        self.nmea_bytes = 0
+        self._stop = threading.Event()
+        self._threads = [threading.Thread(target=f, name=n, daemon=True)
+                         for f, n in ((self._can, "drain-can"), (self._gps, "drain-gps"))]
+        for t in self._threads:
+            t.start()
+
+    def _can(self) -> None:
+        while not self._stop.is_set():
+            if self.bus.recv(timeout=0.1) is not None:
+                self.frames += 1
+
+    def _gps(self) -> None:
+        import select
+
+        while not self._stop.is_set():
+            if select.select([self.fd], [], [], 0.1)[0]:
+                try:
+                    self.nmea_bytes += len(os.read(self.fd, 65536))
+                except BlockingIOError:
+                    pass
+
+    def stop(self) -> None:
+        self._stop.set()
+        for t in self._threads:
+            t.join(2.0)
+        self.bus.shutdown()
+        os.close(self.fd)
+
+
+def smaps() -> dict[str, tuple[str, int, int]]:
+    """Every mapping of this process: start address -> (name, size KiB, Rss KiB)."""
+    out: dict[str, tuple[str, int, int]] = {}
+    key = None
+    with open("/proc/self/smaps") as f:
+        for line in f:
+            head = line.split(None, 1)[0]
+            if "-" in head and not head.endswith(":"):
+                parts = line.split()
+                a, b = head.split("-")
+                key = a
+                out[key] = (parts[5] if len(parts) > 5 else f"[anon {parts[1]}]", (int(b, 16) - int(a, 16)) // 1024, 0)
+            elif head == "Rss:" and key is not None:
+                name, size, _ = out[key]
+                out[key] = (name, size, int(line.split()[1]))
+    return out
+
+
+def memory_line(mem: dict) -> str:
+    def mib(k):
+        v = mem.get(k)
+        return "-" if v is None else f"{v / 2**20:.1f}"
+
+    return (f"RSS {mib('rss_bytes')} = anon {mib('rss_anon_bytes')} + file {mib('rss_file_bytes')} + shmem "
+            f"{mib('rss_shmem_bytes')} MiB; malloc in use {mib('malloc_in_use_bytes')} (mmapped "
+            f"{mib('malloc_mmapped_bytes')}), free held {mib('malloc_free_bytes')} MiB")
 
 
 def thread_cpu_s() -> dict[str, float]:
@@ -71,6 +153,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--config", metavar="FILE", help="daemon TOML whose [storage]/[derivation]/... tables apply")
     ap.add_argument("--trace", action="store_true",
                     help="also print the Python allocations that grew most from minute 1 (tracemalloc; slower)")
+    ap.add_argument("--breakdown", action="store_true",
+                    help="also print the mappings (/proc/self/smaps) whose resident size changed most from minute 1")
+    ap.add_argument("--emulators-only", action="store_true",
+                    help="control run: the same emulators and laps, drained by a bare reader, no daemon "
+                         "(the process's RSS without the daemon)")
     ap.add_argument("--data-dir", help="where the daemon writes (default: a temporary directory, removed)")
     ap.add_argument("--cache", default=str(Path(tempfile.gettempdir()) / "roughlog-bench-simcache"),
                     help="simulation cache directory")
@@ -79,6 +166,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from edge.commands.run import SimulatedTram, load_simulated_run, simulated_config
     from edge.daemon import Daemon
+    from edge.memory import process_memory
     from sim.scenario import load_scenario
 
     base = load_scenario("line")
@@ -110,36 +198,47 @@ def main(argv: list[str] | None = None) -> int:
     data_dir = Path(args.data_dir) if args.data_dir else Path(tempfile.mkdtemp(prefix="roughlog-bench-"))
     tram = SimulatedTram(run, args.speedup, loop=True, lap_lines=laps_ns.__getitem__)
     cfg = simulated_config(scenario, run, data_dir, tram, args.config)
-    daemon = Daemon(cfg, run_id="bench-line-4ch", speedup=args.speedup, source_label="sim")
+    daemon = None if args.emulators_only else Daemon(cfg, run_id="bench-line-4ch", speedup=args.speedup,
+                                                     source_label="sim")
+    drain = None
     total_s = args.minutes * 60.0
+    # RSS sampled every SAMPLE_WALL_S of wall time: (run time s, bytes)
+    samples: list[tuple[float, int]] = []
     try:
         if args.trace:
             import tracemalloc
 
             tracemalloc.start(4)
-        daemon.start()
+        if daemon is not None:
+            daemon.start()
+        else:
+            drain = Drain(cfg)
         tram.start()
         cpu0 = thread_cpu_s()
         wall0 = time.monotonic()
-        rss_1 = None
+        mem_1 = None
         rss_track: list[tuple[float, int]] = []
-        next_sample_s = 300.0
-        while tram.played_s < total_s:
-            time.sleep(0.2)
-            if tram.played_s >= next_sample_s:
-                rss_track.append((tram.played_s, rss_bytes()))
-                next_sample_s += 300.0
-            if rss_1 is None and tram.played_s >= 60.0:
-                rss_1 = rss_bytes()
+        next_mark_s = 300.0
+        while True:
+            time.sleep(SAMPLE_WALL_S)
+            played = tram.played_s
+            samples.append((played, rss_bytes()))
+            if played >= next_mark_s:
+                rss_track.append((next_mark_s, level(samples, next_mark_s)))
+                next_mark_s += 300.0
+            if mem_1 is None and played >= 60.0:
                 cpu_1 = thread_cpu_s()
                 snap_1 = tracemalloc.take_snapshot() if args.trace else None
-                played_1 = tram.played_s
+                mem_1, maps_1 = process_memory(), smaps()
+                played_1 = played
             errs = tram.errors()
             if errs:
                 print("emulator error:", errs)
                 return 1
-        rss_end = rss_bytes()
+            if played >= total_s:
+                break
         cpu_end = thread_cpu_s()
+        mem_end, maps_end = process_memory(), smaps()
         if args.trace:
             for stat in tracemalloc.take_snapshot().compare_to(snap_1, "traceback")[:8]:
                 print(f"grew {stat.size_diff / 1024:+.0f} KiB in {stat.count_diff:+d} blocks at:")
@@ -147,38 +246,64 @@ def main(argv: list[str] | None = None) -> int:
                     print("   ", line)
         played = tram.played_s
         wall = time.monotonic() - wall0
-        status = daemon.status()
+        status = daemon.status() if daemon is not None else None
     finally:
         tram.stop()
-        daemon.request_stop()
-        daemon.stop()
+        if daemon is not None:
+            daemon.request_stop()
+            daemon.stop()
+        if drain is not None:
+            drain.stop()
         if not args.data_dir:
             shutil.rmtree(data_dir, ignore_errors=True)
 
-    def daemon_cpu(snap_a, snap_b):
-        names = set(snap_a) | set(snap_b)
-        return sum(snap_b.get(n, 0.0) - snap_a.get(n, 0.0) for n in names if n not in EMULATOR_THREADS)
+    rss_1 = level(samples, 60.0)
+    rss_end = level(samples, played)
+    peak_first = max(r for t, r in samples if t <= 300.0)
+    peak_last = max(r for t, r in samples if t >= played - 300.0)
+    what = "emulators only (no daemon)" if daemon is None else "daemon + emulators"
+    if daemon is not None:
+        def daemon_cpu(snap_a, snap_b):
+            names = set(snap_a) | set(snap_b)
+            return sum(snap_b.get(n, 0.0) - snap_a.get(n, 0.0) for n in names if n not in EMULATOR_THREADS)
 
-    cpu_daemon = daemon_cpu(cpu0, cpu_end)
-    cpu_after_1 = daemon_cpu(cpu_1, cpu_end)
-    emu = sum(cpu_end.get(n, 0.0) - cpu0.get(n, 0.0) for n in EMULATOR_THREADS)
-    adc = next(s for s in status["sources"] if s["name"] == "adc")
-    per_thread = {n: cpu_end.get(n, 0.0) - cpu0.get(n, 0.0) for n in cpu_end if n not in EMULATOR_THREADS}
-    print(f"run time {played / 60:.1f} min played in {wall:.0f} s wall ({played / wall:.1f}x real time), "
-          f"{status['sections_done']} section records, {adc['frames_in']} CAN frames, "
-          f"frames lost {adc['frames_lost']}, ADC queue dropped {adc['queue_dropped']}, "
-          f"raw dropped {status['disk']['raw_dropped']}, queue high water: ADC {status['queues']['adc_high_water']}"
-          f" blocks, storage {status['queues']['storage_high_water']} items")
-    print("daemon CPU by thread (s): " + ", ".join(f"{n} {v:.1f}" for n, v in sorted(per_thread.items(),
-                                                                                      key=lambda x: -x[1])))
-    print(f"daemon CPU share at real-time pace: {100 * cpu_daemon / played:.2f} % of one core "
-          f"({cpu_daemon:.1f} s CPU for {played:.0f} s of run; after minute 1: "
-          f"{100 * cpu_after_1 / (played - played_1):.2f} %) (goal < 10 %); emulators {100 * emu / played:.2f} %")
+        cpu_daemon = daemon_cpu(cpu0, cpu_end)
+        cpu_after_1 = daemon_cpu(cpu_1, cpu_end)
+        emu = sum(cpu_end.get(n, 0.0) - cpu0.get(n, 0.0) for n in EMULATOR_THREADS)
+        adc = next(s for s in status["sources"] if s["name"] == "adc")
+        per_thread = {n: cpu_end.get(n, 0.0) - cpu0.get(n, 0.0) for n in cpu_end if n not in EMULATOR_THREADS}
+        print(f"run time {played / 60:.1f} min played in {wall:.0f} s wall ({played / wall:.1f}x real time), "
+              f"{status['sections_done']} section records, {adc['frames_in']} CAN frames, "
+              f"frames lost {adc['frames_lost']}, ADC queue dropped {adc['queue_dropped']}, "
+              f"raw dropped {status['disk']['raw_dropped']}, queue high water: ADC {status['queues']['adc_high_water']}"
+              f" blocks, storage {status['queues']['storage_high_water']} items")
+        print("daemon CPU by thread (s): " + ", ".join(f"{n} {v:.1f}" for n, v in sorted(per_thread.items(),
+                                                                                          key=lambda x: -x[1])))
+        print(f"daemon CPU share at real-time pace: {100 * cpu_daemon / played:.2f} % of one core "
+              f"({cpu_daemon:.1f} s CPU for {played:.0f} s of run; after minute 1: "
+              f"{100 * cpu_after_1 / (played - played_1):.2f} %) (goal < 10 %); emulators {100 * emu / played:.2f} %")
+    else:
+        print(f"run time {played / 60:.1f} min played in {wall:.0f} s wall ({played / wall:.1f}x real time), "
+              f"{drain.frames} CAN frames and {drain.nmea_bytes} NMEA bytes drained (no daemon)")
+    print(f"RSS ({what}; median over the {LEVEL_WINDOW_S:.0f} s of run before each moment):")
     if rss_track:
         print("RSS every 5 min of run: " + ", ".join(f"{t / 60:.0f} min {r / 2**20:.1f}" for t, r in rss_track)
               + " MiB")
     print(f"RSS at minute 1: {rss_1 / 2**20:.1f} MiB, at minute {played / 60:.0f}: {rss_end / 2**20:.1f} MiB, "
           f"growth {(rss_end - rss_1) / 2**20:+.2f} MiB (goal < 2 MB)")
+    print(f"RSS peak in the first 5 min: {peak_first / 2**20:.1f} MiB, in the last 5 min: {peak_last / 2**20:.1f} MiB, "
+          f"growth {(peak_last - peak_first) / 2**20:+.2f} MiB")
+    print(f"memory at minute 1 (at that instant): {memory_line(mem_1)}")
+    print(f"memory at the end (at that instant):  {memory_line(mem_end)}")
+    if args.breakdown:
+        grew = []
+        for addr in set(maps_1) | set(maps_end):
+            n1, s1, r1 = maps_1.get(addr, ("", 0, 0))
+            n2, s2, r2 = maps_end.get(addr, (n1, 0, 0))
+            grew.append((r2 - r1, n2 or n1, addr, s1, s2, r1, r2))
+        grew.sort(key=lambda x: -abs(x[0]))
+        for d, name, addr, s1, s2, r1, r2 in grew[:12]:
+            print(f"  mapping {addr} {name}: Rss {r1} -> {r2} KiB ({d:+d}), size {s1} -> {s2} KiB")
     return 0
 
 

@@ -43,6 +43,7 @@ import numpy as np
 
 from edge import rawlog
 from edge.config import DaemonConfig
+from edge import memory
 from edge.sdnotify import Notifier
 from edge.status import StatusServer
 from edge.storage import Quota, RawStore, SummaryStore, recover_data_dir
@@ -54,6 +55,8 @@ STATUS_EVERY_S = 10.0
 RAW_STATUS_EVERY_S = 30.0
 QUOTA_EVERY_S = 2.0
 READY_WAIT_S = 10.0
+#: how often the storage loop gives malloc's free pages back to the system (see edge.memory)
+TRIM_EVERY_S = 5.0
 
 
 class TimeScale:
@@ -320,6 +323,7 @@ class Daemon:
         self.recovery: list = []
         self.last_records: collections.deque = collections.deque(maxlen=64)
         self.on_record: Callable[[dict], None] | None = None
+        self.malloc_tuned = False
 
     # -- errors -------------------------------------------------------------
     def error(self, text: str) -> None:
@@ -332,6 +336,9 @@ class Daemon:
     def start(self) -> None:
         cfg = self.config
         st = cfg.storage
+        # before any thread of ours exists: fixed malloc tunables, whatever the environment
+        # (a flat RSS for months; edge.memory says why). No glibc: nothing to tune.
+        self.malloc_tuned = memory.tune_malloc()
         for d in (st.data_dir, st.raw_dir, st.summaries_dir):
             d.mkdir(parents=True, exist_ok=True)
         # 1. recover what a power cut left unfinished, before anything new is written
@@ -614,6 +621,7 @@ class Daemon:
 
     def _storage_loop(self) -> None:
         next_quota = 0.0
+        next_trim = time.monotonic() + TRIM_EVERY_S
         summary_opened = time.monotonic()
         while True:
             items = self.store_q.get_all(0.2, max_items=4096)
@@ -635,6 +643,11 @@ class Daemon:
                 if now - summary_opened >= self.config.storage.rotate_interval_s:
                     self.summaries.rotate()
                     summary_opened = now
+                if now >= next_trim:
+                    # the threads' freed fragments back to the system, so they do not
+                    # add up in the RSS over hours (about 1 ms; see edge.memory)
+                    memory.trim()
+                    next_trim = now + TRIM_EVERY_S
             except Exception as exc:  # noqa: BLE001
                 self.error(f"storage: {type(exc).__name__}: {exc}")
                 time.sleep(0.2)
@@ -848,6 +861,7 @@ class Daemon:
                        "storage": len(self.store_q), "storage_high_water": self.store_q.high_water},
             "pipeline": pipeline_status, "disk": disk, "upload": upload,
             "recovery": [r.describe() for r in self.recovery],
+            "memory": {**memory.process_memory(), "malloc_tuned": self.malloc_tuned},
             "errors_total": self._error_count, "last_errors": errors,
         }
 

@@ -17,7 +17,9 @@ longitude and (with a route) the direction filled in.
 Nothing here touches files, threads or clocks: the daemon calls it from its
 worker thread, `roughlog replay` from a loop over a recording, with the same
 results. Memory is fixed: the timeline and the deriver are bounded, and the
-position/UTC and fix histories kept for the section centres are bounded deques.
+position/UTC and fix histories kept for the section centres are fixed rings
+(`FixedRing`: numpy arrays allocated once, at their full size, when the pipeline
+is built, so the resident memory does not creep up while they fill).
 
 `section_origin_m` shifts the section grid: the deriver sees chainage −
 origin, so section 0 spans [origin, origin + section length) (the paper's "22 m
@@ -39,6 +41,40 @@ from edge.timeline import Timeline, TimelineConfig
 # at 20 blocks/s and 10 fixes/s, far longer than a section takes to be emitted.
 _POS_HISTORY = 12000
 _FIX_HISTORY = 6000
+
+
+class FixedRing:
+    """The newest `capacity` rows of `width` floats, in an array allocated once.
+
+    Unlike a deque of tuples, which allocates an object per entry until it is full
+    (minutes of growing memory), the ring's memory is taken at construction.
+    """
+
+    def __init__(self, capacity: int, width: int) -> None:
+        if capacity < 1 or width < 1:
+            raise ValueError(f"FixedRing needs capacity >= 1 and width >= 1, got {capacity}, {width}")
+        self._a = np.zeros((int(capacity), int(width)), dtype=np.float64)
+        self._a.fill(0.0)  # touch every page now: resident from the start, not as it fills
+        self._next = 0
+        self._n = 0
+
+    def append(self, *row: float) -> None:
+        self._a[self._next] = row
+        self._next = (self._next + 1) % self._a.shape[0]
+        self._n = min(self._n + 1, self._a.shape[0])
+
+    def clear(self) -> None:
+        self._next = 0
+        self._n = 0
+
+    def __len__(self) -> int:
+        return self._n
+
+    def array(self) -> np.ndarray:
+        """The rows held, oldest first (a new array)."""
+        if self._n < self._a.shape[0]:
+            return self._a[:self._n].copy()
+        return np.concatenate((self._a[self._next:], self._a[:self._next]))
 
 
 @dataclass(frozen=True)
@@ -113,8 +149,8 @@ class Pipeline:
             self.deriver = SectionDeriver(float(sample_rate_hz), self.config.derivation, self.n_channels)
         self.timeline = Timeline(self.config.timeline, float(sample_rate_hz), chainage_fn=self._chainage)
         self._parser = None
-        self._pos_hist: collections.deque = collections.deque(maxlen=_POS_HISTORY)  # (position_m, utc_s)
-        self._fix_hist: collections.deque = collections.deque(maxlen=_FIX_HISTORY)  # (utc_s, lat, lon)
+        self._pos_hist = FixedRing(_POS_HISTORY, 2)  # (position_m, utc_s)
+        self._fix_hist = FixedRing(_FIX_HISTORY, 3)  # (utc_s, lat_deg, lon_deg)
         self._flags: set[str] = set()
         self.counts = collections.Counter()
 
@@ -132,7 +168,7 @@ class Pipeline:
         self.timeline.push_fix(fix)
         self.counts["fixes"] += 1
         if fix.valid and math.isfinite(fix.lat_deg) and math.isfinite(fix.lon_deg) and math.isfinite(fix.utc_s):
-            self._fix_hist.append((float(fix.utc_s), float(fix.lat_deg), float(fix.lon_deg)))
+            self._fix_hist.append(float(fix.utc_s), float(fix.lat_deg), float(fix.lon_deg))
         return self._drain(force=False)
 
     def push_nmea(self, text: str | bytes, receive_monotonic_s: float) -> list[dict]:
@@ -167,7 +203,7 @@ class Pipeline:
             fin = np.flatnonzero(np.isfinite(pb.position_m) & np.isfinite(pb.utc_s))
             if fin.size:
                 for i in (fin[0], fin[-1]):
-                    self._pos_hist.append((float(pb.position_m[i]), float(pb.utc_s[i])))
+                    self._pos_hist.append(float(pb.position_m[i]), float(pb.utc_s[i]))
             self._flags.update(pb.flags)
             accel = pb.block.samples.astype(np.float64) * pb.block.scale_mps2_per_count
             if self._chainage is not None:
@@ -184,9 +220,9 @@ class Pipeline:
         arrays; None while there are fewer than two of either."""
         if len(self._pos_hist) < 2 or len(self._fix_hist) < 2:
             return None
-        ph = np.array(self._pos_hist)
+        ph = self._pos_hist.array()
         order = np.argsort(ph[:, 0], kind="stable")
-        return ph[order, 0], ph[order, 1], np.array(self._fix_hist)
+        return ph[order, 0], ph[order, 1], self._fix_hist.array()
 
     def _centre(self, chainage_m: float, hist) -> tuple[float | None, float | None]:
         """Latitude/longitude where the vehicle was at chainage_m (interpolated), or (None, None).

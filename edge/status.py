@@ -194,6 +194,11 @@ def format_status(s: dict) -> str:
                      f"last success {u.get('last_success') or '-'}, last error {u.get('last_error') or '-'}")
     else:
         lines.append("  upload: not configured")
+    mem = s.get("memory")
+    if mem:
+        lines.append(f"  memory: RSS {_bytes(mem.get('rss_bytes'))} (anonymous {_bytes(mem.get('rss_anon_bytes'))}, "
+                     f"files {_bytes(mem.get('rss_file_bytes'))}), malloc in use {_bytes(mem.get('malloc_in_use_bytes'))}"
+                     f", free held {_bytes(mem.get('malloc_free_bytes'))}")
     errs = s.get("last_errors") or []
     if errs:
         lines.append("  last errors:")

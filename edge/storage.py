@@ -48,6 +48,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterable
 
+import numpy as np
+
 from edge import rawlog
 from edge.config import StorageConfig
 
@@ -249,8 +251,12 @@ class SummaryStore:
         self.directory.mkdir(parents=True, exist_ok=True)
         self.run_id = run_id
         self.on_closed = on_closed
-        self._keys: set = set()
-        self._order: collections.deque = collections.deque()
+        # the newest DEDUP_WINDOW keys in a ring allocated once (fixed memory from the
+        # start; a set and a deque would grow for hours until the window is full)
+        self._keys = np.zeros(DEDUP_WINDOW, dtype=np.uint64)
+        self._keys.fill(0)  # resident now, not page by page as it fills
+        self._n_keys = 0
+        self._next_key = 0
         self._load_recent_keys()
         self._index = _next_index(self.directory, run_id, (SUMMARY_SUFFIX, SUMMARY_SUFFIX + PARTIAL))
         self._file = None
@@ -260,10 +266,12 @@ class SummaryStore:
         self.bytes_written = 0
 
     def _remember(self, key: int) -> None:
-        self._keys.add(key)
-        self._order.append(key)
-        if len(self._order) > DEDUP_WINDOW:
-            self._keys.discard(self._order.popleft())
+        self._keys[self._next_key] = key
+        self._next_key = (self._next_key + 1) % DEDUP_WINDOW
+        self._n_keys = min(self._n_keys + 1, DEDUP_WINDOW)
+
+    def _known(self, key: int) -> bool:
+        return bool(np.any(self._keys[:self._n_keys] == np.uint64(key)))
 
     def _load_recent_keys(self) -> None:
         files = sorted(self.directory.glob(f"*{SUMMARY_SUFFIX}"), key=lambda p: p.stat().st_mtime)
@@ -288,7 +296,7 @@ class SummaryStore:
     def append(self, record: dict) -> bool:
         """Append one record (fsynced before returning); False if its key was already stored."""
         key = record_key(record)
-        if key in self._keys:
+        if self._known(key):
             self.duplicates += 1
             return False
         line = (json.dumps(record, separators=(",", ":"), allow_nan=False) + "\n").encode()
