@@ -5,13 +5,27 @@ own encoder on python-can's virtual bus), GPS at 10 Hz (NMEA on a real pty). The
 simulated tram is the 1 km `line` scenario with 4 channels, driven lap after lap
 (`roughlog run --simulate --loop`) `--speedup` times faster than real time, for
 `--minutes` of run time. The daemon is `edge.daemon.Daemon`, in this process with
-the emulators; its CPU is the CPU time of its own threads (readers, pipeline,
-storage, status), read from /proc/self/task/*/stat, so the emulators' threads are
-not counted. CPU share at real-time pace = daemon CPU seconds / seconds of run.
-RSS is the whole process's (daemon + emulators, whose buffers are allocated
-before minute 1), at minute 1 and at the end of the run.
+the emulators (python-can's virtual bus does not cross processes).
 
-    python bench/daemon.py [--minutes 60] [--speedup 10] [--data-dir DIR]
+CPU: the CPU time of the daemon's own threads (readers, pipeline, storage,
+status), read from /proc/self/task/*/stat, so the emulators' threads are not
+counted. CPU share at real-time pace = daemon CPU seconds / seconds of run.
+
+RSS: what the printed RSS figures include is the WHOLE process: the daemon plus
+the emulators and this script (the run's counts, every lap's NMEA synthesised
+before the measurement, so the emulators allocate nothing that stays while the
+RSS is watched). `--emulators-only` is the control run: the same emulators and
+laps drained by a bare reader, no daemon; its RSS growth is what the process
+grows without the daemon. RSS is sampled every 0.2 s of wall time; the RSS "at"
+a moment (minute 1, every 5 min, the end) is the median of the samples in the
+30 s of run before it: the level, not whichever transient buffer (a block, a
+chunk, a section's FFTs: all given back at once) happened to be resident at one
+instant; the peaks of the first and the last 5 min are printed too. `--breakdown`
+adds the mappings (/proc/self/smaps) whose resident size changed most; the
+"memory at" lines split the RSS into anonymous / file-backed / shared and show
+glibc malloc's in-use and free-but-held totals (`edge.memory`).
+
+    python bench/daemon.py [--minutes 60] [--speedup 10] [--emulators-only] [--breakdown] [--data-dir DIR]
 
 Goals (issue 5): < 10 % of one core at real-time pace, RSS growth < 2 MB.
 """

@@ -58,7 +58,7 @@ def run(args: argparse.Namespace) -> int:
         cfg = load_config(args.config)
         rep.line(True, "config", f"{cfg.source} is valid (vehicle {cfg.vehicle_id or '-'}, ADC {cfg.adc.kind} "
                                  f"{cfg.adc.sample_rate_hz:g} Hz >= minimum {cfg.min_sample_rate_hz:.1f} Hz, "
-                                 f"{len(cfg.channels)} channels)")
+                                 f"{len(cfg.channels)} channel{'' if len(cfg.channels) == 1 else 's'})")
     except ConfigError as exc:
         rep.line(False, "config", f"{len(exc.problems)} problem(s)")
         for p in exc.problems:

@@ -1,0 +1,169 @@
+"""The daemon's memory stays flat: malloc tuned at start, fixed-size histories, a flat RSS.
+
+- `edge.memory.tune_malloc` really fixes glibc's mmap threshold (checked in a fresh
+  interpreter against the untuned default, which is the behaviour that let the
+  daemon's RSS creep up: big numpy temporaries carved from the arenas after the
+  first big free);
+- the pipeline's histories and the summaries' duplicate keys take their memory
+  when built, not while they fill (tracemalloc);
+- the real daemon (`roughlog run --simulate --loop`, a subprocess) reports its
+  memory in its status, with malloc tuned, and its RSS level after warm-up stays
+  within a bound over minutes of run.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+import tracemalloc
+
+import numpy as np
+import pytest
+
+from daemon_helpers import ROOT, SHORT_SCENARIO, env_with_cache, start_roughlog, stop, wait_for
+from edge import memory
+from edge.pipeline import FixedRing
+from edge.status import query_status
+
+GLIBC = memory.mallinfo() is not None
+
+_PROBE = r"""
+import json, sys
+import numpy as np
+from edge import memory
+tuned = memory.tune_malloc() if sys.argv[1] == "tuned" else None
+big = np.ones(8 << 20, dtype=np.uint8)   # mmapped (default threshold 128 KiB) ...
+del big                                  # ... and its free raises glibc's dynamic threshold to 8 MiB
+m0 = memory.mallinfo().mmapped_bytes
+a = np.ones(1 << 20, dtype=np.uint8)     # 1 MiB: mmapped only if the threshold stayed low
+m1 = memory.mallinfo().mmapped_bytes
+print(json.dumps({"tuned": tuned, "mmapped_delta": m1 - m0}))
+"""
+
+
+def _probe(mode: str) -> dict:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_")}
+    r = subprocess.run([sys.executable, "-c", _PROBE, mode], capture_output=True, text=True, timeout=60,
+                       cwd=ROOT, env=env)
+    assert r.returncode == 0, r.stderr
+    return json.loads(r.stdout)
+
+
+@pytest.mark.skipif(not GLIBC, reason="glibc malloc (mallopt, mallinfo2) not available on this system")
+def test_tune_malloc_keeps_big_temporaries_mmapped_after_a_big_free():
+    untuned = _probe("untuned")
+    tuned = _probe("tuned")
+    # glibc's default: after an 8 MiB block is freed, a 1 MiB block comes from the arena
+    # (where its pages stay when freed: the RSS creep)
+    assert untuned["mmapped_delta"] < (1 << 20), untuned
+    # tuned: the threshold is fixed, the block is mapped (and unmapped when freed)
+    assert tuned["tuned"] is True
+    assert tuned["mmapped_delta"] >= (1 << 20), tuned
+
+
+def test_memory_calls_fail_soft():
+    # whatever the C library, these return values, never raise
+    assert isinstance(memory.trim(), bool)
+    info = memory.process_memory()
+    assert set(info) >= {"rss_bytes", "rss_anon_bytes", "malloc_in_use_bytes"}
+    if sys.platform.startswith("linux"):
+        assert info["rss_bytes"] > 0 and info["rss_anon_bytes"] > 0
+
+
+def test_fixed_ring_keeps_the_newest_rows_oldest_first():
+    r = FixedRing(4, 2)
+    assert len(r) == 0 and r.array().shape == (0, 2)
+    for i in range(3):
+        r.append(i, 10 * i)
+    np.testing.assert_array_equal(r.array()[:, 0], [0, 1, 2])
+    for i in range(3, 10):
+        r.append(i, 10 * i)
+    a = r.array()
+    np.testing.assert_array_equal(a, [[6, 60], [7, 70], [8, 80], [9, 90]])
+    with pytest.raises(ValueError):
+        FixedRing(0, 2)
+
+
+def test_histories_and_dedup_keys_take_no_memory_while_they_fill(tmp_path):
+    from edge.storage import DEDUP_WINDOW, SummaryStore
+
+    ring = FixedRing(6000, 3)
+    store = SummaryStore(tmp_path, "run-a")
+    tracemalloc.start()
+    try:
+        base, _ = tracemalloc.get_traced_memory()
+        for i in range(12000):
+            ring.append(float(i), 1.0, 2.0)
+        for i in range(DEDUP_WINDOW + 100):
+            store._remember(i * 7919)  # noqa: SLF001 - the window's memory is what is tested
+        grown, _ = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    # a deque of 6000 3-float tuples is ~0.8 MB, a set + deque of 4096 keys ~0.3 MB
+    assert grown - base < 20_000, grown - base
+    assert store._known(7919 * (DEDUP_WINDOW + 99)) and not store._known(0)  # noqa: SLF001 - oldest forgotten
+
+
+# the short scenario (300 m at 15 m/s) with the reference load's 4 channels
+FOUR_CHANNELS = SHORT_SCENARIO.replace('name = "short"', 'name = "short-4ch"') + "".join(
+    f'\n[[acquisition.channels]]\naxle_box = "{box}"\nrail = "{rail}"\n'
+    for box, rail in (("1L", "left"), ("1R", "right"), ("2L", "left"), ("2R", "right")))
+
+
+def _rss_bytes(pid: int) -> int:
+    with open(f"/proc/{pid}/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) * 1024
+    raise AssertionError(f"no VmRSS for pid {pid}")
+
+
+def _level(samples: list[tuple[float, int]], t0: float, t1: float) -> float:
+    window = [r for t, r in samples if t0 <= t <= t1]
+    assert len(window) >= 5, f"only {len(window)} RSS samples between {t0} and {t1} s of run"
+    return float(np.median(window))
+
+
+def run_and_sample_rss(tmp_path, wall_s: float = 42.0, speedup: float = 10.0):
+    """`roughlog run --simulate SHORT --loop` in a subprocess: [(run time s, RSS bytes)] sampled from
+    /proc every 0.2 s wall once its status socket answers, and its last status."""
+    cache = tmp_path / "cache"
+    data = tmp_path / "data"
+    scenario = tmp_path / "short-4ch.toml"
+    scenario.write_text(FOUR_CHANNELS)
+    proc = start_roughlog("run", "--simulate", str(scenario), "--loop", "--speedup", str(speedup),
+                          "--data-dir", str(data), "--quiet", env=env_with_cache(cache),
+                          log=tmp_path / "run.log")
+    sock = data / "status.sock"
+    samples: list[tuple[float, int]] = []
+    last = None
+    try:
+        wait_for(lambda: sock.exists(), 120, "the status socket")
+        t0 = time.monotonic()
+        while (now := time.monotonic()) - t0 < wall_s:
+            assert proc.poll() is None, (tmp_path / "run.log").read_text()
+            samples.append(((now - t0) * speedup, _rss_bytes(proc.pid)))
+            time.sleep(0.2)
+        last = query_status(sock, timeout_s=3.0)
+    finally:
+        rc = stop(proc)
+    assert rc == 0, (tmp_path / "run.log").read_text()
+    return samples, last
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="RSS from /proc")
+def test_daemon_rss_is_flat_after_warm_up(tmp_path):
+    """The real daemon, looping the short scenario at 10x for 7 min of run: its RSS level
+    (median of the samples in a minute of run) at the end is within 2.5 MiB of minute 2's."""
+    samples, status = run_and_sample_rss(tmp_path)
+    if GLIBC:
+        assert status["memory"]["malloc_tuned"] is True
+    assert status["memory"]["rss_bytes"] > 0
+    t_end = samples[-1][0]
+    start = _level(samples, 60.0, 120.0)
+    end = _level(samples, t_end - 60.0, t_end)
+    assert end - start < 2.5 * 2**20, (f"RSS level {start / 2**20:.1f} MiB at minute 2, {end / 2**20:.1f} MiB at "
+                                     f"minute {t_end / 60:.1f}: grew {(end - start) / 2**20:+.2f} MiB")
