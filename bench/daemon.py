@@ -17,10 +17,11 @@ before the measurement, so the emulators allocate nothing that stays while the
 RSS is watched). `--emulators-only` is the control run: the same emulators and
 laps drained by a bare reader, no daemon; its RSS growth is what the process
 grows without the daemon. RSS is sampled every 0.2 s of wall time; the RSS "at"
-a moment (minute 1, every 5 min, the end) is the median of the samples in the
-30 s of run before it: the level, not whichever transient buffer (a block, a
-chunk, a section's FFTs: all given back at once) happened to be resident at one
-instant; the peaks of the first and the last 5 min are printed too. `--breakdown`
+a moment is the median of the samples over one lap (85 s of run): at minute 1 the
+lap from minute 1 on, at every 5 min and at the end the lap up to it. That is the
+level, not whichever transient buffer (a block, a chunk, a section's FFTs: all
+given back at once) or phase of the lap (standing at a stop, cruising, braking)
+one instant fell on; the peaks of the first and the last 5 min are printed too. `--breakdown`
 adds the mappings (/proc/self/smaps) whose resident size changed most; the
 "memory at" lines split the RSS into anonymous / file-backed / shared and show
 glibc malloc's in-use and free-but-held totals (`edge.memory`).
@@ -57,17 +58,16 @@ def rss_bytes() -> int:
 
 
 SAMPLE_WALL_S = 0.2
-#: the RSS "at" a moment is the median of the samples in this much run time before it:
-#: the level, not whichever in-flight buffer (a block, a chunk, a section's FFTs, all
-#: mmapped and given back at once) happened to be resident at that instant
-LEVEL_WINDOW_S = 30.0
 
 
-def level(samples: list[tuple[float, int]], at_s: float) -> int:
-    """Median RSS of the samples taken in the LEVEL_WINDOW_S of run time up to `at_s`."""
-    window = sorted(r for t, r in samples if at_s - LEVEL_WINDOW_S <= t <= at_s)
+def level(samples: list[tuple[float, int]], t0_s: float, t1_s: float) -> int:
+    """Median RSS of the samples taken between run times `t0_s` and `t1_s`: the level over
+    one lap, not whichever in-flight buffer (a block, a chunk, a section's FFTs, all
+    mmapped and given back at once) or phase of the lap (stop, cruise, braking) the
+    instant fell on."""
+    window = sorted(r for t, r in samples if t0_s <= t <= t1_s)
     if not window:
-        window = [min(samples, key=lambda x: abs(x[0] - at_s))[1]]
+        window = [min(samples, key=lambda x: abs(x[0] - t1_s))[1]]
     return window[len(window) // 2]
 
 
@@ -169,6 +169,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="also print the Python allocations that grew most from minute 1 (tracemalloc; slower)")
     ap.add_argument("--breakdown", action="store_true",
                     help="also print the mappings (/proc/self/smaps) whose resident size changed most from minute 1")
+    ap.add_argument("--samples", metavar="FILE", help="write every RSS sample (run time s, bytes) to FILE")
     ap.add_argument("--emulators-only", action="store_true",
                     help="control run: the same emulators and laps, drained by a bare reader, no daemon "
                          "(the process's RSS without the daemon)")
@@ -238,7 +239,7 @@ def main(argv: list[str] | None = None) -> int:
             played = tram.played_s
             samples.append((played, rss_bytes()))
             if played >= next_mark_s:
-                rss_track.append((next_mark_s, level(samples, next_mark_s)))
+                rss_track.append((next_mark_s, level(samples, next_mark_s - lap_s, next_mark_s)))
                 next_mark_s += 300.0
             if mem_1 is None and played >= 60.0:
                 cpu_1 = thread_cpu_s()
@@ -249,7 +250,7 @@ def main(argv: list[str] | None = None) -> int:
             if errs:
                 print("emulator error:", errs)
                 return 1
-            if played >= total_s:
+            if played >= total_s and played >= 60.0 + lap_s:
                 break
         cpu_end = thread_cpu_s()
         mem_end, maps_end = process_memory(), smaps()
@@ -271,8 +272,8 @@ def main(argv: list[str] | None = None) -> int:
         if not args.data_dir:
             shutil.rmtree(data_dir, ignore_errors=True)
 
-    rss_1 = level(samples, 60.0)
-    rss_end = level(samples, played)
+    rss_1 = level(samples, 60.0, 60.0 + lap_s)  # the lap from minute 1 on
+    rss_end = level(samples, played - lap_s, played)  # the last lap
     peak_first = max(r for t, r in samples if t <= 300.0)
     peak_last = max(r for t, r in samples if t >= played - 300.0)
     what = "emulators only (no daemon)" if daemon is None else "daemon + emulators"
@@ -299,7 +300,8 @@ def main(argv: list[str] | None = None) -> int:
     else:
         print(f"run time {played / 60:.1f} min played in {wall:.0f} s wall ({played / wall:.1f}x real time), "
               f"{drain.frames} CAN frames and {drain.nmea_bytes} NMEA bytes drained (no daemon)")
-    print(f"RSS ({what}; median over the {LEVEL_WINDOW_S:.0f} s of run before each moment):")
+    print(f"RSS ({what}; each figure the median over one lap of {lap_s:.0f} s of run: at minute 1 the lap "
+          f"from minute 1 on, otherwise the lap up to that moment):")
     if rss_track:
         print("RSS every 5 min of run: " + ", ".join(f"{t / 60:.0f} min {r / 2**20:.1f}" for t, r in rss_track)
               + " MiB")
@@ -307,8 +309,15 @@ def main(argv: list[str] | None = None) -> int:
           f"growth {(rss_end - rss_1) / 2**20:+.2f} MiB (goal < 2 MB)")
     print(f"RSS peak in the first 5 min: {peak_first / 2**20:.1f} MiB, in the last 5 min: {peak_last / 2**20:.1f} MiB, "
           f"growth {(peak_last - peak_first) / 2**20:+.2f} MiB")
+    if status is not None:
+        m = status["memory"]
+        print(f"malloc tuned at start: {m['malloc_tuned']}; malloc_trim: {m['trims']} calls, "
+              f"{1e3 * m['trim_cpu_s']:.1f} ms CPU in all ({1e6 * m['trim_cpu_s'] / max(1, m['trims']):.0f} µs each)")
     print(f"memory at minute 1 (at that instant): {memory_line(mem_1)}")
     print(f"memory at the end (at that instant):  {memory_line(mem_end)}")
+    if args.samples:
+        with open(args.samples, "w") as f:
+            f.writelines(f"{t:.1f} {r}\n" for t, r in samples)
     if args.breakdown:
         grew = []
         for addr in set(maps_1) | set(maps_end):

@@ -324,6 +324,8 @@ class Daemon:
         self.last_records: collections.deque = collections.deque(maxlen=64)
         self.on_record: Callable[[dict], None] | None = None
         self.malloc_tuned = False
+        self.trims = 0
+        self.trim_cpu_s = 0.0
 
     # -- errors -------------------------------------------------------------
     def error(self, text: str) -> None:
@@ -645,8 +647,11 @@ class Daemon:
                     summary_opened = now
                 if now >= next_trim:
                     # the threads' freed fragments back to the system, so they do not
-                    # add up in the RSS over hours (about 1 ms; see edge.memory)
+                    # add up in the RSS over hours (its CPU is counted: status memory.trim_cpu_s)
+                    t_cpu = time.thread_time()
                     memory.trim()
+                    self.trim_cpu_s += time.thread_time() - t_cpu
+                    self.trims += 1
                     next_trim = now + TRIM_EVERY_S
             except Exception as exc:  # noqa: BLE001
                 self.error(f"storage: {type(exc).__name__}: {exc}")
@@ -861,7 +866,8 @@ class Daemon:
                        "storage": len(self.store_q), "storage_high_water": self.store_q.high_water},
             "pipeline": pipeline_status, "disk": disk, "upload": upload,
             "recovery": [r.describe() for r in self.recovery],
-            "memory": {**memory.process_memory(), "malloc_tuned": self.malloc_tuned},
+            "memory": {**memory.process_memory(), "malloc_tuned": self.malloc_tuned, "trims": self.trims,
+                       "trim_cpu_s": self.trim_cpu_s},
             "errors_total": self._error_count, "last_errors": errors,
         }
 
