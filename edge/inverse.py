@@ -191,8 +191,9 @@ def design_prewhitening(sample_rate_hz: float, params: VehicleTrack = VehicleTra
     # the bilinear transform compresses G_1's frequency axis towards f_s/2 (|G_1| omega^2
     # is 0.83 at 0.16 f_s): G_2 also undoes that, so that G H ~ 1 up to its top at any rate
     i_top = int(np.searchsorted(f, top_hz))
-    g1_d = signal.sosfreqz(sos, worN=f[:i_top], fs=fs)[1]
-    inv_q[:i_top] *= (1.0 / (1j * w[:i_top] + wc) ** 2) / g1_d
+    n_w = min(i_top + 1, f.size)  # through the top, so that the magnitude held above it is continuous
+    g1_d = signal.sosfreqz(sos, worN=f[:n_w], fs=fs)[1]
+    inv_q[:n_w] *= (1.0 / (1j * w[:n_w] + wc) ** 2) / g1_d
     if i_top < f.size:
         inv_q[i_top:] *= np.abs(inv_q[i_top]) / np.abs(inv_q[i_top:])
     taps = np.fft.irfft(inv_q * np.exp(-2j * np.pi * f * d / fs), nf)[:m]
