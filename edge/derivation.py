@@ -585,6 +585,22 @@ class SectionDeriver:
                 out.extend(self._ingest_stage())
         return out
 
+    def mark_gap(self) -> list[Section]:
+        """Samples were lost between the last sample fed and the next one (e.g. a dropped block).
+
+        The pre-whitening's memory then holds a discontinuity, as after a long run of
+        samples fed with valid=False: the samples within its settling time after the gap
+        are flagged missing (their segments are discarded "missing-samples"), and a
+        standstill noise window open across it is abandoned. Returns the sections
+        completed by the samples staged before the gap.
+        """
+        if self._flushed:
+            raise ValueError("mark_gap() after flush(): create a new SectionDeriver for a new run")
+        out = self._ingest_stage()  # the samples before the gap are not flagged
+        self._last_bad = max(self._last_bad, self._in)  # the first sample after the gap anchors the settling
+        self._nw_fill = 0
+        return out
+
     def _ingest_stage(self) -> list[Section]:
         m = self._st_n
         self._st_n = 0

@@ -152,6 +152,7 @@ class Pipeline:
         self._pos_hist = FixedRing(_POS_HISTORY, 2)  # (position_m, utc_s)
         self._fix_hist = FixedRing(_FIX_HISTORY, 3)  # (utc_s, lat_deg, lon_deg)
         self._flags: set[str] = set()
+        self._fed_end: int | None = None  # sample counter after the last block fed to the derivation
         self.counts = collections.Counter()
 
     # ------------------------------------------------------------------ input
@@ -205,6 +206,11 @@ class Pipeline:
                 for i in (fin[0], fin[-1]):
                     self._pos_hist.append(float(pb.position_m[i]), float(pb.utc_s[i]))
             self._flags.update(pb.flags)
+            if self._fed_end is not None and pb.block.first_counter != self._fed_end:
+                # samples lost before this block (a queue overflow, an ADC restart): the
+                # derivation must not take the filter's transient over the gap for roughness
+                out.extend(self._records(self.deriver.mark_gap()))
+            self._fed_end = pb.block.end_counter
             accel = pb.block.samples.astype(np.float64) * pb.block.scale_mps2_per_count
             if self._chainage is not None:
                 sections = self.deriver.feed(accel, pos, valid=pb.block.valid, utc_s=pb.utc_s,

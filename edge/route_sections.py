@@ -162,6 +162,12 @@ class RouteSectionDeriver:
             i = j
         return out
 
+    def mark_gap(self) -> list[RouteSection]:
+        """Samples were lost before the next one fed (`SectionDeriver.mark_gap`)."""
+        if self._deriver is None:
+            return []
+        return [self._convert(sec) for sec in self._deriver.mark_gap()]
+
     def flush(self) -> list[RouteSection]:
         """End of the run: flush the current deriver's open sections."""
         out = self._finish()

@@ -343,3 +343,39 @@ def test_antialias_cutoff_limits_bands(mode):
     for s in full:
         assert np.all(np.isnan(s.levels_db[hi > 30.0]))
         assert np.all(np.isfinite(s.levels_db[hi <= 30.0]))
+
+
+@pytest.mark.parametrize("mode", ["paper", "inverse"])
+def test_a_gap_in_the_stream_discards_the_settling_after_it(mode):
+    # 20 s at 10 m/s, 1 s of samples lost at 10 s (100-110 m), the rest fed as it came:
+    # with mark_gap() every segment within the pre-whitening's settling time after the
+    # gap is "missing-samples"; without it those sections would take the filter's
+    # transient over the gap for roughness
+    fs, v = 2000.0, 10.0
+    t = np.arange(int(20 * fs)) / fs
+    a, pos = noise(t.size), v * t
+    lost = (t >= 10.0) & (t < 11.0)
+    i_gap = int(np.argmax(lost))
+    a_after, pos_after = a[~lost][i_gap:], pos[~lost][i_gap:]
+
+    def derive(mark):
+        d = SectionDeriver(fs, DerivationConfig(mode=mode), 1)
+        out = d.feed(a[:i_gap], pos[:i_gap])
+        if mark:
+            out += d.mark_gap()
+        out += d.feed(a_after, pos_after)
+        return d, {s.index: s for s in out + d.flush()}
+
+    d, marked = derive(True)
+    _, unmarked = derive(False)
+    settled_m = 110.0 + d.prewhitening.settle_samples / fs * v  # 151.6 m
+    inside = [i for i, s in marked.items() if s.chainage_start_m >= 110.0 and s.chainage_end_m <= settled_m]
+    after = [i for i, s in marked.items() if s.chainage_start_m >= settled_m and s.chainage_end_m <= 190.0]
+    assert inside and after
+    for i in inside:
+        assert marked[i].segments_used == 0 and marked[i].segments_discarded == {"missing-samples": 10}
+        assert unmarked[i].segments_used == 10  # what mark_gap prevents
+    for i in after:
+        assert marked[i].segments_used == 10
+    before = [i for i, s in marked.items() if 45.0 <= s.chainage_start_m and s.chainage_end_m <= 100.0]
+    assert before and all(marked[i].segments_used == 10 for i in before)
