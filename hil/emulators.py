@@ -1,4 +1,4 @@
-"""Emulated hardware for the HIL harness: an accelerometer ADC on CAN and a GPS receiver.
+"""Emulated hardware for the HIL harness: an accelerometer ADC on CAN or a serial line, and a GPS receiver.
 
 `EmulatedAdc` plays a simulated run's int16 ADC counts onto ANY python-can bus
 object (virtual, slcan adapter, udp_multicast, socketcan), framed by the drivers'
@@ -6,6 +6,9 @@ own CAN ADC encoder (`drivers.can_adc`, the protocol of docs/protocols/can-adc.m
 and paced by the ADC's OWN sample clock: sample k is taken at true time
 ``k / (f_nom (1 + drift_ppm 1e-6))`` and the frame that completes it is sent then
 (plus a random, order-keeping jitter), divided by `speedup` on the wall clock.
+
+`EmulatedSerialAdc` writes the same counts in the serial ADC framing
+(`drivers.serial_adc`, docs/protocols/serial-adc.md) to a pseudo-terminal.
 
 `EmulatedGps` writes the run's NMEA sentences (RMC, GGA, VTG, ..., with their
 times) to a pseudo-terminal at the run's pace, as a receiver's serial port does.
@@ -454,6 +457,109 @@ class EmulatedAdc(PacedThread):
         if late > self.counters.late_s_max:
             self.counters.late_s_max = late
         return not self.stopped
+
+
+class EmulatedSerialAdc(PacedThread):
+    """The accelerometer ADC on a serial line (docs/protocols/serial-adc.md), paced by its own clock.
+
+    Writes the drivers' own serial framing (`drivers.serial_adc.SerialAdcEncoder`) to
+    a pseudo-terminal, so the daemon reads it through its real serial ADC source in a
+    process of its own. Sample k is taken at true time ``k / f_true`` and the frame that
+    completes it is written then (divided by `speedup` on the wall clock); a
+    configuration frame goes out every `heartbeat_s` of run time. No fault hooks: this
+    is the clean reference load (the CAN emulator has the faults).
+
+    Parameters
+    ----------
+    port : PtyPair
+        The pseudo-terminal; the daemon opens ``port.slave_path``.
+    counts : ndarray of int16, shape (N, C)
+        The run's ADC counts.
+    sample_rate_hz : float
+        The nominal rate announced in the configuration frame, Hz.
+    scale_mps2_per_count : float
+        m/s² per count, announced in the configuration frame.
+    true_rate_hz : float or None
+        The rate the counts were really taken at (a clock error), Hz; default nominal.
+    first_counter : int
+        Counter of the first sample (a later lap continues the count).
+    slots_per_frame : int
+        Sample slots per frame (50 at 4 channels: 412-byte frames).
+    batch_s : float
+        Frames due within this wall time are written together (bounds wake-ups).
+    """
+
+    def __init__(self, port: PtyPair, counts: np.ndarray, sample_rate_hz: float,
+                 scale_mps2_per_count: float, *, true_rate_hz: float | None = None, adc_id: int = 0,
+                 first_counter: int = 0, slots_per_frame: int = 50, speedup: float = 1.0,
+                 heartbeat_s: float = 1.0, batch_s: float = 0.01) -> None:
+        from drivers.serial_adc import SerialAdcEncoder
+
+        super().__init__("hil-serial-adc", speedup)
+        counts = np.asarray(counts)
+        if counts.ndim != 2 or counts.dtype != np.int16:
+            raise ValueError(f"counts must be int16 (N, C), got {counts.dtype} {counts.shape}")
+        if not (sample_rate_hz > 0 and heartbeat_s > 0 and batch_s > 0):
+            raise ValueError("sample_rate_hz, heartbeat_s and batch_s must be > 0")
+        self.port = port
+        self.counts = counts
+        self.true_rate_hz = float(true_rate_hz or sample_rate_hz)
+        self.adc_config = AdcConfig(adc_id=int(adc_id), sample_rate_hz=float(sample_rate_hz),
+                                    n_channels=int(counts.shape[1]),
+                                    scale_mps2_per_count=float(scale_mps2_per_count))
+        self.encoder = SerialAdcEncoder(self.adc_config, slots_per_frame=slots_per_frame,
+                                        first_counter=int(first_counter))
+        self.heartbeat_s = float(heartbeat_s)
+        self.batch_s = float(batch_s)
+        self.counters = AdcCounters(samples_total=int(counts.shape[0]))
+
+    @classmethod
+    def from_run(cls, port: PtyPair, run: Any, **kwargs: Any) -> "EmulatedSerialAdc":
+        """The ADC of a simulated run (`sim.run.SimRun`), on a serial line."""
+        kwargs.setdefault("first_counter", run.first_counter)
+        return cls(port, run.counts, run.sample_rate_hz, run.scale_mps2_per_count,
+                   true_rate_hz=run.true_sample_rate_hz, **kwargs)
+
+    @property
+    def duration_s(self) -> float:
+        """Run time of the last sample, s (true time)."""
+        return self.counts.shape[0] / self.true_rate_hz
+
+    def _write(self, data: bytes, n_frames: int, n_samples: int) -> None:
+        if self.port.write(data) == 0:
+            self.counters.frames_sent += n_frames
+            self.counters.samples_sent += n_samples
+        else:  # the reader did not keep up: the line overran (counted, as a UART would lose it)
+            self.counters.send_errors += 1
+
+    def _run(self) -> None:
+        enc = self.encoder
+        spf = enc.k
+        n_frames = self.counts.shape[0] // spf  # a partial last frame is never sent
+        self.counters.sample_frames = n_frames
+        per_batch = max(1, int(round(self.batch_s * self.speedup * self.true_rate_hz / spf)))
+        next_heartbeat_s = 0.0
+        j = 0
+        while j < n_frames and not self.stopped:
+            j_end = min(n_frames, j + per_batch)
+            done_s = j_end * spf / self.true_rate_hz  # the batch's last sample is taken then
+            if not self.sleep_until(self.wall_of(done_s)):
+                return
+            out = []
+            while next_heartbeat_s <= done_s:
+                out.append(enc.config_frame())
+                self.counters.config_frames += 1
+                next_heartbeat_s += self.heartbeat_s
+            n_config = len(out)
+            out.append(enc.feed(self.counts[j * spf:j_end * spf]))
+            self._write(b"".join(out), n_config + j_end - j, (j_end - j) * spf)
+            late = time.monotonic() - self.wall_of(done_s)
+            if late > self.counters.late_s_max:
+                self.counters.late_s_max = late
+            j = j_end
+        if not self.stopped:
+            self._write(enc.config_frame(), 1, 0)  # the last heartbeat carries the final counter
+            self.counters.config_frames += 1
 
 
 # --------------------------------------------------------------------------

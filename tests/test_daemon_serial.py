@@ -1,10 +1,9 @@
-"""The daemon on the serial ADC: the drivers' serial encoder writes a simulated run's counts to a
-real pty at real time, the emulated GPS its NMEA to another; sections come out, the raw file
+"""The daemon on the serial ADC: the emulated serial ADC (`hil.emulators.EmulatedSerialAdc`, the
+drivers' serial encoder) writes a simulated run's counts to a real pty at real time, the emulated GPS its NMEA to another; sections come out, the raw file
 has every sample in order."""
 
 from __future__ import annotations
 
-import threading
 import time
 import tomllib
 
@@ -15,12 +14,10 @@ from tests.daemon_helpers import SHORT_SCENARIO
 
 
 def test_serial_adc_on_a_pty(tmp_path, tmp_path_factory):
-    from drivers.serial_adc import SerialAdcEncoder
-    from drivers.types import AdcConfig
     from edge.commands.run import load_simulated_run
     from edge.config import config_from_mapping
     from edge.daemon import Daemon
-    from hil.emulators import EmulatedGps
+    from hil.emulators import EmulatedGps, EmulatedSerialAdc
     from hil.ptypair import PtyPair
     from sim.scenario import Scenario
 
@@ -35,42 +32,28 @@ def test_serial_adc_on_a_pty(tmp_path, tmp_path_factory):
                     "gps": {"port": gps_pty.slave_path}},
         "channels": [{"id": 0, "axle_box": "1L", "side": "left"}],
         "storage": {"data_dir": str(tmp_path / "data")}, "status": {"socket": str(tmp_path / "s.sock")}})
-    enc = SerialAdcEncoder(AdcConfig(adc_id=0, sample_rate_hz=run.sample_rate_hz, n_channels=1,
-                                     scale_mps2_per_count=run.scale_mps2_per_count), slots_per_frame=50)
-    stop = threading.Event()
-
-    def play_adc(t0):
-        adc_pty.write(enc.config_frame())
-        step = 100  # 10 ms of samples per write, paced on the ADC's own schedule
-        for i in range(0, n_play, step):
-            due = t0 + (i + step) / run.sample_rate_hz
-            while not stop.is_set() and time.monotonic() < due:
-                time.sleep(0.002)
-            if stop.is_set():
-                return
-            adc_pty.write(enc.feed(run.counts[i:i + step]))
-            if i % 10000 == 0:
-                adc_pty.write(enc.config_frame())
-
+    # the emulated serial ADC: the drivers' encoder, paced on the ADC's own schedule
+    adc = EmulatedSerialAdc(adc_pty, run.counts[:n_play], run.sample_rate_hz, run.scale_mps2_per_count,
+                            slots_per_frame=50)
     gps = EmulatedGps.from_run(gps_pty, run)
     daemon = Daemon(cfg, run_id="serial-test")
     try:
         daemon.start()
         t0 = time.monotonic()
-        player = threading.Thread(target=play_adc, args=(t0,), daemon=True)
-        player.start()
+        adc.start(t0)
         gps.start(t0)
-        player.join(30)
+        assert adc.wait(30) and adc.error is None
         time.sleep(3.0)  # the last fixes and sections come through
         st = daemon.status()
         assert daemon.stop()
     finally:
-        stop.set()
+        adc.stop()
         gps.stop()
         adc_pty.close()
         gps_pty.close()
-    adc = next(s for s in st["sources"] if s["name"] == "adc")
-    assert adc["kind"] == "serial" and adc["crc_errors"] == 0 and adc["samples_lost"] == 0
+    assert adc.counters.samples_sent == n_play and adc.counters.send_errors == 0
+    src = next(s for s in st["sources"] if s["name"] == "adc")
+    assert src["kind"] == "serial" and src["crc_errors"] == 0 and src["samples_lost"] == 0
     assert st["sections_done"] >= 4, st
     firsts, total = [], 0
     for p in sorted((tmp_path / "data" / "raw").glob("*.mcap")):

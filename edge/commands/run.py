@@ -172,20 +172,33 @@ def _lap_gps_lines(scenario, lap: int, duration_s: float):
 
 
 class SimulatedTram:
-    """The emulated ADC (CAN, virtual bus) and GPS (pty) of a simulated run, lap after lap."""
+    """The emulated ADC and GPS (pty) of a simulated run, lap after lap.
 
-    def __init__(self, run, speedup: float, loop: bool = False, lap_lines=None) -> None:
+    `adc` is "can" (CAN FD frames on `bus`, default a python-can virtual bus of its
+    own, `channel`: the daemon must then be in this process) or "serial" (the serial
+    ADC framing on a pty of its own, `adc_pty`: the daemon may be another process).
+    A `bus` given is the caller's to shut down.
+    """
+
+    def __init__(self, run, speedup: float, loop: bool = False, lap_lines=None, adc: str = "can",
+                 bus=None) -> None:
         import can
 
         from hil.ptypair import PtyPair
 
+        if adc not in ("can", "serial"):
+            raise ValueError(f"adc must be 'can' or 'serial', got {adc!r}")
         self.run = run
         self.speedup = float(speedup)
         self.loop = loop
+        self.adc_kind = adc
         # lap -> that lap's NMEA lines (default: synthesised while the previous lap plays)
         self.lap_lines = lap_lines or (lambda lap: _lap_gps_lines(run.scenario, lap, self.duration_s))
         self.channel = f"roughlog-sim-{uuid.uuid4().hex[:8]}"
-        self.bus = can.Bus(interface="virtual", channel=self.channel, receive_own_messages=False)
+        self._own_bus = adc == "can" and bus is None
+        self.bus = can.Bus(interface="virtual", channel=self.channel, receive_own_messages=False) \
+            if self._own_bus else bus
+        self.adc_pty = PtyPair() if adc == "serial" else None
         self.pty = PtyPair()
         self.duration_s = run.counts.shape[0] / run.true_sample_rate_hz
         self.lap = 0
@@ -196,13 +209,18 @@ class SimulatedTram:
         self.t0: float | None = None
 
     def _start_lap(self, lap: int, start_mono: float, lines=None) -> None:
-        from hil.emulators import EmulatedAdc, EmulatedGps, gps_sentences_from_lines
+        from hil.emulators import EmulatedAdc, EmulatedGps, EmulatedSerialAdc, gps_sentences_from_lines
 
         run = self.run
-        drift = (run.true_sample_rate_hz / run.sample_rate_hz - 1.0) * 1e6
-        self.adc = EmulatedAdc(self.bus, run.counts, run.sample_rate_hz, run.scale_mps2_per_count,
-                               first_counter=run.first_counter + lap * run.counts.shape[0],
-                               signal_drift_ppm=drift, speedup=self.speedup, adc_id=0, fd=True)
+        first_counter = run.first_counter + lap * run.counts.shape[0]
+        if self.adc_kind == "serial":
+            self.adc = EmulatedSerialAdc.from_run(self.adc_pty, run, first_counter=first_counter,
+                                                  speedup=self.speedup, adc_id=0)
+        else:
+            drift = (run.true_sample_rate_hz / run.sample_rate_hz - 1.0) * 1e6
+            self.adc = EmulatedAdc(self.bus, run.counts, run.sample_rate_hz, run.scale_mps2_per_count,
+                                   first_counter=first_counter, signal_drift_ppm=drift,
+                                   speedup=self.speedup, adc_id=0, fd=True)
         if lines is None:
             lines = run.gps.lines if lap == 0 else self.lap_lines(lap)
         self.gps = EmulatedGps(self.pty, gps_sentences_from_lines(lines), speedup=self.speedup)
@@ -253,16 +271,26 @@ class SimulatedTram:
                 e.stop()
                 e.join(2.0)
         try:
-            self.bus.shutdown()
+            if self._own_bus:
+                self.bus.shutdown()
         except Exception:  # noqa: BLE001
             pass
         self.pty.close()
+        if self.adc_pty is not None:
+            self.adc_pty.close()
 
 
 def simulated_config(scenario, run, data_dir: Path, tram: SimulatedTram, config_path: str | None):
     """The daemon's configuration for the simulated tram (sources: the emulators)."""
     from edge.config import config_from_mapping
 
+    return config_from_mapping(simulated_mapping(scenario, run, data_dir, tram, config_path),
+                               source=f"--simulate {scenario.run.name}")
+
+
+def simulated_mapping(scenario, run, data_dir: Path, tram: SimulatedTram, config_path: str | None) -> dict:
+    """The configuration mapping (the TOML's tables) of `simulated_config`: what a daemon
+    in a process of its own reads from a file (the tram's ADC then on its serial pty)."""
     base: dict = {}
     if config_path:
         with open(config_path, "rb") as f:
@@ -275,11 +303,14 @@ def simulated_config(scenario, run, data_dir: Path, tram: SimulatedTram, config_
     storage = dict(base.pop("storage", {}))
     storage["data_dir"] = str(data_dir)
     storage.setdefault("rotate_interval_s", 60.0)
+    if tram.adc_kind == "serial":
+        adc = {"kind": "serial", "serial": {"port": tram.adc_pty.slave_path}}
+    else:
+        adc = {"kind": "can", "can": {"interface": "virtual", "channel": tram.channel, "fd": True}}
     mapping = {
         **base,
         "vehicle": {"id": scenario.run.vehicle_id},
-        "sources": {"adc": {"kind": "can", "sample_rate_hz": float(run.sample_rate_hz), "adc_id": 0,
-                            "can": {"interface": "virtual", "channel": tram.channel, "fd": True}},
+        "sources": {"adc": {**adc, "sample_rate_hz": float(run.sample_rate_hz), "adc_id": 0},
                     "gps": {"port": tram.pty.slave_path, "baud": int(scenario.gps.baud)}},
         "channels": [{"id": i, "axle_box": c.axle_box, "side": c.rail, "sensor_id": scenario.run.sensor_id}
                      for i, c in enumerate(scenario.acquisition.channels)],
@@ -288,7 +319,7 @@ def simulated_config(scenario, run, data_dir: Path, tram: SimulatedTram, config_
         "storage": storage,
         "status": {"socket": str(socket_path)},
     }
-    return config_from_mapping(mapping, source=f"--simulate {scenario.run.name}")
+    return mapping
 
 
 def run_simulated(scenario_name: str, data_dir: Path, speedup: float = DEFAULT_SPEEDUP, loop: bool = False,
