@@ -1,32 +1,42 @@
 """CPU share and RSS of the daemon over a simulated hour at the reference load.
 
-Reference load: 4 accelerometer channels at 10 kHz (CAN FD frames of the drivers'
-own encoder on python-can's virtual bus), GPS at 10 Hz (NMEA on a real pty). The
-simulated tram is the 1 km `line` scenario with 4 channels, driven lap after lap
-(`roughlog run --simulate --loop`) `--speedup` times faster than real time, for
-`--minutes` of run time. The daemon is `edge.daemon.Daemon`, in this process with
-the emulators (python-can's virtual bus does not cross processes).
+Reference load: 4 accelerometer channels at 10 kHz, GPS at 10 Hz (NMEA on a real
+pty). The simulated tram is the 1 km `line` scenario with 4 channels, driven lap
+after lap (`edge.commands.run.SimulatedTram`, as `roughlog run --simulate --loop`)
+`--speedup` times faster than real time, for `--minutes` of run time.
 
-CPU: the CPU time of the daemon's own threads (readers, pipeline, storage,
-status), read from /proc/self/task/*/stat, so the emulators' threads are not
-counted. CPU share at real-time pace = daemon CPU seconds / seconds of run.
+By default the daemon is measured as deployed and alone: `roughlog run --config
+FILE` in a process of its own (`hil.looped.LoopedDaemon`; its monotonic clock
+scaled by `hil.timewarp`, so that its 5 s trims, 2 s fsyncs and 60 s rotations
+come at their run-time pace), the ADC on a serial pty (`hil.emulators.
+EmulatedSerialAdc`, the serial ADC framing of docs/protocols/serial-adc.md) or,
+with `--bus slcan|udp_multicast|vcan`, as CAN FD frames on that HIL rig
+(`hil.rigs`; udp_multicast carries about 3x real time here, `--speedup 3`). Its
+CPU (user + system of all its threads, /proc/PID/stat) and RSS (/proc/PID/status)
+are the daemon process's alone; the emulators and this script are not in them.
+CPU share at real-time pace = daemon CPU seconds / seconds of run.
 
-RSS: what the printed RSS figures include is the WHOLE process: the daemon plus
-the emulators and this script (the run's counts, every lap's NMEA synthesised
-before the measurement, so the emulators allocate nothing that stays while the
-RSS is watched). `--emulators-only` is the control run: the same emulators and
-laps drained by a bare reader, no daemon; its RSS growth is what the process
-grows without the daemon. RSS is sampled every 0.2 s of wall time; the RSS "at"
-a moment is the median of the samples over one lap (85 s of run): at minute 1 the
-lap from minute 1 on, at every 5 min and at the end the lap up to it. That is the
-level, not whichever transient buffer (a block, a chunk, a section's FFTs: all
-given back at once) or phase of the lap (standing at a stop, cruising, braking)
-one instant fell on; the peaks of the first and the last 5 min are printed too. `--breakdown`
-adds the mappings (/proc/self/smaps) whose resident size changed most; the
-"memory at" lines split the RSS into anonymous / file-backed / shared and show
-glibc malloc's in-use and free-but-held totals (`edge.memory`).
+`--in-process` runs `edge.daemon.Daemon` in this process instead, with the CAN FD
+emulator on python-can's virtual bus (which does not cross processes), as
+`roughlog run --simulate` does. CPU is then the daemon's own threads' (readers,
+pipeline, storage, status; /proc/self/task/*/stat), and the RSS figures are the
+WHOLE process's: the daemon plus the emulators and this script (every lap's NMEA
+synthesised before the measurement, so the emulators allocate nothing that stays
+while the RSS is watched). `--emulators-only` is its control run: the same
+emulators and laps drained by a bare reader, no daemon. `--breakdown` adds the
+mappings (/proc/self/smaps) whose resident size changed most (in-process only).
 
-    python bench/daemon.py [--minutes 60] [--speedup 10] [--emulators-only] [--breakdown] [--data-dir DIR]
+RSS is sampled every 0.2 s of wall time; the RSS "at" a moment is the median of
+the samples over one lap (85 s of run): at minute 1 the lap from minute 1 on, at
+every 5 min and at the end the lap up to it. That is the level, not whichever
+transient buffer (a block, a chunk, a section's FFTs: all given back at once) or
+phase of the lap (standing at a stop, cruising, braking) one instant fell on; the
+peaks of the first and the last 5 min are printed too. The "memory at" lines split
+the RSS into anonymous / file-backed / shared and show glibc malloc's in-use and
+free-but-held totals (`edge.memory`).
+
+    python bench/daemon.py [--minutes 60] [--speedup 10] [--bus serial|udp_multicast|slcan|vcan]
+    python bench/daemon.py --in-process [--emulators-only] [--breakdown] [--trace]
 
 Goals (issue 5): < 10 % of one core at real-time pace, RSS growth < 2 MB.
 """
@@ -160,6 +170,97 @@ def lap_lines(scenario, lap: int, duration_s: float) -> list[tuple[float, str, i
     return [(x.receive_time_s, x.text, x.fix_index) for x in _lap_gps_lines(scenario, lap, duration_s)]
 
 
+def own_process(args, run, laps_ns: dict, lap_s: float, data_dir: Path) -> int:
+    """The daemon as deployed, in a process of its own (`hil.looped.LoopedDaemon`): the ADC on
+    a serial pty, or with `--bus` CAN FD on that HIL rig; the GPS on another pty. This process
+    only plays the emulators and reads /proc/PID. Prints the same lines as the in-process run."""
+    from hil.looped import LoopedDaemon, rss_and_cpu
+
+    rig = None
+    if args.bus != "serial":
+        from hil.rigs import RigUnavailable, open_rig
+
+        try:
+            rig = open_rig(args.bus)
+        except RigUnavailable as exc:
+            print(f"bus {args.bus} not available here: {exc}")
+            return 2
+    samples: list[tuple[float, int]] = []
+    try:
+        looped = LoopedDaemon(run, data_dir, speedup=args.speedup, rig=rig, lap_lines=laps_ns.__getitem__,
+                              config_path=args.config)
+        try:
+            looped.start()
+            pid = looped.pid
+            _, cpu0 = rss_and_cpu(pid)
+            wall0 = time.monotonic()
+            rss_track: list[tuple[float, int]] = []
+            next_mark_s = 300.0
+            total_s = args.minutes * 60.0
+            cpu_1 = played_1 = status_1 = None
+            while True:
+                time.sleep(SAMPLE_WALL_S)
+                played = looped.played_s
+                rss, cpu = rss_and_cpu(pid)
+                samples.append((played, rss))
+                if played >= next_mark_s:
+                    rss_track.append((next_mark_s, level(samples, next_mark_s - lap_s, next_mark_s)))
+                    next_mark_s += 300.0
+                if cpu_1 is None and played >= 60.0:
+                    cpu_1, played_1 = cpu, played
+                    status_1 = looped.status()
+                if looped.problems():
+                    print("run stopped:", "; ".join(looped.problems()))
+                    return 1
+                if played >= total_s and played >= 60.0 + lap_s:
+                    break
+            _, cpu_end = rss_and_cpu(pid)
+            played = looped.played_s
+            wall = time.monotonic() - wall0
+            status = looped.status()
+            lag = looped.tram.adc.counters.late_s_max
+            overrun = None if looped.tram.adc_pty is None else looped.tram.adc_pty.bytes_overrun
+        finally:
+            code = looped.stop()
+    finally:
+        if rig is not None:
+            rig.close()
+    rss_1 = level(samples, 60.0, 60.0 + lap_s)
+    rss_end = level(samples, played - lap_s, played)
+    peak_first = max(r for t, r in samples if t <= 300.0)
+    peak_last = max(r for t, r in samples if t >= played - 300.0)
+    adc = next(s for s in status["sources"] if s["name"] == "adc")
+    print(f"daemon in its own process (pid {pid}, {looped.adc_link}, exit {code} on SIGTERM); "
+          f"run time {played / 60:.1f} min played in {wall:.0f} s wall ({played / wall:.1f}x real time), "
+          f"{status['sections_done']} section records, frames lost {adc.get('frames_lost')}, "
+          f"ADC queue dropped {adc.get('queue_dropped')}, raw dropped {status['disk']['raw_dropped']}, "
+          f"emulator at most {1e3 * lag:.0f} ms late"
+          + ("" if overrun is None else f", {overrun} bytes overrun on the ADC line"))
+    cpu_d = cpu_end - cpu0
+    print(f"daemon CPU share at real-time pace: {100 * cpu_d / played:.2f} % of one core "
+          f"({cpu_d:.1f} s CPU for {played:.0f} s of run; after minute 1: "
+          f"{100 * (cpu_end - cpu_1) / (played - played_1):.2f} %) (goal < 10 %)")
+    print(f"RSS (the daemon's process alone; each figure the median over one lap of {lap_s:.0f} s of run: "
+          f"at minute 1 the lap from minute 1 on, otherwise the lap up to that moment):")
+    if rss_track:
+        print("RSS every 5 min of run: " + ", ".join(f"{t / 60:.0f} min {r / 2**20:.1f}" for t, r in rss_track)
+              + " MiB")
+    print(f"RSS at minute 1: {rss_1 / 2**20:.1f} MiB, at minute {played / 60:.0f}: {rss_end / 2**20:.1f} MiB, "
+          f"growth {(rss_end - rss_1) / 2**20:+.2f} MiB = {(rss_end - rss_1) / 1e6:+.2f} MB (goal < 2 MB)")
+    print(f"RSS peak in the first 5 min: {peak_first / 2**20:.1f} MiB, in the last 5 min: {peak_last / 2**20:.1f} MiB, "
+          f"growth {(peak_last - peak_first) / 2**20:+.2f} MiB")
+    m = status["memory"]
+    print(f"malloc tuned at start: {m['malloc_tuned']}; malloc_trim: {m['trims']} calls, "
+          f"{1e3 * m['trim_cpu_s']:.1f} ms CPU in all ({1e6 * m['trim_cpu_s'] / max(1, m['trims']):.0f} µs each)")
+    if status_1 is not None:
+        print(f"memory at minute 1 (at that instant): {memory_line(status_1['memory'])}")
+    print(f"memory at the end (at that instant):  {memory_line(m)}")
+    if args.samples:
+        with open(args.samples, "w") as f:
+            f.writelines(f"{t:.1f} {r}\n" for t, r in samples)
+    return 0 if code == 0 else 1
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--minutes", type=float, default=60.0, help="minutes of run time (default 60)")
@@ -173,10 +274,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--emulators-only", action="store_true",
                     help="control run: the same emulators and laps, drained by a bare reader, no daemon "
                          "(the process's RSS without the daemon)")
+    ap.add_argument("--in-process", action="store_true",
+                    help="the daemon in this process, its ADC on python-can's virtual bus (RSS: the whole "
+                         "process, emulators included); default: the daemon alone in a process of its own")
+    ap.add_argument("--bus", default="serial", choices=("serial", "slcan", "udp_multicast", "vcan"),
+                    help="the ADC's link to the daemon in its own process (default serial: the serial ADC on a "
+                         "pty; the others CAN FD on a HIL rig, slower: udp_multicast about 3x at most)")
     ap.add_argument("--data-dir", help="where the daemon writes (default: a temporary directory, removed)")
     ap.add_argument("--cache", default=str(Path(tempfile.gettempdir()) / "roughlog-bench-simcache"),
                     help="simulation cache directory")
     args = ap.parse_args(argv)
+    if (args.breakdown or args.trace) and not (args.in_process or args.emulators_only):
+        ap.error("--breakdown and --trace look inside this process: use them with --in-process")
+    if args.bus != "serial" and (args.in_process or args.emulators_only):
+        ap.error("--bus is for the daemon in its own process (the in-process run is on the virtual bus)")
     logging.basicConfig(stream=sys.stderr, level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
 
     from edge.commands.run import SimulatedTram, load_simulated_run, simulated_config
@@ -211,6 +322,12 @@ def main(argv: list[str] | None = None) -> int:
     print(f"NMEA of {n_laps} laps synthesised in {time.monotonic() - t:.0f} s")
 
     data_dir = Path(args.data_dir) if args.data_dir else Path(tempfile.mkdtemp(prefix="roughlog-bench-"))
+    if not (args.in_process or args.emulators_only):
+        try:
+            return own_process(args, run, laps_ns, lap_s, data_dir)
+        finally:
+            if not args.data_dir:
+                shutil.rmtree(data_dir, ignore_errors=True)
     tram = SimulatedTram(run, args.speedup, loop=True, lap_lines=laps_ns.__getitem__)
     cfg = simulated_config(scenario, run, data_dir, tram, args.config)
     daemon = None if args.emulators_only else Daemon(cfg, run_id="bench-line-4ch", speedup=args.speedup,
@@ -306,7 +423,7 @@ def main(argv: list[str] | None = None) -> int:
         print("RSS every 5 min of run: " + ", ".join(f"{t / 60:.0f} min {r / 2**20:.1f}" for t, r in rss_track)
               + " MiB")
     print(f"RSS at minute 1: {rss_1 / 2**20:.1f} MiB, at minute {played / 60:.0f}: {rss_end / 2**20:.1f} MiB, "
-          f"growth {(rss_end - rss_1) / 2**20:+.2f} MiB (goal < 2 MB)")
+          f"growth {(rss_end - rss_1) / 2**20:+.2f} MiB = {(rss_end - rss_1) / 1e6:+.2f} MB (goal < 2 MB)")
     print(f"RSS peak in the first 5 min: {peak_first / 2**20:.1f} MiB, in the last 5 min: {peak_last / 2**20:.1f} MiB, "
           f"growth {(peak_last - peak_first) / 2**20:+.2f} MiB")
     if status is not None:

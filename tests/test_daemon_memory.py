@@ -6,9 +6,9 @@
   first big free);
 - the pipeline's histories and the summaries' duplicate keys take their memory
   when built, not while they fill (tracemalloc);
-- the real daemon (`roughlog run --simulate --loop`, a subprocess) reports its
-  memory in its status, with malloc tuned, and its RSS level after warm-up stays
-  within a bound over minutes of run.
+- the real daemon, alone in a process of its own (`hil.looped.LoopedDaemon`), reports
+  its memory in its status, with malloc tuned, and its RSS level after warm-up stays
+  within the issue's 2 MB over minutes of run.
 """
 
 from __future__ import annotations
@@ -23,10 +23,9 @@ import tracemalloc
 import numpy as np
 import pytest
 
-from daemon_helpers import ROOT, SHORT_SCENARIO, env_with_cache, start_roughlog, stop, wait_for
+from daemon_helpers import ROOT, SHORT_SCENARIO
 from edge import memory
 from edge.pipeline import FixedRing
-from edge.status import query_status
 
 GLIBC = memory.mallinfo() is not None
 
@@ -128,42 +127,44 @@ def _level(samples: list[tuple[float, int]], t0: float, t1: float) -> float:
 
 
 def run_and_sample_rss(tmp_path, wall_s: float = 42.0, speedup: float = 10.0):
-    """`roughlog run --simulate SHORT --loop` in a subprocess: [(run time s, RSS bytes)] sampled from
-    /proc every 0.2 s wall once its status socket answers, and its last status."""
-    cache = tmp_path / "cache"
-    data = tmp_path / "data"
-    scenario = tmp_path / "short-4ch.toml"
-    scenario.write_text(FOUR_CHANNELS)
-    proc = start_roughlog("run", "--simulate", str(scenario), "--loop", "--speedup", str(speedup),
-                          "--data-dir", str(data), "--quiet", env=env_with_cache(cache),
-                          log=tmp_path / "run.log")
-    sock = data / "status.sock"
+    """The real daemon in a process of its own (`hil.looped.LoopedDaemon`: `roughlog run --config`,
+    the short 4-channel scenario looping on a serial pty ADC and a pty GPS): [(run time s, RSS
+    bytes)] of the daemon's process sampled from /proc every 0.2 s wall, its last status and its
+    exit code on SIGTERM."""
+    import tomllib
+
+    from edge.commands.run import load_simulated_run
+    from hil.looped import LoopedDaemon, rss_and_cpu
+    from sim.scenario import Scenario
+
+    run = load_simulated_run(Scenario.from_mapping(tomllib.loads(FOUR_CHANNELS)), tmp_path / "cache")
+    looped = LoopedDaemon(run, tmp_path / "work", speedup=speedup)
     samples: list[tuple[float, int]] = []
-    last = None
     try:
-        wait_for(lambda: sock.exists(), 120, "the status socket")
+        looped.start()
         t0 = time.monotonic()
-        while (now := time.monotonic()) - t0 < wall_s:
-            assert proc.poll() is None, (tmp_path / "run.log").read_text()
-            samples.append(((now - t0) * speedup, _rss_bytes(proc.pid)))
+        while time.monotonic() - t0 < wall_s:
+            assert not looped.problems(), (looped.problems(), looped.log_file.read_text()[-3000:])
+            samples.append((looped.played_s, rss_and_cpu(looped.pid)[0]))
             time.sleep(0.2)
-        last = query_status(sock, timeout_s=3.0)
+        last = looped.status()
     finally:
-        rc = stop(proc)
-    assert rc == 0, (tmp_path / "run.log").read_text()
+        rc = looped.stop()
+    assert rc == 0, looped.log_file.read_text()[-3000:]
     return samples, last
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="RSS from /proc")
 def test_daemon_rss_is_flat_after_warm_up(tmp_path):
-    """The real daemon, looping the short scenario at 10x for 7 min of run: its RSS level
-    (median of the samples in a minute of run) at the end is within 2.5 MiB of minute 2's."""
+    """The real daemon alone in its process, fed the short 4-channel scenario lap after lap at
+    10x for 7 min of run: its RSS level (median of the samples over a minute of run) at the end
+    is within the issue's 2 MB of minute 2's."""
     samples, status = run_and_sample_rss(tmp_path)
     if GLIBC:
         assert status["memory"]["malloc_tuned"] is True
-    assert status["memory"]["rss_bytes"] > 0
+    assert status["memory"]["rss_bytes"] > 0 and status["sections_done"] > 0
     t_end = samples[-1][0]
     start = _level(samples, 60.0, 120.0)
     end = _level(samples, t_end - 60.0, t_end)
-    assert end - start < 2.5 * 2**20, (f"RSS level {start / 2**20:.1f} MiB at minute 2, {end / 2**20:.1f} MiB at "
-                                     f"minute {t_end / 60:.1f}: grew {(end - start) / 2**20:+.2f} MiB")
+    assert end - start < 2e6, (f"RSS level {start / 2**20:.1f} MiB at minute 2, {end / 2**20:.1f} MiB at "
+                               f"minute {t_end / 60:.1f}: grew {(end - start) / 1e6:+.2f} MB")
