@@ -6,7 +6,7 @@ Afterwards: every MCAP file opens with the standard `mcap` reader, the summaries
 by line, no record is duplicated (by key, nor two records over the same time), and the only
 sections missing are those in flight at a kill (every hole in the record times contains a kill).
 
-The suite runs 3 cuts of a 20 s run; `-m soak` runs 20 cuts of the 1 km `line` scenario.
+20 cuts of the 1 km `line` scenario (85 s of run at real time), in the suite.
 """
 
 from __future__ import annotations
@@ -20,7 +20,6 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
-from tests.daemon_helpers import SHORT_SCENARIO
 
 pytest.importorskip("hil.rigs")
 
@@ -150,10 +149,6 @@ def cache(tmp_path_factory):
     return tmp_path_factory.getbasetemp() / "simcache"
 
 
-def test_sigkill_at_random_moments_loses_only_what_was_in_flight(tmp_path, cache):
-    powercut_run(tmp_path, SHORT_SCENARIO, n_kills=3, seed=5, cache=cache)
-
-
-@pytest.mark.soak
 def test_sigkill_20_times_during_the_line_run(tmp_path, cache):
+    """The issue's test: 20 SIGKILLs at random moments of the 1 km `line` run (about 2 min)."""
     powercut_run(tmp_path, None, n_kills=20, seed=11, cache=cache)
