@@ -170,6 +170,35 @@ def lap_lines(scenario, lap: int, duration_s: float) -> list[tuple[float, str, i
     return [(x.receive_time_s, x.text, x.fix_index) for x in _lap_gps_lines(scenario, lap, duration_s)]
 
 
+def print_rss(what: str, samples: list[tuple[float, int]], rss_track: list[tuple[float, int]],
+              lap_s: float, played: float) -> None:
+    """The RSS lines: every 5 min, at minute 1 and at the end (each the level over one lap), the peaks."""
+    rss_1 = level(samples, 60.0, 60.0 + lap_s)  # the lap from minute 1 on
+    rss_end = level(samples, played - lap_s, played)  # the last lap
+    peak_first = max(r for t, r in samples if t <= 300.0)
+    peak_last = max(r for t, r in samples if t >= played - 300.0)
+    print(f"RSS ({what}; each figure the median over one lap of {lap_s:.0f} s of run: at minute 1 the lap "
+          f"from minute 1 on, otherwise the lap up to that moment):")
+    if rss_track:
+        print("RSS every 5 min of run: " + ", ".join(f"{t / 60:.0f} min {r / 2**20:.1f}" for t, r in rss_track)
+              + " MiB")
+    print(f"RSS at minute 1: {rss_1 / 2**20:.1f} MiB, at minute {played / 60:.0f}: {rss_end / 2**20:.1f} MiB, "
+          f"growth {(rss_end - rss_1) / 2**20:+.2f} MiB = {(rss_end - rss_1) / 1e6:+.2f} MB (goal < 2 MB)")
+    print(f"RSS peak in the first 5 min: {peak_first / 2**20:.1f} MiB, in the last 5 min: {peak_last / 2**20:.1f} MiB, "
+          f"growth {(peak_last - peak_first) / 2**20:+.2f} MiB")
+
+
+def print_malloc(status_memory: dict | None, mem_1: dict | None, mem_end: dict) -> None:
+    """The daemon's malloc tuning and trims (its status), and the memory split at minute 1 and at the end."""
+    if status_memory is not None:
+        m = status_memory
+        print(f"malloc tuned at start: {m['malloc_tuned']}; malloc_trim: {m['trims']} calls, "
+              f"{1e3 * m['trim_cpu_s']:.1f} ms CPU in all ({1e6 * m['trim_cpu_s'] / max(1, m['trims']):.0f} µs each)")
+    if mem_1 is not None:
+        print(f"memory at minute 1 (at that instant): {memory_line(mem_1)}")
+    print(f"memory at the end (at that instant):  {memory_line(mem_end)}")
+
+
 def own_process(args, run, laps_ns: dict, lap_s: float, data_dir: Path) -> int:
     """The daemon as deployed, in a process of its own (`hil.looped.LoopedDaemon`): the ADC on
     a serial pty, or with `--bus` CAN FD on that HIL rig; the GPS on another pty. This process
@@ -225,10 +254,6 @@ def own_process(args, run, laps_ns: dict, lap_s: float, data_dir: Path) -> int:
     finally:
         if rig is not None:
             rig.close()
-    rss_1 = level(samples, 60.0, 60.0 + lap_s)
-    rss_end = level(samples, played - lap_s, played)
-    peak_first = max(r for t, r in samples if t <= 300.0)
-    peak_last = max(r for t, r in samples if t >= played - 300.0)
     adc = next(s for s in status["sources"] if s["name"] == "adc")
     print(f"daemon in its own process (pid {pid}, {looped.adc_link}, exit {code} on SIGTERM); "
           f"run time {played / 60:.1f} min played in {wall:.0f} s wall ({played / wall:.1f}x real time), "
@@ -240,21 +265,8 @@ def own_process(args, run, laps_ns: dict, lap_s: float, data_dir: Path) -> int:
     print(f"daemon CPU share at real-time pace: {100 * cpu_d / played:.2f} % of one core "
           f"({cpu_d:.1f} s CPU for {played:.0f} s of run; after minute 1: "
           f"{100 * (cpu_end - cpu_1) / (played - played_1):.2f} %) (goal < 10 %)")
-    print(f"RSS (the daemon's process alone; each figure the median over one lap of {lap_s:.0f} s of run: "
-          f"at minute 1 the lap from minute 1 on, otherwise the lap up to that moment):")
-    if rss_track:
-        print("RSS every 5 min of run: " + ", ".join(f"{t / 60:.0f} min {r / 2**20:.1f}" for t, r in rss_track)
-              + " MiB")
-    print(f"RSS at minute 1: {rss_1 / 2**20:.1f} MiB, at minute {played / 60:.0f}: {rss_end / 2**20:.1f} MiB, "
-          f"growth {(rss_end - rss_1) / 2**20:+.2f} MiB = {(rss_end - rss_1) / 1e6:+.2f} MB (goal < 2 MB)")
-    print(f"RSS peak in the first 5 min: {peak_first / 2**20:.1f} MiB, in the last 5 min: {peak_last / 2**20:.1f} MiB, "
-          f"growth {(peak_last - peak_first) / 2**20:+.2f} MiB")
-    m = status["memory"]
-    print(f"malloc tuned at start: {m['malloc_tuned']}; malloc_trim: {m['trims']} calls, "
-          f"{1e3 * m['trim_cpu_s']:.1f} ms CPU in all ({1e6 * m['trim_cpu_s'] / max(1, m['trims']):.0f} µs each)")
-    if status_1 is not None:
-        print(f"memory at minute 1 (at that instant): {memory_line(status_1['memory'])}")
-    print(f"memory at the end (at that instant):  {memory_line(m)}")
+    print_rss("the daemon's process alone", samples, rss_track, lap_s, played)
+    print_malloc(status["memory"], None if status_1 is None else status_1["memory"], status["memory"])
     if args.samples:
         with open(args.samples, "w") as f:
             f.writelines(f"{t:.1f} {r}\n" for t, r in samples)
@@ -389,10 +401,6 @@ def main(argv: list[str] | None = None) -> int:
         if not args.data_dir:
             shutil.rmtree(data_dir, ignore_errors=True)
 
-    rss_1 = level(samples, 60.0, 60.0 + lap_s)  # the lap from minute 1 on
-    rss_end = level(samples, played - lap_s, played)  # the last lap
-    peak_first = max(r for t, r in samples if t <= 300.0)
-    peak_last = max(r for t, r in samples if t >= played - 300.0)
     what = "emulators only (no daemon)" if daemon is None else "daemon + emulators"
     if daemon is not None:
         def daemon_cpu(snap_a, snap_b):
@@ -417,21 +425,8 @@ def main(argv: list[str] | None = None) -> int:
     else:
         print(f"run time {played / 60:.1f} min played in {wall:.0f} s wall ({played / wall:.1f}x real time), "
               f"{drain.frames} CAN frames and {drain.nmea_bytes} NMEA bytes drained (no daemon)")
-    print(f"RSS ({what}; each figure the median over one lap of {lap_s:.0f} s of run: at minute 1 the lap "
-          f"from minute 1 on, otherwise the lap up to that moment):")
-    if rss_track:
-        print("RSS every 5 min of run: " + ", ".join(f"{t / 60:.0f} min {r / 2**20:.1f}" for t, r in rss_track)
-              + " MiB")
-    print(f"RSS at minute 1: {rss_1 / 2**20:.1f} MiB, at minute {played / 60:.0f}: {rss_end / 2**20:.1f} MiB, "
-          f"growth {(rss_end - rss_1) / 2**20:+.2f} MiB = {(rss_end - rss_1) / 1e6:+.2f} MB (goal < 2 MB)")
-    print(f"RSS peak in the first 5 min: {peak_first / 2**20:.1f} MiB, in the last 5 min: {peak_last / 2**20:.1f} MiB, "
-          f"growth {(peak_last - peak_first) / 2**20:+.2f} MiB")
-    if status is not None:
-        m = status["memory"]
-        print(f"malloc tuned at start: {m['malloc_tuned']}; malloc_trim: {m['trims']} calls, "
-              f"{1e3 * m['trim_cpu_s']:.1f} ms CPU in all ({1e6 * m['trim_cpu_s'] / max(1, m['trims']):.0f} µs each)")
-    print(f"memory at minute 1 (at that instant): {memory_line(mem_1)}")
-    print(f"memory at the end (at that instant):  {memory_line(mem_end)}")
+    print_rss(what, samples, rss_track, lap_s, played)
+    print_malloc(None if status is None else status["memory"], mem_1, mem_end)
     if args.samples:
         with open(args.samples, "w") as f:
             f.writelines(f"{t:.1f} {r}\n" for t, r in samples)
