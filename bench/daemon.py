@@ -254,6 +254,9 @@ def own_process(args, run, laps_ns: dict, lap_s: float, data_dir: Path) -> int:
     finally:
         if rig is not None:
             rig.close()
+    if status is None:
+        print(f"the daemon's status socket did not answer at the end (log: {looped.log_file})")
+        return 1
     adc = next(s for s in status["sources"] if s["name"] == "adc")
     print(f"daemon in its own process (pid {pid}, {looped.adc_link}, exit {code} on SIGTERM); "
           f"run time {played / 60:.1f} min played in {wall:.0f} s wall ({played / wall:.1f}x real time), "

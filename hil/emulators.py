@@ -484,7 +484,7 @@ class EmulatedSerialAdc(PacedThread):
     first_counter : int
         Counter of the first sample (a later lap continues the count).
     slots_per_frame : int
-        Sample slots per frame (50 at 4 channels: 412-byte frames).
+        Sample slots per frame (50 at 4 channels: 416-byte frames).
     batch_s : float
         Frames due within this wall time are written together (bounds wake-ups).
     """
@@ -499,8 +499,9 @@ class EmulatedSerialAdc(PacedThread):
         counts = np.asarray(counts)
         if counts.ndim != 2 or counts.dtype != np.int16:
             raise ValueError(f"counts must be int16 (N, C), got {counts.dtype} {counts.shape}")
-        if not (sample_rate_hz > 0 and heartbeat_s > 0 and batch_s > 0):
-            raise ValueError("sample_rate_hz, heartbeat_s and batch_s must be > 0")
+        for name, value in (("sample_rate_hz", sample_rate_hz), ("heartbeat_s", heartbeat_s), ("batch_s", batch_s)):
+            if not (value > 0):
+                raise ValueError(f"{name} must be > 0, got {value!r}")
         self.port = port
         self.counts = counts
         self.true_rate_hz = float(true_rate_hz or sample_rate_hz)

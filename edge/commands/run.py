@@ -188,6 +188,8 @@ class SimulatedTram:
 
         if adc not in ("can", "serial"):
             raise ValueError(f"adc must be 'can' or 'serial', got {adc!r}")
+        if bus is not None and adc != "can":
+            raise ValueError("a bus is for the CAN ADC (adc='can'); the serial ADC has its own pty")
         self.run = run
         self.speedup = float(speedup)
         self.loop = loop
