@@ -59,14 +59,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 EMULATOR_THREADS = ("hil-adc", "hil-gps", "sim-laps", "MainThread", "drain-can", "drain-gps")
 
 
-def rss_bytes() -> int:
-    with open("/proc/self/status") as f:
-        for line in f:
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) * 1024
-    return 0
-
-
 SAMPLE_WALL_S = 0.2
 
 
@@ -308,6 +300,7 @@ def main(argv: list[str] | None = None) -> int:
     from edge.commands.run import SimulatedTram, load_simulated_run, simulated_config
     from edge.daemon import Daemon
     from edge.memory import process_memory
+    from hil.looped import rss_and_cpu
     from sim.scenario import load_scenario
 
     base = load_scenario("line")
@@ -369,7 +362,7 @@ def main(argv: list[str] | None = None) -> int:
         while True:
             time.sleep(SAMPLE_WALL_S)
             played = tram.played_s
-            samples.append((played, rss_bytes()))
+            samples.append((played, rss_and_cpu(os.getpid())[0]))
             if played >= next_mark_s:
                 rss_track.append((next_mark_s, level(samples, next_mark_s - lap_s, next_mark_s)))
                 next_mark_s += 300.0

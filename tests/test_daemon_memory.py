@@ -112,14 +112,6 @@ FOUR_CHANNELS = SHORT_SCENARIO.replace('name = "short"', 'name = "short-4ch"') +
     for box, rail in (("1L", "left"), ("1R", "right"), ("2L", "left"), ("2R", "right")))
 
 
-def _rss_bytes(pid: int) -> int:
-    with open(f"/proc/{pid}/status") as f:
-        for line in f:
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) * 1024
-    raise AssertionError(f"no VmRSS for pid {pid}")
-
-
 def _level(samples: list[tuple[float, int]], t0: float, t1: float) -> float:
     window = [r for t, r in samples if t0 <= t <= t1]
     assert len(window) >= 5, f"only {len(window)} RSS samples between {t0} and {t1} s of run"
