@@ -42,6 +42,7 @@ from edge.segmenter import DISCARD_REASONS, segment_kinematics
 from edge.spectra import SegmentSpectra
 
 SCHEMA_VERSION = 1
+CALIBRATION_SCHEMA_VERSION = 2  # records carrying the `calibration` payload (docs/calibration.md)
 MODES = ("paper", "inverse")
 _EPS_M = 1e-9          # positions within 1 nm of a segment boundary count as on it
 _CHUNK = 8192          # most input samples processed at a time (bounds the buffer)
@@ -98,6 +99,10 @@ class DerivationConfig:
             position jump (a GPS correction): the segments around it are gps-gap.
         iso3095_extension: "slope" or "flat", the ISO 3095 limit from 40 cm to 1 m.
         include_psd: put the section's roughness PSD into the record.
+        calibration_data: put what the depot needs to re-compensate with another track
+            into the record (`calibration`: the receptance's parameters, the kept
+            segments' speeds, the PSD on the fine grid; schema_version 2,
+            docs/calibration.md).
         vehicle_track: the vehicle-track parameters of H.
         sample_rate_hz: if given, checked against the sampling-rate rule.
     """
@@ -128,6 +133,7 @@ class DerivationConfig:
     position_jump_m: float = 0.1
     iso3095_extension: str = "slope"
     include_psd: bool = False
+    calibration_data: bool = False
     vehicle_track: VehicleTrack = field(default_factory=VehicleTrack)
     sample_rate_hz: float | None = None
 
@@ -161,6 +167,9 @@ class DerivationConfig:
         num("inverse_v_min_mps", 0)
         num("snr_min_db")
         num("inverse_min_response", 0, hi=1)
+        for name in ("include_psd", "calibration_data", "prewhiten"):
+            if not isinstance(getattr(self, name), bool):
+                raise ParameterError(f"derivation parameter {name} must be true or false, got {getattr(self, name)!r}")
         if self.noise_from_standstill not in (None, True, False):
             raise ParameterError(f"derivation parameter noise_from_standstill must be true, false or unset, "
                                  f"got {self.noise_from_standstill!r}")
@@ -272,6 +281,10 @@ class Section:
         quality: flag strings.
         snr_db: per band, 10 lg(band power / expected noise power), when a noise model
             is configured (else None).
+        kept_speeds_mps: the average speed of each kept segment [m/s].
+        vehicle_track: the parameters of the H the PSD was compensated with, when the
+            record is to carry the calibration payload (else None).
+        line_spacing_cpm: 1 / l_s, the spacing of kappa_cpm [cycle/m].
     """
 
     index: int
@@ -298,6 +311,9 @@ class Section:
     quality: tuple
     include_psd: bool = False
     snr_db: np.ndarray | None = None
+    kept_speeds_mps: tuple = ()
+    vehicle_track: VehicleTrack | None = None
+    line_spacing_cpm: float = 0.25
 
     @property
     def exceedance_db(self) -> np.ndarray:
@@ -351,11 +367,36 @@ class Section:
         if self.snr_db is not None:
             rec["snr_db"] = _nan_to_none(self.snr_db)
         rec.update(meta)
+        if self.vehicle_track is not None:
+            rec["schema_version"] = CALIBRATION_SCHEMA_VERSION
+            rec["calibration"] = self.calibration_payload()
         if self.include_psd:
             sel = np.isfinite(self.roughness_psd)
             rec["psd"] = {"kappa_cpm": [float(k) for k in self.kappa_cpm[sel]],
                           "roughness_m2_per_cpm": [float(r) for r in self.roughness_psd[sel]]}
         return rec
+
+
+    def calibration_payload(self) -> dict:
+        """What the depot needs to re-compensate this section with another track.
+
+        {"track": the VehicleTrack fields of the H used, "segment_speeds_mps": the kept
+        segments' average speeds, "line0": index j0 of the first line given,
+        "dkappa_cpm": 1 / l_s, "roughness_m2_per_cpm": the section's roughness PSD on
+        kappa_j = j dkappa, j = j0, j0 + 1, ... (null where not valid)}; the lines from the
+        first to the last valid one (docs/calibration.md, "What the vehicle keeps").
+        """
+        r = np.asarray(self.roughness_psd, dtype=float)
+        ok = np.flatnonzero(np.isfinite(r))
+        j0, j1 = (int(ok[0]), int(ok[-1]) + 1) if ok.size else (0, 0)
+        vt = self.vehicle_track or VehicleTrack()
+        return {
+            "track": {f.name: float(getattr(vt, f.name)) for f in fields(vt)},
+            "segment_speeds_mps": [round(float(v), 4) for v in self.kept_speeds_mps],
+            "line0": j0,
+            "dkappa_cpm": float(self.line_spacing_cpm),
+            "roughness_m2_per_cpm": [None if not math.isfinite(x) else float(f"{x:.5g}") for x in r[j0:j1]],
+        }
 
 
 class _SectionAccumulator:
@@ -374,6 +415,7 @@ class _SectionAccumulator:
         self.noise_measured = False
         self.speeds: list[float] = []      # v1, v2 of segments with kinematics (<= 2K values)
         self.v_avgs: list[float] = []
+        self.kept_v: list[float] = []      # v_avg of the kept segments (<= K values)
         self.t0 = math.inf
         self.t1 = -math.inf
         self.u0 = math.inf
@@ -926,6 +968,8 @@ class SectionDeriver:
         for i in self._sections_of(g):
             acc = self._acc_for(i)
             acc.used += 1
+            if kin is not None and math.isfinite(kin[1]):
+                acc.kept_v.append(float(kin[1]))
             acc.sum_r += r
             acc.sum_p += p
             acc.valid &= valid
@@ -1238,7 +1282,10 @@ class SectionDeriver:
                 utc_start_s=acc.u0 if math.isfinite(acc.u0) else None,
                 utc_end_s=acc.u1 if math.isfinite(acc.u1) else None,
                 quality=tuple(quality), include_psd=cfg.include_psd,
-                snr_db=None if snr is None else snr[ch]))
+                snr_db=None if snr is None else snr[ch],
+                kept_speeds_mps=tuple(acc.kept_v),
+                vehicle_track=cfg.vehicle_track if cfg.calibration_data else None,
+                line_spacing_cpm=1.0 / self._l))
         return out
 
 

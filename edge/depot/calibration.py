@@ -1,0 +1,656 @@
+"""The track from the data: fit k' and c' per stretch of chainage, re-compensate the summaries.
+
+Method (docs/calibration.md): a section's roughness PSD as derived with the configured
+receptance H_0 is, at each wavenumber kappa and for kept segments at speeds v_m,
+
+    r_0(kappa) = R(kappa) * (1/M) sum_m |H(kappa v_m)|^2 / |H_0(kappa v_m)|^2       (1)
+
+with R the true roughness PSD and H the true track's transfer (edge.receptance.transfer):
+the receptance is a function of frequency f = kappa v, the roughness of wavenumber. With
+theta = (ln k'/k'_0, ln c'/c'_0[, ln k_H/k_H0]) the track's unknowns,
+
+    y_p(kappa; theta) = ln r_0,p(kappa) - ln rho_p(kappa; theta),
+    rho_p = (1/M_p) sum_m |H_theta(kappa v_m)|^2 / |H_0(kappa v_m)|^2               (2)
+
+is the pass p's estimate of ln R(kappa). Every pass over the same rail (same section, same
+sensor) must give the same ln R, so the fit minimises (variable projection: ln R of each
+group and line is the mean over its passes, eliminated in closed form)
+
+    e_p(kappa) = y_p(kappa) - mean_{q in group(p)} y_q(kappa),   min_theta sum e^2      (3)
+
+Below P2 |H| -> omega^2 whatever the track, which anchors the scale. With one speed (the
+passes' speeds within 15 %), (3) carries no information; the fit then asks the
+compensated spectrum to be smooth in ln kappa (a cubic per pass, robust loss against
+corrugation peaks): the P2 peak that a wrong k' leaves in it (`method` "p2-peak", wider
+uncertainty).
+
+Uncertainty: the Gauss-Newton covariance s^2 (J^T J)^-1 of theta at the optimum, s^2 the
+residual variance per degree of freedom, times the correlation length of the residuals
+along kappa (Hann-windowed lines are not independent): tau = 1 + 2 sum_{k=1..4} rho_k.
+
+Stretch boundaries: every section is fitted alone; the piecewise-constant theta along
+chainage with the least weighted squared deviation plus a penalty per boundary
+(optimal partitioning) gives the stretches, which are then fitted with all their passes.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field, fields, replace
+from typing import Any
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from edge.bands import BandGrid, exact_centres_cpm
+from edge.params import VehicleTrack
+from edge.receptance import transfer, transfer_magnitude_sq
+
+__all__ = [
+    "CALIBRATION_SCHEMA_VERSION",
+    "CalibrationError",
+    "FitConfig",
+    "Observation",
+    "TrackFit",
+    "observations_from_records",
+    "fit_track",
+    "fit_route",
+    "p2_frequency_hz",
+    "recompensation_ratio",
+    "calibrate_record",
+    "stretch_record",
+    "read_calibration",
+    "track_from_mapping",
+]
+
+CALIBRATION_SCHEMA_VERSION = 1
+_FIT_NAMES = ("foundation_stiffness_n_per_m2", "foundation_damping_ns_per_m2", "contact_stiffness_n_per_m")
+_TABLE_F = np.geomspace(0.2, 20000.0, 6000)   # Hz: the grid ln|H|^2 is interpolated on
+_LOG_TABLE_F = np.log(_TABLE_F)
+
+
+class CalibrationError(ValueError):
+    """Input that cannot be calibrated; the message names what is wrong."""
+
+
+@dataclass(frozen=True)
+class FitConfig:
+    """What the fit uses.
+
+    kappa_min_cpm, kappa_max_cpm: wavenumbers used [cycle/m] (default: the edges of the
+        1 m and 20 mm bands).
+    fit_contact: also fit the contact stiffness k_H (needs content near P1, above ~1 kHz).
+    one_speed_ratio: passes whose speeds span less than this ratio (max / min) count as one
+        speed: the P2-peak fit.
+    min_passes: a group (section and sensor) needs this many passes to enter the
+        multi-speed fit.
+    penalty: cost of one stretch boundary in the optimal partitioning, in units of
+        chi^2 of the per-section parameter estimates.
+    max_sigma_db: a re-compensated band whose level uncertainty (propagated from the
+        parameter covariance) exceeds it is not published.
+    """
+
+    kappa_min_cpm: float = 1.0 / 1.122
+    kappa_max_cpm: float = 1.0 / 0.0178
+    fit_contact: bool = False
+    one_speed_ratio: float = 1.15
+    min_passes: int = 2
+    penalty: float = 25.0
+    max_sigma_db: float = 1.0
+
+
+@dataclass(frozen=True, eq=False)
+class Observation:
+    """One section record's calibration payload (docs/summary.schema.json, `calibration`).
+
+    key: the group of passes over the same rail seen by the same sensor
+        (section, vehicle_id, sensor_id, channel).
+    kappa_cpm, psd: the valid lines of the section's roughness PSD [cycle/m, m^2/(cycle/m)].
+    speeds_mps: the kept segments' average speeds.
+    track: the parameters of the H the PSD was compensated with.
+    """
+
+    key: tuple
+    section: int
+    chainage_start_m: float
+    chainage_end_m: float
+    run_id: str | None
+    kappa_cpm: np.ndarray
+    psd: np.ndarray
+    speeds_mps: np.ndarray
+    track: VehicleTrack
+    line0: int
+    dkappa_cpm: float
+
+
+def track_from_mapping(values: dict) -> VehicleTrack:
+    """A VehicleTrack from a record's `track` object (unknown keys refused)."""
+    try:
+        return VehicleTrack.from_mapping(dict(values), "track")
+    except (TypeError, ValueError) as exc:
+        raise CalibrationError(f"bad track parameters: {exc}") from None
+
+
+def observations_from_records(records: Iterable[dict]) -> tuple[list[Observation], int]:
+    """The records that carry a calibration payload, as Observations; also the number without.
+
+    A record without `calibration` (schema_version 1) is counted, not an error; a payload
+    that is malformed raises CalibrationError naming the record.
+    """
+    out: list[Observation] = []
+    skipped = 0
+    for n, rec in enumerate(records):
+        cal = rec.get("calibration")
+        if not isinstance(cal, dict):
+            skipped += 1
+            continue
+        where = f"record {n} (section {rec.get('section')}, run {rec.get('run_id')})"
+        try:
+            vals = np.array([np.nan if v is None else float(v) for v in cal["roughness_m2_per_cpm"]])
+            line0 = int(cal["line0"])
+            dk = float(cal["dkappa_cpm"])
+            speeds = np.array([float(v) for v in cal["segment_speeds_mps"]])
+            track = track_from_mapping(cal["track"])
+        except (KeyError, TypeError, ValueError) as exc:
+            raise CalibrationError(f"{where}: malformed calibration payload ({exc})") from None
+        if not (dk > 0 and line0 >= 0) or np.any(~np.isfinite(speeds)) or np.any(speeds <= 0):
+            raise CalibrationError(f"{where}: calibration payload needs dkappa_cpm > 0, line0 >= 0 "
+                                   "and finite positive speeds")
+        if speeds.size == 0 or vals.size == 0:
+            skipped += 1
+            continue
+        kappa = (line0 + np.arange(vals.size)) * dk
+        key = (int(rec["section"]), rec.get("vehicle_id"), rec.get("sensor_id"), rec.get("channel"))
+        out.append(Observation(key=key, section=int(rec["section"]),
+                               chainage_start_m=float(rec["chainage_start_m"]),
+                               chainage_end_m=float(rec["chainage_end_m"]), run_id=rec.get("run_id"),
+                               kappa_cpm=kappa, psd=vals, speeds_mps=speeds, track=track,
+                               line0=line0, dkappa_cpm=dk))
+    return out, skipped
+
+
+def _log_h2_table(track: VehicleTrack) -> np.ndarray:
+    """ln |H(2 pi f)|^2 on _TABLE_F (edge.receptance.transfer_magnitude_sq)."""
+    return np.log(transfer_magnitude_sq(_TABLE_F, track))
+
+
+def recompensation_ratio(kappa_cpm, speeds_mps, used: VehicleTrack, new: VehicleTrack) -> np.ndarray:
+    """rho(kappa) = (1/M) sum_m |H_new(kappa v_m)|^2 / |H_used(kappa v_m)|^2, eq. (2).
+
+    A PSD compensated with H_used divided by rho is the PSD compensated with H_new
+    (exact at constant speed within each segment). Dimensionless, per line.
+    """
+    k = np.asarray(kappa_cpm, dtype=float)
+    v = np.asarray(speeds_mps, dtype=float)
+    f = v[:, None] * k[None, :]
+    ratio = transfer_magnitude_sq(f, new) / transfer_magnitude_sq(f, used)
+    return ratio.mean(axis=0)
+
+
+def p2_frequency_hz(track: VehicleTrack, f_lo_hz: float = 5.0, f_hi_hz: float = 1000.0) -> float:
+    """The P2 resonance: the frequency of the peak of |Q| = |H| / omega^2 [Hz].
+
+    Q(omega) = 1 / (1 - m_w omega^2 (H_r + 1/k_H)) is the wheel's dynamic amplification
+    (docs/derivation.md, pre-whitening); its peak is the wheel mass bouncing on the track.
+    Golden-section refinement of the peak on a 1 % grid.
+    """
+    f = np.geomspace(f_lo_hz, f_hi_hz, 700)
+    q = np.abs(transfer(2 * np.pi * f, track)) / (2 * np.pi * f) ** 2
+    i = int(np.argmax(q))
+    a, b = f[max(i - 1, 0)], f[min(i + 1, f.size - 1)]
+
+    def neg(x: float) -> float:
+        return -float(np.abs(transfer(np.array([2 * np.pi * x]), track))[0] / (2 * np.pi * x) ** 2)
+
+    g = (math.sqrt(5) - 1) / 2
+    c, d = b - g * (b - a), a + g * (b - a)
+    for _ in range(40):
+        if neg(c) < neg(d):
+            b = d
+        else:
+            a = c
+        c, d = b - g * (b - a), a + g * (b - a)
+    return float((a + b) / 2)
+
+
+@dataclass(frozen=True)
+class TrackFit:
+    """The fitted track of one stretch.
+
+    track: the prior with k', c' (and k_H) replaced by the fitted values.
+    names: the fitted parameters; sigma_ln: their standard uncertainty in ln (relative);
+    cov_ln: covariance of the ln parameters.
+    method: "multi-speed", "p2-peak" or "none" (nothing to fit: the prior is kept).
+    p2_hz, p2_sigma_hz: the fitted P2 frequency and its uncertainty.
+    rms_residual_db: RMS of the residuals e (eq. 3) in dB; chi2_per_dof: their variance
+        over that expected from averaging `segments` periodograms (1 = as good as the
+        data allow).
+    """
+
+    track: VehicleTrack
+    names: tuple
+    sigma_ln: tuple
+    cov_ln: tuple
+    method: str
+    p2_hz: float
+    p2_sigma_hz: float
+    n_observations: int
+    n_passes: int
+    n_groups: int
+    speed_min_mps: float | None
+    speed_max_mps: float | None
+    rms_residual_db: float | None
+    chi2_per_dof: float | None
+    flags: tuple = ()
+
+    def sigma_rel(self, name: str) -> float:
+        return self.sigma_ln[self.names.index(name)] if name in self.names else 0.0
+
+
+class _Problem:
+    """The flattened fit problem over a set of observations (eqs. 2-3)."""
+
+    def __init__(self, obs: Sequence[Observation], prior: VehicleTrack, names: tuple, cfg: FitConfig,
+                 mode: str):
+        self.prior, self.names, self.mode = prior, names, mode
+        self.theta0 = np.log([getattr(prior, n) for n in names])
+        rows_y, rows_line, rows_obs = [], [], []
+        ent_logf, ent_row, ent_w = [], [], []
+        lh_used_cache: dict[VehicleTrack, np.ndarray] = {}
+        lh_used_parts = []
+        self.segments = []
+        row = 0
+        lines_of_key: dict[tuple, int] = {}
+        for o_i, o in enumerate(obs):
+            sel = (o.kappa_cpm >= cfg.kappa_min_cpm) & (o.kappa_cpm <= cfg.kappa_max_cpm) \
+                & np.isfinite(o.psd) & (o.psd > 0)
+            if not sel.any():
+                continue
+            k = o.kappa_cpm[sel]
+            n_l = k.size
+            base = lines_of_key.setdefault(o.key, len(lines_of_key))
+            rows_y.append(np.log(o.psd[sel]))
+            # group-line id: the same key and line index -> the same unknown ln R
+            rows_line.append(base * 100000 + (o.line0 + np.flatnonzero(sel)))
+            rows_obs.append(np.full(n_l, o_i))
+            lf = np.log(o.speeds_mps[:, None] * k[None, :])             # (M, lines)
+            ent_logf.append(lf.ravel())
+            ent_row.append(np.tile(np.arange(row, row + n_l), o.speeds_mps.size))
+            ent_w.append(np.full(lf.size, 1.0 / o.speeds_mps.size))
+            if o.track not in lh_used_cache:
+                lh_used_cache[o.track] = _log_h2_table(o.track)
+            lh_used_parts.append(np.interp(lf.ravel(), _LOG_TABLE_F, lh_used_cache[o.track]))
+            self.segments.append(o.speeds_mps.size)
+            row += n_l
+        if row == 0:
+            raise CalibrationError("no valid lines in the wavenumber range to fit")
+        self.y = np.concatenate(rows_y)
+        self.obs_of_row = np.concatenate(rows_obs)
+        gl = np.concatenate(rows_line)
+        _, self.gl_idx = np.unique(gl, return_inverse=True)
+        self.n_gl = int(self.gl_idx.max()) + 1
+        self.gl_count = np.bincount(self.gl_idx, minlength=self.n_gl).astype(float)
+        self.logf = np.concatenate(ent_logf)
+        self.ent_row = np.concatenate(ent_row)
+        self.ent_w = np.concatenate(ent_w)
+        self.lh_used = np.concatenate(lh_used_parts)
+        self.n_rows = row
+        self.k_log = np.log(np.concatenate([o.kappa_cpm[(o.kappa_cpm >= cfg.kappa_min_cpm)
+                                                        & (o.kappa_cpm <= cfg.kappa_max_cpm)
+                                                        & np.isfinite(o.psd) & (o.psd > 0)] for o in obs]))
+        if mode == "p2-peak":
+            # per observation, the projection onto a cubic in ln kappa (the smooth roughness)
+            self._proj = []
+            for o_i in np.unique(self.obs_of_row):
+                idx = np.flatnonzero(self.obs_of_row == o_i)
+                x = self.k_log[idx]
+                x = (x - x.mean()) / max(x.std(), 1e-9)
+                a = np.vander(x, 4)
+                q, _ = np.linalg.qr(a)
+                self._proj.append((idx, q))
+
+    def track_of(self, theta: np.ndarray) -> VehicleTrack:
+        return replace(self.prior, **{n: float(math.exp(t)) for n, t in zip(self.names, theta)})
+
+    def y_of(self, theta: np.ndarray) -> np.ndarray:
+        """Eq. (2) per row: ln r_0 - ln rho(theta)."""
+        lh = np.interp(self.logf, _LOG_TABLE_F, _log_h2_table(self.track_of(theta)))
+        rho = np.bincount(self.ent_row, weights=self.ent_w * np.exp(lh - self.lh_used), minlength=self.n_rows)
+        return self.y - np.log(rho)
+
+    def residuals(self, theta: np.ndarray) -> np.ndarray:
+        y = self.y_of(theta)
+        if self.mode == "multi-speed":
+            mean = np.bincount(self.gl_idx, weights=y, minlength=self.n_gl) / self.gl_count
+            return y - mean[self.gl_idx]
+        e = np.empty_like(y)
+        for idx, q in self._proj:
+            yi = y[idx]
+            e[idx] = yi - q @ (q.T @ yi)
+        return e
+
+    @property
+    def dof(self) -> int:
+        if self.mode == "multi-speed":
+            return int(self.n_rows - self.n_gl - len(self.names))
+        return int(self.n_rows - 4 * len(self._proj) - len(self.names))
+
+    def correlation_factor(self, e: np.ndarray) -> float:
+        """tau = 1 + 2 sum_{k=1..4} rho_k of the residuals along kappa within each observation."""
+        same = self.obs_of_row[1:] == self.obs_of_row[:-1]
+        var = float(np.mean(e * e))
+        if var <= 0:
+            return 1.0
+        tau = 1.0
+        for k in range(1, 5):
+            ok = self.obs_of_row[k:] == self.obs_of_row[:-k]
+            if ok.sum() < 10:
+                break
+            rho = float(np.mean(e[k:][ok] * e[:-k][ok]) / var)
+            tau += 2 * max(rho, 0.0)
+        del same
+        return tau
+
+
+def _speed_span(obs: Sequence[Observation]) -> tuple[float, float]:
+    v = np.concatenate([o.speeds_mps for o in obs])
+    return float(v.min()), float(v.max())
+
+
+def fit_track(obs: Sequence[Observation], prior: VehicleTrack | None = None,
+              config: FitConfig = FitConfig()) -> TrackFit:
+    """Fit k', c' (and k_H with config.fit_contact) to passes over one stretch of track.
+
+    Parameters
+    ----------
+    obs : the stretch's observations (any number of passes, sections and sensors).
+    prior : the starting point and the parameters not fitted (EI, m, m_w, k_H); default
+        the track the first observation was compensated with.
+    config : FitConfig.
+
+    Returns
+    -------
+    TrackFit. Multi-speed (eq. 3) where groups have passes at speeds spanning more than
+    config.one_speed_ratio, else the P2-peak (smoothness) fit, flagged "one-speed".
+    """
+    if not obs:
+        raise CalibrationError("no observations to fit")
+    prior = prior or obs[0].track
+    names = _FIT_NAMES if config.fit_contact else _FIT_NAMES[:2]
+    v_lo, v_hi = _speed_span(obs)
+    counts: dict[tuple, list[float]] = {}
+    for o in obs:
+        counts.setdefault(o.key, []).append(float(np.mean(o.speeds_mps)))
+    multi = [o for o in obs if len(counts[o.key]) >= config.min_passes
+             and max(counts[o.key]) / min(counts[o.key]) >= config.one_speed_ratio]
+    flags: list[str] = []
+    if multi:
+        mode, use = "multi-speed", multi
+    else:
+        mode, use = "p2-peak", list(obs)
+        flags.append("one-speed")
+    prob = _Problem(use, prior, names, config, mode)
+    loss = "linear" if mode == "multi-speed" else "soft_l1"
+    # coarse grid over k' and c' first (the cost has local minima where P2 passes a
+    # corrugation line), then Gauss-Newton / trust region from the best
+    best = None
+    for dk in np.log([0.2, 0.35, 0.6, 1.0, 1.7, 3.0, 5.0]):
+        for dc in np.log([0.3, 1.0, 3.0]):
+            th = prob.theta0.copy()
+            th[0] += dk
+            th[1] += dc
+            e = prob.residuals(th)
+            c = float(np.sum(np.log1p(e * e)) if loss == "soft_l1" else np.sum(e * e))
+            if best is None or c < best[0]:
+                best = (c, th)
+    assert best is not None
+    lo = prob.theta0 - np.log(20.0)
+    hi = prob.theta0 + np.log(20.0)
+    sol = least_squares(prob.residuals, np.clip(best[1], lo + 1e-6, hi - 1e-6), bounds=(lo, hi),
+                        loss=loss, f_scale=1.0, x_scale=1.0, diff_step=1e-4, xtol=1e-10, ftol=1e-12)
+    theta = sol.x
+    e = prob.residuals(theta)
+    jac = sol.jac
+    dof = max(prob.dof, 1)
+    s2 = float(np.sum(e * e)) / dof
+    tau = prob.correlation_factor(e)
+    try:
+        cov = np.linalg.inv(jac.T @ jac) * s2 * tau
+    except np.linalg.LinAlgError:
+        cov = np.full((len(names), len(names)), np.inf)
+        flags.append("singular")
+    if mode == "p2-peak":
+        # the smooth-roughness assumption is itself uncertain: at least 15 % on each parameter
+        cov = cov + np.diag(np.full(len(names), 0.15 ** 2))
+    if np.any(np.isclose(theta, lo, atol=1e-3)) or np.any(np.isclose(theta, hi, atol=1e-3)):
+        flags.append("at-bound")
+    track = prob.track_of(theta)
+    p2 = p2_frequency_hz(track)
+    grad = np.zeros(len(names))
+    for i in range(len(names)):
+        h = 0.01
+        th = theta.copy()
+        th[i] += h
+        grad[i] = (p2_frequency_hz(prob.track_of(th)) - p2) / h
+    p2_sigma = float(math.sqrt(max(grad @ cov @ grad, 0.0))) if np.all(np.isfinite(cov)) else math.inf
+    mean_segments = float(np.mean(prob.segments))
+    expected = (1.0 / mean_segments)  # var of ln of a mean of M periodograms ~ psi'(M) ~ 1/M
+    passes = {(o.run_id, o.key[1:]) for o in use}
+    return TrackFit(
+        track=track, names=names,
+        sigma_ln=tuple(float(math.sqrt(max(cov[i, i], 0.0))) for i in range(len(names))),
+        cov_ln=tuple(tuple(float(x) for x in row) for row in cov), method=mode, p2_hz=p2,
+        p2_sigma_hz=p2_sigma, n_observations=len(use), n_passes=len(passes),
+        n_groups=len({o.key for o in use}), speed_min_mps=v_lo, speed_max_mps=v_hi,
+        rms_residual_db=float(10 / math.log(10) * math.sqrt(np.mean(e * e))),
+        chi2_per_dof=float(s2 / expected), flags=tuple(flags))
+
+
+def _partition(theta: np.ndarray, w: np.ndarray, penalty: float) -> list[tuple[int, int]]:
+    """Optimal partitioning of a sequence of estimates into constant stretches.
+
+    Cost of a stretch [a, b): sum_i sum_j w_ij (theta_ij - mean_w)^2 (weighted chi^2 about
+    its weighted mean); total = sum of costs + penalty x (number of stretches - 1).
+    Exact minimum by dynamic programming, O(n^2). Returns [(a, b), ...].
+    """
+    n = theta.shape[0]
+    cw = np.vstack([np.zeros(theta.shape[1]), np.cumsum(w, axis=0)])
+    cwx = np.vstack([np.zeros(theta.shape[1]), np.cumsum(w * theta, axis=0)])
+    cwx2 = np.vstack([np.zeros(theta.shape[1]), np.cumsum(w * theta * theta, axis=0)])
+
+    def cost(a: int, b: int) -> float:
+        sw = cw[b] - cw[a]
+        sx = cwx[b] - cwx[a]
+        sx2 = cwx2[b] - cwx2[a]
+        return float(np.sum(sx2 - np.where(sw > 0, sx * sx / np.where(sw > 0, sw, 1), 0)))
+
+    best = np.full(n + 1, np.inf)
+    best[0] = -penalty
+    last = np.zeros(n + 1, dtype=int)
+    for b in range(1, n + 1):
+        for a in range(b):
+            c = best[a] + penalty + cost(a, b)
+            if c < best[b]:
+                best[b], last[b] = c, a
+    out = []
+    b = n
+    while b > 0:
+        out.append((int(last[b]), b))
+        b = int(last[b])
+    return out[::-1]
+
+
+@dataclass(frozen=True)
+class Stretch:
+    """A stretch of chainage with its fit."""
+
+    chainage_start_m: float
+    chainage_end_m: float
+    sections: tuple
+    fit: TrackFit
+    section_fits: dict = field(default_factory=dict)
+
+
+def fit_route(obs: Sequence[Observation], prior: VehicleTrack | None = None,
+              config: FitConfig = FitConfig()) -> list[Stretch]:
+    """Stretches of constant track from the data, each fitted with all its passes.
+
+    Each section is fitted alone (fit_track); the sequence of per-section ln k', ln c'
+    with weights 1/sigma^2 is partitioned (optimal partitioning, config.penalty per
+    boundary); sections whose own fit failed join the stretch they lie in. Each stretch is
+    then fitted with the observations of all its sections.
+    """
+    if not obs:
+        raise CalibrationError("no observations to fit")
+    by_section: dict[int, list[Observation]] = {}
+    for o in obs:
+        by_section.setdefault(o.section, []).append(o)
+    secs = sorted(by_section)
+    est, wts, fits = [], [], {}
+    for s in secs:
+        try:
+            f = fit_track(by_section[s], prior, config)
+        except CalibrationError:
+            continue
+        fits[s] = f
+        sig = np.maximum(np.array(f.sigma_ln[:2]), 0.02)
+        if "at-bound" in f.flags:
+            sig = sig * 10
+        est.append(np.log([f.track.foundation_stiffness_n_per_m2, f.track.foundation_damping_ns_per_m2]))
+        wts.append(1.0 / sig ** 2)
+    fitted_secs = [s for s in secs if s in fits]
+    if not fitted_secs:
+        raise CalibrationError("no section could be fitted")
+    parts = _partition(np.array(est), np.array(wts), config.penalty)
+    stretches = []
+    for n_part, (a, b) in enumerate(parts):
+        lo_s = fitted_secs[a] if n_part > 0 else secs[0]
+        hi_s = fitted_secs[b] if b < len(fitted_secs) else secs[-1] + 1
+        members = [s for s in secs if lo_s <= s < hi_s]
+        o_all = [o for s in members for o in by_section[s]]
+        f = fit_track(o_all, prior, config)
+        stretches.append(Stretch(chainage_start_m=min(o.chainage_start_m for o in o_all),
+                                 chainage_end_m=max(o.chainage_end_m for o in o_all),
+                                 sections=tuple(members), fit=f,
+                                 section_fits={s: fits[s] for s in members if s in fits}))
+    return stretches
+
+
+def _track_dict(track: VehicleTrack) -> dict:
+    return {f.name: float(getattr(track, f.name)) for f in fields(track)}
+
+
+def stretch_record(stretch: Stretch, stretch_id: str, chainage_ref: str | None = None) -> dict:
+    """The JSON Lines record of one stretch (docs/calibration.schema.json, kind "stretch")."""
+    f = stretch.fit
+    sig = {n: f.sigma_ln[i] for i, n in enumerate(f.names)}
+    return {
+        "schema_version": CALIBRATION_SCHEMA_VERSION, "kind": "stretch", "stretch_id": stretch_id,
+        "chainage_ref": chainage_ref,
+        "chainage_start_m": stretch.chainage_start_m, "chainage_end_m": stretch.chainage_end_m,
+        "sections": [int(s) for s in stretch.sections],
+        "method": f.method, "track": _track_dict(f.track), "fitted": list(f.names),
+        "sigma_rel": sig,
+        "cov_ln": [list(r) for r in f.cov_ln],
+        "p2_hz": f.p2_hz, "p2_sigma_hz": f.p2_sigma_hz if math.isfinite(f.p2_sigma_hz) else None,
+        "n_observations": f.n_observations, "n_passes": f.n_passes, "n_groups": f.n_groups,
+        "speed_min_mps": f.speed_min_mps, "speed_max_mps": f.speed_max_mps,
+        "rms_residual_db": f.rms_residual_db, "chi2_per_dof": f.chi2_per_dof,
+        "flags": list(f.flags),
+        "section_p2_hz": {str(s): sf.p2_hz for s, sf in stretch.section_fits.items()},
+        "section_k_n_per_m2": {str(s): sf.track.foundation_stiffness_n_per_m2
+                               for s, sf in stretch.section_fits.items()},
+    }
+
+
+def read_calibration(path) -> list[dict]:
+    """Read a calibration JSON Lines file (as written by `roughlog calibrate`)."""
+    import json  # noqa: PLC0415
+
+    out = []
+    try:
+        with open(path, encoding="utf-8") as fh:
+            for n, line in enumerate(fh, start=1):
+                if not line.strip():
+                    continue
+                try:
+                    rec = json.loads(line)
+                except json.JSONDecodeError as exc:
+                    raise CalibrationError(f"{path}: line {n}: not JSON ({exc.msg})") from None
+                if not isinstance(rec, dict) or rec.get("kind") not in ("stretch", "wheel"):
+                    raise CalibrationError(f"{path}: line {n}: not a calibration record (kind 'stretch' or 'wheel')")
+                if rec["kind"] == "stretch":
+                    for key in ("chainage_start_m", "chainage_end_m", "track", "cov_ln", "fitted"):
+                        if key not in rec:
+                            raise CalibrationError(f"{path}: line {n}: stretch record without {key!r}")
+                out.append(rec)
+    except OSError as exc:
+        raise CalibrationError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    return out
+
+
+def calibrate_record(rec: dict, stretch: dict, max_sigma_db: float = 1.0) -> dict:
+    """A summary record's band levels re-compensated with a stretch's fitted track.
+
+    The correction per band is 10 lg(ms_new / ms_used), the band mean squares of the
+    payload's PSD divided by rho (eq. 2) over those of the PSD as derived, added to the
+    record's levels (so the derivation's noise subtraction and SNR validity are kept).
+    Its uncertainty sigma_L = sqrt(g^T C g) (g = d correction / d ln theta by finite
+    differences, C = the stretch's cov_ln); a band with sigma_L > max_sigma_db is null
+    and listed in `calibration_unsure_bands_m`. A record without payload is returned
+    with `track_calibrated` null and its levels unchanged (flag "uncalibrated").
+    """
+    out = dict(rec)
+    cal = rec.get("calibration")
+    out.pop("calibration", None)
+    if not isinstance(cal, dict):
+        out["track_calibrated"] = None
+        out["quality"] = list(rec.get("quality", [])) + ["uncalibrated"]
+        return out
+    obs, _ = observations_from_records([rec])
+    if not obs:
+        out["track_calibrated"] = None
+        out["quality"] = list(rec.get("quality", [])) + ["uncalibrated"]
+        return out
+    o = obs[0]
+    new = track_from_mapping(stretch["track"])
+    names = list(stretch["fitted"])
+    cov = np.array(stretch["cov_ln"], dtype=float)
+    bands = np.array(rec["bands_m"], dtype=float)
+    centres = exact_centres_cpm(bands)
+    n_lines = o.line0 + o.psd.size
+    grid = BandGrid(n_lines, o.dkappa_cpm, centres)
+    full = np.full(n_lines, np.nan)
+    full[o.line0:] = o.psd
+    kappa = np.arange(n_lines) * o.dkappa_cpm
+    ok = np.isfinite(full)
+    ms_used = grid.mean_squares(full)
+
+    def correction(track: VehicleTrack) -> np.ndarray:
+        r = full.copy()
+        r[ok] = full[ok] / recompensation_ratio(kappa[ok], o.speeds_mps, o.track, track)
+        return 10 * np.log10(grid.mean_squares(r) / ms_used)
+
+    corr = correction(new)
+    g = np.zeros((len(names), bands.size))
+    for i, n in enumerate(names):
+        g[i] = (correction(replace(new, **{n: getattr(new, n) * math.exp(0.01)})) - corr) / 0.01
+    sigma = np.sqrt(np.maximum(np.einsum("ib,ij,jb->b", g, cov, g), 0.0))
+    levels = np.array([np.nan if v is None else v for v in rec["levels_db"]], dtype=float)
+    new_levels = levels + corr
+    unsure = np.isfinite(new_levels) & ~(sigma <= max_sigma_db)
+    new_levels[unsure] = np.nan
+    limit = np.array([np.nan if v is None else v for v in rec["limit_db"]], dtype=float)
+
+    def nn(a: np.ndarray) -> list[Any]:
+        return [None if not math.isfinite(x) else float(x) for x in a]
+
+    out["levels_uncalibrated_db"] = rec["levels_db"]
+    out["levels_db"] = nn(new_levels)
+    out["exceedance_db"] = nn(new_levels - limit)
+    out["calibration_sigma_db"] = nn(np.where(np.isfinite(new_levels), sigma, np.nan))
+    out["calibration_unsure_bands_m"] = [float(b) for b in bands[unsure]]
+    out["track_calibrated"] = {"stretch_id": stretch.get("stretch_id"), "method": stretch.get("method"),
+                               **{k: float(v) for k, v in stretch["track"].items()}}
+    return out
