@@ -188,6 +188,74 @@ def recompensation_ratio(kappa_cpm, speeds_mps, used: VehicleTrack, new: Vehicle
     return ratio.mean(axis=0)
 
 
+_SUB = 8                                          # sub-lines per line of the leakage kernel
+_KERNEL_D = np.arange(-6 * _SUB, 6 * _SUB + 1) / _SUB
+
+
+def _hann_kernel(d_lines: np.ndarray) -> np.ndarray:
+    """|W(u)|^2 of a Hann window of the segment length, u in lines (1 / l_s) from the line.
+
+    W(u) = sinc(u) / (1 - u^2) (up to a constant), sinc(u) = sin(pi u) / (pi u); the limit
+    at u = +-1 is 1/2.
+    """
+    u = np.asarray(d_lines, dtype=float)
+    near = np.abs(np.abs(u) - 1.0) < 1e-9
+    den = np.where(near, 1.0, 1.0 - u * u)
+    w = np.where(near, 0.5, np.sinc(u) / den)
+    return w * w
+
+
+_KERNEL = _hann_kernel(_KERNEL_D)
+
+
+def leaky_recompensation_ratio(kappa_cpm, roughness_est, speeds_mps, used: VehicleTrack, new: VehicleTrack,
+                               dkappa_cpm: float) -> np.ndarray:
+    """rho_eff(kappa_j): eq. (2) seen through the segment window's leakage.
+
+    A line of a windowed periodogram is the spectrum around it weighted by the Hann
+    window's |W|^2 (main lobe +-2 lines). The signal the window saw, compensated with
+    H_used, is R(kappa) rho(kappa), so its line j holds sum_u K(u) R rho / sum_u K(u),
+    while the same data compensated with H_new would hold sum_u K(u) R / sum_u K(u):
+
+        rho_eff(j) = sum_u K(u) R(kappa_j + u dk) rho(kappa_j + u dk) / sum_u K(u) R(kappa_j + u dk)
+
+    over u = -6 .. 6 lines in steps of 1/8, R interpolated log-linearly from the estimate
+    (held at the ends). Where rho changes by tens of dB within a few lines (a P2 of the
+    true track far from the configured one) this differs from rho(kappa_j) by dB.
+    """
+    k = np.asarray(kappa_cpm, dtype=float)
+    r = np.asarray(roughness_est, dtype=float)
+    ks = k[:, None] + _KERNEL_D[None, :] * dkappa_cpm
+    ks = np.maximum(ks, 1e-6)
+    rs = np.exp(np.interp(ks, k, np.log(np.maximum(r, 1e-300))))
+    v = np.asarray(speeds_mps, dtype=float)
+    lf = np.log(v[:, None] * ks.ravel()[None, :])
+    lh = np.interp(lf, _LOG_TABLE_F, _log_h2_table(new)) - np.interp(lf, _LOG_TABLE_F, _log_h2_table(used))
+    rho = np.exp(lh).mean(axis=0).reshape(ks.shape)
+    wr = _KERNEL[None, :] * rs
+    return (wr * rho).sum(axis=1) / wr.sum(axis=1)
+
+
+def recompensated_psd(kappa_cpm, psd, speeds_mps, used: VehicleTrack, new: VehicleTrack, dkappa_cpm: float,
+                      iterations: int = 3) -> np.ndarray:
+    """The PSD compensated with H_used turned into the PSD compensated with H_new.
+
+    R_0 = psd / rho (eq. 2), then R_{n+1} = psd / rho_eff(R_n) (leakage_aware; three
+    iterations). Only finite lines are used; NaN lines stay NaN.
+    """
+    p = np.asarray(psd, dtype=float)
+    k = np.asarray(kappa_cpm, dtype=float)
+    out = np.full(p.shape, np.nan)
+    ok = np.isfinite(p) & (p > 0)
+    if not ok.any():
+        return out
+    r = p[ok] / recompensation_ratio(k[ok], speeds_mps, used, new)
+    for _ in range(iterations):
+        r = p[ok] / leaky_recompensation_ratio(k[ok], r, speeds_mps, used, new, dkappa_cpm)
+    out[ok] = r
+    return out
+
+
 def p2_frequency_hz(track: VehicleTrack, f_lo_hz: float = 5.0, f_hi_hz: float = 1000.0) -> float:
     """The P2 resonance: the frequency of the peak of |Q| = |H| / omega^2 [Hz].
 
@@ -628,8 +696,7 @@ def calibrate_record(rec: dict, stretch: dict, max_sigma_db: float = 1.0) -> dic
     ms_used = grid.mean_squares(full)
 
     def correction(track: VehicleTrack) -> np.ndarray:
-        r = full.copy()
-        r[ok] = full[ok] / recompensation_ratio(kappa[ok], o.speeds_mps, o.track, track)
+        r = recompensated_psd(kappa, full, o.speeds_mps, o.track, track, o.dkappa_cpm)
         return 10 * np.log10(grid.mean_squares(r) / ms_used)
 
     corr = correction(new)
