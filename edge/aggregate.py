@@ -127,14 +127,15 @@ SUMMARY_COLUMNS: dict[str, str] = {
     "rms_accel_mps2": "DOUBLE",
 }
 
-# Records the queries use: schema 1, a time, consistent band lists, and (unless
+# Records the queries use: schema 1 or 2 (2 adds the calibration payload,
+# docs/calibration.md), a time, consistent band lists, and (unless
 # route_only is false) route chainage. Shared by both queries and by the count of
 # records left out.
 USABLE_SQL = """
 SELECT *,
        CAST(time_start_utc AS TIMESTAMPTZ) AT TIME ZONE 'UTC' AS t_utc
 FROM summaries
-WHERE schema_version = 1
+WHERE schema_version IN (1, 2)
   AND time_start_utc IS NOT NULL
   AND section IS NOT NULL
   AND len(bands_m) = len(levels_db)
@@ -335,7 +336,8 @@ def _run(con, sql: str) -> list[dict]:
 
 
 def aggregate_files(paths: Iterable[str | Path], config: AggregateConfig = AggregateConfig(),
-                    warn: IO[str] | None = None, progress: bool | None = None) -> list[dict]:
+                    warn: IO[str] | None = None, progress: bool | None = None,
+                    calibration: str | Path | None = None) -> list[dict]:
     """Aggregate summary files over the passes of each day or week.
 
     Parameters
@@ -344,6 +346,10 @@ def aggregate_files(paths: Iterable[str | Path], config: AggregateConfig = Aggre
     config : AggregateConfig.
     warn : where to write warnings (skipped lines, records left out); default stderr.
     progress : None = a progress bar on stderr if it is a terminal; False = never.
+    calibration : a calibration file (`roughlog calibrate`, docs/calibration.md): every
+        record is first re-compensated with the fitted track of the stretch it lies in
+        (edge.depot.calibration.calibrate_records), and each section record says which
+        track it used (`track`).
 
     Returns
     -------
@@ -354,6 +360,8 @@ def aggregate_files(paths: Iterable[str | Path], config: AggregateConfig = Aggre
     paths = [Path(p) for p in paths]
     if not paths:
         raise AggregateError("aggregate: no summaries files given")
+    if calibration is not None:
+        return _aggregate_calibrated(paths, config, warn, progress, Path(calibration))
     duckdb = import_duckdb()
     con = duckdb.connect()
     try:
@@ -363,13 +371,13 @@ def aggregate_files(paths: Iterable[str | Path], config: AggregateConfig = Aggre
         used = con.execute(f"SELECT count(*) FROM ({USABLE_SQL})").fetchone()[0]
         if used < total:
             reasons = con.execute("""
-                SELECT count(*) FILTER (WHERE schema_version IS DISTINCT FROM 1),
-                       count(*) FILTER (WHERE schema_version = 1 AND chainage_ref IS DISTINCT FROM 'route'),
-                       count(*) FILTER (WHERE schema_version = 1 AND (time_start_utc IS NULL OR section IS NULL)),
-                       count(*) FILTER (WHERE schema_version = 1 AND len(bands_m) IS DISTINCT FROM len(levels_db))
+                SELECT count(*) FILTER (WHERE schema_version IS NULL OR schema_version NOT IN (1, 2)),
+                       count(*) FILTER (WHERE schema_version IN (1, 2) AND chainage_ref IS DISTINCT FROM 'route'),
+                       count(*) FILTER (WHERE schema_version IN (1, 2) AND (time_start_utc IS NULL OR section IS NULL)),
+                       count(*) FILTER (WHERE schema_version IN (1, 2) AND len(bands_m) IS DISTINCT FROM len(levels_db))
                 FROM summaries""").fetchone()
             parts = [f"{n} {what}" for n, what in zip(reasons, (
-                "not schema_version 1", "not on route chainage (use --include-run-chainage)",
+                "not schema_version 1 or 2", "not on route chainage (use --include-run-chainage)",
                 "without time_start_utc or section", "with bands_m and levels_db of different lengths"))
                 if n and not (what.startswith("not on route") and not config.route_only)]
             warn.write(f"roughlog aggregate: left out {total - used} of {total} records "
@@ -382,6 +390,35 @@ def aggregate_files(paths: Iterable[str | Path], config: AggregateConfig = Aggre
     finally:
         con.close()
     return sections + rms
+
+
+def _aggregate_calibrated(paths: list[Path], config: AggregateConfig, warn: IO[str], progress: bool | None,
+                          calibration: Path) -> list[dict]:
+    """aggregate_files over the records re-compensated with a calibration file."""
+    import tempfile  # noqa: PLC0415
+
+    from edge.depot.calibration import CalibrationError, calibrate_records, read_calibration  # noqa: PLC0415
+
+    try:
+        stretches = read_calibration(calibration)
+        records = calibrate_records(read_summaries(paths, warn=warn), stretches)
+    except CalibrationError as exc:
+        raise AggregateError(str(exc)) from None
+    with tempfile.TemporaryDirectory(prefix="roughlog-calibrated-") as tmp:
+        cal_path = Path(tmp) / "calibrated.jsonl"
+        with open(cal_path, "w", encoding="utf-8") as f:
+            write_jsonl(records, f)
+        out = aggregate_files([cal_path], config, warn=warn, progress=progress)
+    by_id = {s.get("stretch_id"): s for s in stretches if s.get("kind") == "stretch"}
+    for rec in out:
+        if rec["kind"] != "section":
+            continue
+        mid = (rec["chainage_start_m"] + rec["chainage_end_m"]) / 2
+        hit = [s for s in by_id.values() if s["chainage_start_m"] <= mid < s["chainage_end_m"]
+               and s.get("chainage_ref") in (None, rec.get("chainage_ref"))]
+        rec["track"] = ({"stretch_id": hit[0]["stretch_id"], "method": hit[0]["method"], **hit[0]["track"]}
+                        if hit else None)
+    return out
 
 
 def write_jsonl(records: Iterable[dict], out: IO[str]) -> int:

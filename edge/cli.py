@@ -20,6 +20,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "adc": ("edge.commands.adc", "live ADC check: rate vs the method's minimum, lost/duplicated frames, clipping, its config frame"),
     "nmea": ("edge.commands.nmea", "parse a GPS capture or live port: the fixes and a tally of malformed sentences by reason"),
     "aggregate": ("edge.commands.aggregate", "average summaries over the passes of a day or week, per section and band"),
+    "calibrate": ("edge.commands.calibrate", "fit the track (k', c' per stretch of chainage) to summaries from passes at several speeds"),
     "compare": ("edge.commands.compare", "derived band levels beside the true roughness's (same sections, segments, Welch): error per band"),
     "plot": ("edge.commands.plot", "PNG plots: a section's spectrum, levels along the line per day, derived vs actual"),
     "replay": ("edge.commands.replay", "derive summaries from raw MCAP recordings offline, as the daemon does: DIR/summaries.jsonl"),

@@ -184,3 +184,45 @@ def test_bad_payload_is_named():
     with pytest.raises(CalibrationError, match="no observations"):
         fit_track([])
     assert FitConfig().one_speed_ratio > 1
+
+
+def test_calibrate_and_aggregate_commands(tmp_path, capsys):
+    """roughlog calibrate on passes over slab track derived with Table 2, then roughlog
+    aggregate --calibration: the daily levels are the calibrated ones, each record names
+    its track; without --calibration they are today's (wrong) ones."""
+    from edge.aggregate import read_aggregate
+    from edge.cli import main
+
+    recs = []
+    for n, r in enumerate(_records(300e6, 0.5, (6.0, 9.0, 12.0, 16.0))):
+        r = dict(r, chainage_ref="route", time_start_utc=f"2026-12-16T08:{n % 60:02d}:00.000Z")
+        recs.append(r)
+    summaries = tmp_path / "summaries.jsonl"
+    summaries.write_text("".join(json.dumps(r) + "\n" for r in recs))
+    cal = tmp_path / "calibration.jsonl"
+    assert main(["calibrate", str(summaries), "--out", str(cal)]) == 0
+    printed = capsys.readouterr().out
+    assert "multi-speed" in printed and "MN/m2" in printed
+    stretches = [json.loads(line) for line in cal.read_text().splitlines()]
+    assert len(stretches) == 1 and stretches[0]["kind"] == "stretch"
+    assert stretches[0]["track"]["foundation_stiffness_n_per_m2"] == pytest.approx(300e6, rel=0.05)
+    agg_cal = tmp_path / "agg-cal.jsonl"
+    agg_raw = tmp_path / "agg-raw.jsonl"
+    assert main(["aggregate", str(summaries), "--calibration", str(cal), "--out", str(agg_cal),
+                 "--no-progress"]) == 0
+    assert main(["aggregate", str(summaries), "--out", str(agg_raw), "--no-progress"]) == 0
+    cal_secs = [r for r in read_aggregate(agg_cal) if r["kind"] == "section"]
+    raw_secs = {r["section"]: r for r in read_aggregate(agg_raw) if r["kind"] == "section"}
+    assert cal_secs
+    x, rough = random_profile(length_m=160.0, dx_m=0.001, seed=3)
+    for s in cal_secs:
+        assert s["track"]["stretch_id"] == stretches[0]["stretch_id"]
+        truth, _ = truth_levels_db(x, rough, s["chainage_start_m"], s["chainage_end_m"], s["bands_m"])
+        lc = np.array([np.nan if v is None else v for v in s["levels_db"]])
+        lr = np.array([np.nan if v is None else v for v in raw_secs[s["section"]]["levels_db"]])
+        ok = np.isfinite(lc)
+        assert ok.sum() >= 15
+        assert np.max(np.abs(lc[ok] - truth[ok])) < 1.0
+        assert np.nanmax(np.abs(lr - truth)) > 10.0
+    assert main(["calibrate", str(tmp_path / "missing.jsonl"), "--out", str(cal)]) == 2
+    assert "missing.jsonl" in capsys.readouterr().err

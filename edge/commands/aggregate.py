@@ -26,6 +26,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--include-run-chainage", action="store_true",
                         help="also use records on run chainage (distance since each run's start); "
                              "only meaningful when all runs start at the same place")
+    parser.add_argument("--calibration", metavar="FILE", default=None,
+                        help="re-compensate every record with the fitted track of its stretch "
+                             "(a `roughlog calibrate` file; docs/calibration.md) before averaging")
     parser.add_argument("--no-progress", action="store_true", help="never draw a progress bar")
 
 
@@ -37,7 +40,8 @@ def run(args: argparse.Namespace) -> int:
                                  split_direction=args.split_direction,
                                  route_only=not args.include_run_chainage)
         records = aggregate_files(args.summaries, config,
-                                  progress=False if args.no_progress else None)
+                                  progress=False if args.no_progress else None,
+                                  calibration=args.calibration)
     except ImportError as exc:
         print(f"roughlog aggregate: {exc}", file=sys.stderr)
         return 3

@@ -721,3 +721,57 @@ def calibrate_record(rec: dict, stretch: dict, max_sigma_db: float = 1.0) -> dic
     out["track_calibrated"] = {"stretch_id": stretch.get("stretch_id"), "method": stretch.get("method"),
                                **{k: float(v) for k, v in stretch["track"].items()}}
     return out
+
+
+def stretch_for(rec: dict, stretches: Sequence[dict]) -> dict | None:
+    """The stretch record whose chainage span holds the section's middle (same chainage_ref)."""
+    try:
+        mid = (float(rec["chainage_start_m"]) + float(rec["chainage_end_m"])) / 2
+    except (KeyError, TypeError, ValueError):
+        return None
+    for s in stretches:
+        if s.get("kind") == "stretch" and s["chainage_start_m"] <= mid < s["chainage_end_m"] \
+                and s.get("chainage_ref") in (None, rec.get("chainage_ref")):
+            return s
+    return None
+
+
+def calibrate_records(records: Iterable[dict], stretches: Sequence[dict], max_sigma_db: float = 1.0) -> list[dict]:
+    """calibrate_record of every record with the stretch it lies in.
+
+    A record outside every stretch, or without payload, keeps its levels with
+    `track_calibrated` null and quality flag "uncalibrated": nothing is dropped.
+    """
+    out = []
+    for rec in records:
+        s = stretch_for(rec, stretches)
+        if s is None:
+            r = dict(rec)
+            r.pop("calibration", None)
+            r["track_calibrated"] = None
+            r["quality"] = list(rec.get("quality", [])) + ["uncalibrated"]
+            out.append(r)
+        else:
+            out.append(calibrate_record(rec, s, max_sigma_db=max_sigma_db))
+    return out
+
+
+def calibrate(records: Sequence[dict], prior: VehicleTrack | None = None,
+              config: FitConfig = FitConfig()) -> tuple[list[dict], int]:
+    """The calibration records of a set of summary records: one "stretch" record per
+    stretch found along each chainage reference (fit_route). Returns (records, number of
+    summary records without a calibration payload)."""
+    out: list[dict] = []
+    skipped_total = 0
+    for ref in sorted({str(r.get("chainage_ref")) for r in records}):
+        obs, skipped = observations_from_records([r for r in records if str(r.get("chainage_ref")) == ref])
+        skipped_total += skipped
+        if not obs:
+            continue
+        for n, st in enumerate(fit_route(obs, prior, config)):
+            sid = f"{ref}:{n}:{st.chainage_start_m:.0f}-{st.chainage_end_m:.0f}"
+            out.append(stretch_record(st, sid, chainage_ref=None if ref == "None" else ref))
+    if not out:
+        raise CalibrationError("no summary record carries a calibration payload (derive with "
+                               "calibration_data = true, schema_version 2)")
+    return out, skipped_total
