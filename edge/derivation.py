@@ -35,6 +35,7 @@ from edge.bands import (EXTENSIONS, BandGrid, band_edges, exact_centres_cpm, iso
                         level_db, nominal_wavelengths_m)
 from scipy import fft as sfft
 
+from edge.core.wheel import harmonic_basis, harmonic_mean_squares, sync_harmonic_sums
 from edge.inverse import StreamingPrewhitener, cell_means, design_prewhitening, identity_prewhitening
 from edge.receptance import transfer
 from edge.params import ParameterError, VehicleTrack
@@ -103,6 +104,10 @@ class DerivationConfig:
             into the record (`calibration`: the receptance's parameters, the kept
             segments' speeds, the PSD on the fine grid; schema_version 2,
             docs/calibration.md).
+        wheel_circumference_m: inverse mode with calibration_data: the wheel-synchronous
+            average of the compensated roughness over each section, modulo this
+            circumference, its harmonics' mean squares in the payload (`wheel`;
+            edge.core.wheel, docs/calibration.md). None: not computed.
         vehicle_track: the vehicle-track parameters of H.
         sample_rate_hz: if given, checked against the sampling-rate rule.
     """
@@ -134,6 +139,7 @@ class DerivationConfig:
     iso3095_extension: str = "slope"
     include_psd: bool = False
     calibration_data: bool = False
+    wheel_circumference_m: float | None = None
     vehicle_track: VehicleTrack = field(default_factory=VehicleTrack)
     sample_rate_hz: float | None = None
 
@@ -170,6 +176,11 @@ class DerivationConfig:
         for name in ("include_psd", "calibration_data", "prewhiten"):
             if not isinstance(getattr(self, name), bool):
                 raise ParameterError(f"derivation parameter {name} must be true or false, got {getattr(self, name)!r}")
+        if self.wheel_circumference_m is not None:
+            num("wheel_circumference_m", 0)
+            if self.mode != "inverse" or not self.calibration_data:
+                raise ParameterError("derivation parameter wheel_circumference_m needs mode = \"inverse\" "
+                                     "and calibration_data = true")
         if self.noise_from_standstill not in (None, True, False):
             raise ParameterError(f"derivation parameter noise_from_standstill must be true, false or unset, "
                                  f"got {self.noise_from_standstill!r}")
@@ -314,6 +325,7 @@ class Section:
     kept_speeds_mps: tuple = ()
     vehicle_track: VehicleTrack | None = None
     line_spacing_cpm: float = 0.25
+    wheel: dict | None = None
 
     @property
     def exceedance_db(self) -> np.ndarray:
@@ -390,13 +402,16 @@ class Section:
         ok = np.flatnonzero(np.isfinite(r))
         j0, j1 = (int(ok[0]), int(ok[-1]) + 1) if ok.size else (0, 0)
         vt = self.vehicle_track or VehicleTrack()
-        return {
+        out = {
             "track": {f.name: float(getattr(vt, f.name)) for f in fields(vt)},
             "segment_speeds_mps": [round(float(v), 4) for v in self.kept_speeds_mps],
             "line0": j0,
             "dkappa_cpm": float(self.line_spacing_cpm),
             "roughness_m2_per_cpm": [None if not math.isfinite(x) else float(f"{x:.5g}") for x in r[j0:j1]],
         }
+        if self.wheel is not None:
+            out["wheel"] = self.wheel
+        return out
 
 
 class _SectionAccumulator:
@@ -416,6 +431,10 @@ class _SectionAccumulator:
         self.speeds: list[float] = []      # v1, v2 of segments with kinematics (<= 2K values)
         self.v_avgs: list[float] = []
         self.kept_v: list[float] = []      # v_avg of the kept segments (<= K values)
+        self.sync_sum: np.ndarray | None = None   # wheel harmonics' tapered sums (C, harmonics), complex
+        self.sync_u1 = 0.0                         # sum of the taper weights
+        self.sync_resp: np.ndarray | None = None  # sum over the segments of the cells' response per line
+        self.sync_u2 = 0.0                         # sum of the squared taper weights
         self.t0 = math.inf
         self.t1 = -math.inf
         self.u0 = math.inf
@@ -499,10 +518,18 @@ class SectionDeriver:
             jj = np.arange(self._nw // 2 + 1)
             self._nw_smooth = (np.clip(np.minimum(np.floor(jj / 1.06), jj - 1), 1, None).astype(np.intp),
                                np.clip(np.maximum(np.ceil(jj * 1.06), jj + 1), None, self._nw // 2).astype(np.intp))
+        self._wheel_bins = 0
         if self._inverse:
             nc = cfg.inverse_cells_per_segment
             self._nc = nc
             self._dx = l / nc
+            if cfg.wheel_circumference_m is not None:
+                k_hi = 1.0 / (cfg.band_lambda_min_m * 10 ** -0.05)
+                self._wheel_harmonics = int(math.floor(cfg.wheel_circumference_m * k_hi))
+                self._wheel_step_cells = int(round(self._step / self._dx))
+                self._wheel_basis = harmonic_basis(self._wheel_step_cells, self._dx, cfg.wheel_circumference_m,
+                                                   self._wheel_harmonics)
+                self._wheel_bins = self._wheel_harmonics
             from scipy import signal as _signal
             self._cell_window = _signal.get_window("hann", nc)
             s2 = float(np.sum(self._cell_window ** 2))
@@ -962,7 +989,7 @@ class SectionDeriver:
         noise = self._paper_noise(nseg, valid) if self._noise_available() else None
         return self._accumulate(g, p, r, valid, noise, ms, kin)
 
-    def _accumulate(self, g: int, p, r, valid, noise, ms, kin) -> list[Section]:
+    def _accumulate(self, g: int, p, r, valid, noise, ms, kin, sync=None) -> list[Section]:
         """Add one kept segment's periodograms to its sections; emit those it completes."""
         out: list[Section] = []
         for i in self._sections_of(g):
@@ -971,6 +998,18 @@ class SectionDeriver:
             if kin is not None and math.isfinite(kin[1]):
                 acc.kept_v.append(float(kin[1]))
             acc.sum_r += r
+            if sync is not None:
+                resp_j = sync[3] if len(sync) > 3 else np.ones(self._n_lines)
+                if acc.sync_sum is None:
+                    acc.sync_sum = sync[0].copy()
+                    acc.sync_u1 = float(sync[1])
+                    acc.sync_resp = np.array(resp_j, dtype=float)
+                    acc.sync_u2 = float(sync[2])
+                else:
+                    acc.sync_sum += sync[0]
+                    acc.sync_u1 += float(sync[1])
+                    acc.sync_resp += resp_j
+                    acc.sync_u2 += float(sync[2])
             acc.sum_p += p
             acc.valid &= valid
             acc.sum_ms += ms
@@ -989,10 +1028,11 @@ class SectionDeriver:
         if not self._pending:
             return []
         pending, self._pending = self._pending, []
-        p, r, valid, noise = self._inverse_batch(pending)
+        p, r, valid, noise, sync = self._inverse_batch(pending)
         out: list[Section] = []
         for j, (g, _i0, _i1, kin, ms) in enumerate(pending):
-            out.extend(self._accumulate(g, p[j], r[j], valid[j], None if noise is None else noise[j], ms, kin))
+            out.extend(self._accumulate(g, p[j], r[j], valid[j], None if noise is None else noise[j], ms, kin,
+                                        None if sync is None else sync[j]))
         return out
 
     def _noise_available(self) -> bool:
@@ -1143,6 +1183,13 @@ class SectionDeriver:
         for j in range(n_b):  # B <= _BATCH copies (a strided view costs more to set up)
             x[j] = cells[:, j * cps: j * cps + nc]
         x -= np.add.reduce(x, axis=2, keepdims=True) / nc  # the mean, as ndarray.mean
+        sync = None
+        if self._wheel_bins:
+            # the first step of each segment: the kept segments' cells without overlap
+            n_step = self._wheel_step_cells
+            sync = [sync_harmonic_sums(x[j, :, :n_step], pending[j][0] * self._step, dx,
+                                       self.config.wheel_circumference_m, self._wheel_basis,
+                                       taper_m=self.config.section_hop_m) for j in range(n_b)]
         x *= self._cell_window
         cl = self._cell_lines
         spec = sfft.rfft(x, axis=-1)[..., :cl]
@@ -1182,6 +1229,10 @@ class SectionDeriver:
             resp = np.add.reduce(gs, axis=1) / gs.shape[1]  # as np.mean over the stretches
             resp *= self._sinc2_cell[ks]
             resp[~ok] = 1.0
+            if sync is not None:
+                resp_full = np.ones((n_b, self._n_lines))
+                resp_full[:, ks] = resp
+                sync = [(a, u1, u2, resp_full[j]) for j, (a, u1, u2) in enumerate(sync)]
             rk = r[:, :, ks]
             np.divide(p[:, :, ks], resp[:, None, :], out=rk, where=ok[:, None, :])
             if noise is not None:
@@ -1189,7 +1240,7 @@ class SectionDeriver:
                 nk = np.add.reduce(vp[None, :, :, None] * na * gn[None], axis=2) / gs.shape[1]
                 nk *= (self._sinc2_cell[ks] / resp)[None]
                 np.copyto(noise[:, :, ks], nk.transpose(1, 0, 2), where=ok[:, None, :])
-        return p, r, valid, noise
+        return p, r, valid, noise, sync
 
     @staticmethod
     def _note_kin(acc: _SectionAccumulator, kin) -> None:
@@ -1267,6 +1318,16 @@ class SectionDeriver:
         vmax = float(max(sp)) if sp else None
         vmean = float(np.mean(acc.v_avgs)) if acc.v_avgs else None
         start = acc.index * cfg.section_hop_m
+        wheel = None
+        if acc.sync_sum is not None:
+            hm = harmonic_mean_squares(acc.sync_sum, acc.sync_u1)
+            # the cells carry the response |G H|^2 sinc^4 sinc^2 (as the segment spectra)
+            resp = (acc.sync_resp if acc.sync_resp is not None else np.ones(self._n_lines)) / acc.used
+            k_h = np.arange(1, self._wheel_harmonics + 1) / cfg.wheel_circumference_m
+            hm = hm / np.interp(k_h, np.arange(self._n_lines) / self._l, resp)[None, :]
+            wheel = [{"circumference_m": float(cfg.wheel_circumference_m),
+                      "effective_length_m": float(acc.sync_u1 ** 2 / max(acc.sync_u2, 1e-300) * self._dx),
+                      "harmonic_ms_m2": [float(f"{v:.4g}") for v in hm[ch]]} for ch in range(c)]
         out = []
         for ch in range(c):
             out.append(Section(
@@ -1285,6 +1346,7 @@ class SectionDeriver:
                 snr_db=None if snr is None else snr[ch],
                 kept_speeds_mps=tuple(acc.kept_v),
                 vehicle_track=cfg.vehicle_track if cfg.calibration_data else None,
+                wheel=None if wheel is None else wheel[ch],
                 line_spacing_cpm=1.0 / self._l))
         return out
 

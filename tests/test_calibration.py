@@ -226,3 +226,88 @@ def test_calibrate_and_aggregate_commands(tmp_path, capsys):
         assert np.nanmax(np.abs(lr - truth)) > 10.0
     assert main(["calibrate", str(tmp_path / "missing.jsonl"), "--out", str(cal)]) == 2
     assert "missing.jsonl" in capsys.readouterr().err
+
+
+WHEEL_C_M = 2.136
+
+
+def _wheel_profile(x: np.ndarray, phase_m: float, level: float = 1e-6, seed: int = 1):
+    """A wheel's roughness as seen at the contact: harmonics n / C up to 56 cycles/m with a
+    falling spectrum, on the profile's 1 mm grid (C = 2136 grid steps); returns (roughness
+    at x, harmonic numbers, amplitudes)."""
+    rng = np.random.default_rng(seed)
+    n = np.arange(1, int(WHEEL_C_M * 56) + 1)
+    amp = level * (n / 10.0) ** -0.8 * rng.uniform(0.5, 1.5, n.size)
+    ph = rng.uniform(0, 2 * np.pi, n.size)
+    nb = int(round(WHEEL_C_M / 0.001))
+    spec = np.zeros(nb // 2 + 1, dtype=complex)
+    spec[n] = amp * np.exp(1j * ph) * nb / 2
+    one_turn = np.fft.irfft(spec, nb)
+    idx = (np.arange(x.size) + int(round(phase_m / 0.001))) % nb
+    return one_turn[idx], n, amp
+
+
+@pytest.mark.parametrize("wheel_level", [0.5e-6, 3e-6])
+def test_wheel_separated_and_removed(wheel_level):
+    """Rail + a wheel 3-10 dB under the rail (0.5e-6) or rougher than it at short
+    wavelengths (3e-6), slab track derived with Table 2: the wheel's band levels within
+    3 dB of its truth wherever it is within 10 dB of the rail; the rail without it within
+    2 dB of the rail's truth wherever reported, and (smoother wheel) at least 80 % of the
+    bands reported; where the wheel is the rougher, the bands not reported are listed."""
+    from edge.depot.calibration import calibrate, calibrate_records
+
+    truth = _track(300e6, 0.5)
+    x, r = random_profile(length_m=200.0, dx_m=0.001, seed=21)
+    cfg = DerivationConfig(calibration_data=True, wheel_circumference_m=WHEEL_C_M)
+    recs = []
+    for run, v in enumerate((6.0, 9.0, 12.0, 16.0)):
+        w, n, amp = _wheel_profile(x, phase_m=0.37 * run, level=wheel_level)
+        rec = constant_speed_record(x, r + w, v, FS_HZ, params=truth, pad_m=5.0, drop_above_nyquist=True)
+        for s in derive_sections(rec.accel_mps2, FS_HZ, rec.position_m, cfg):
+            if s.segments_used == 10 and s.chainage_start_m >= 60 and s.chainage_end_m <= 195:
+                recs.append(json.loads(json.dumps(s.record(run_id=f"run{run}", sensor_id="A1"))))
+    out, _ = calibrate(recs)
+    stretch = [o for o in out if o["kind"] == "stretch"]
+    wheel = [o for o in out if o["kind"] == "wheel"]
+    assert len(stretch) == 1 and len(wheel) == 1
+    assert stretch[0]["track"]["foundation_stiffness_n_per_m2"] == pytest.approx(300e6, rel=0.1)
+    bands = np.array(wheel[0]["bands_m"])
+    from edge.bands import band_edges, level_db
+    lo, hi = band_edges(exact_centres(bands))
+    kh = n / WHEEL_C_M
+    wheel_true = level_db(np.array([np.sum(amp[(kh >= a) & (kh < b)] ** 2 / 2) for a, b in zip(lo, hi)]))
+    rail_true = np.mean([truth_levels_db(x, r, c["chainage_start_m"], c["chainage_end_m"], bands)[0]
+                         for c in recs[:3]], axis=0)
+    wl = np.array([np.nan if v is None else v for v in wheel[0]["levels_db"]])
+    near = wheel_true >= rail_true - 10
+    assert near.sum() >= 6
+    err = wl[near] - wheel_true[near]
+    # wherever reported, within 3 dB; where the wheel is within 3 dB of the rail, reported
+    assert np.all(np.isfinite(wl[wheel_true >= rail_true - 3]))
+    assert np.all(np.abs(err[np.isfinite(err)]) <= 3.0), "\n".join(" ".join(f"{v:6.1f}" for v in row) for row in (wheel_true, rail_true, wl))
+    cal = calibrate_records(recs, out)
+    # the product: per section, the mean square over the passes (as roughlog aggregate)
+    by_sec: dict = {}
+    for c in cal:
+        by_sec.setdefault(c["section"], []).append(c)
+    n_rep = 0
+    for sec, cs in by_sec.items():
+        t, _ = truth_levels_db(x, r, cs[0]["chainage_start_m"], cs[0]["chainage_end_m"], bands)
+        lv = np.array([[np.nan if v is None else v for v in c["levels_db"]] for c in cs])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            lr = 10 * np.log10(np.nanmean(10 ** (lv / 10), axis=0))
+        ok = np.isfinite(lr)
+        assert np.all(np.abs(lr[ok] - t[ok]) <= 2.0), (sec, lr - t)
+        n_rep += ok.sum()
+    if wheel_level < 1e-6:
+        assert n_rep >= 0.8 * len(by_sec) * bands.size
+    else:
+        rougher = bands[wheel_true > rail_true + 1]
+        assert rougher.size >= 3
+        for c in cal:  # every band where the wheel is the rougher is said to be unsure
+            assert set(rougher) <= set(c["wheel_unsure_bands_m"]) | {b for b, v in zip(bands, c["levels_db"]) if v is None}
+
+
+def exact_centres(bands):
+    from edge.bands import exact_centres_cpm
+    return exact_centres_cpm(bands)

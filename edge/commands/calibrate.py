@@ -43,6 +43,11 @@ def run(args: argparse.Namespace) -> int:
     if skipped:
         print(f"roughlog calibrate: {skipped} record(s) without a calibration payload not used", file=sys.stderr)
     for s in out:
+        if s["kind"] == "wheel":
+            n_ok = sum(v is not None for v in s["levels_db"])
+            print(f"wheel {s['vehicle_id']}/{s['sensor_id']}/ch{s['channel']}: C {s['circumference_m']:.3f} m, "
+                  f"{s['n_sections']} sections, {n_ok} of {len(s['levels_db'])} bands told from the rail")
+            continue
         sig = s["sigma_rel"]
         print(f"{s['stretch_id']}: {s['chainage_start_m']:.0f}-{s['chainage_end_m']:.0f} m  {s['method']:<11} "
               f"k' {s['track']['foundation_stiffness_n_per_m2'] / 1e6:7.1f} MN/m2 "
@@ -50,5 +55,5 @@ def run(args: argparse.Namespace) -> int:
               f"c' {s['track']['foundation_damping_ns_per_m2'] / 1e3:6.1f} kNs/m2 "
               f"(+-{100 * sig.get('foundation_damping_ns_per_m2', 0):.1f} %)  P2 {s['p2_hz']:.1f} Hz  "
               f"passes {s['n_passes']}  rms {s['rms_residual_db']:.2f} dB  {' '.join(s['flags'])}")
-    print(f"roughlog calibrate: wrote {len(out)} stretch record(s) to {args.out}", file=sys.stderr)
+    print(f"roughlog calibrate: wrote {len(out)} record(s) to {args.out}", file=sys.stderr)
     return 0

@@ -36,6 +36,7 @@ chainage with the least weighted squared deviation plus a penalty per boundary
 from __future__ import annotations
 
 import math
+from functools import lru_cache
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field, fields, replace
 from typing import Any
@@ -62,6 +63,10 @@ __all__ = [
     "stretch_record",
     "read_calibration",
     "track_from_mapping",
+    "wheel_spectra",
+    "remove_wheel",
+    "calibrate",
+    "calibrate_records",
 ]
 
 CALIBRATION_SCHEMA_VERSION = 1
@@ -170,9 +175,23 @@ def observations_from_records(records: Iterable[dict]) -> tuple[list[Observation
     return out, skipped
 
 
+@lru_cache(maxsize=256)
 def _log_h2_table(track: VehicleTrack) -> np.ndarray:
-    """ln |H(2 pi f)|^2 on _TABLE_F (edge.receptance.transfer_magnitude_sq)."""
-    return np.log(transfer_magnitude_sq(_TABLE_F, track))
+    """ln |H(2 pi f)|^2 on _TABLE_F (edge.receptance.transfer_magnitude_sq); read-only."""
+    t = np.log(transfer_magnitude_sq(_TABLE_F, track))
+    t.flags.writeable = False
+    return t
+
+
+def _speed_classes(speeds_mps) -> tuple[np.ndarray, np.ndarray]:
+    """Speeds merged within 0.1 % (a steady pass has one), with their weights (sum 1)."""
+    v = np.asarray(speeds_mps, dtype=float)
+    q = np.round(np.log(v) / 1e-3)
+    keys, inv = np.unique(q, return_inverse=True)
+    w = np.bincount(inv).astype(float)
+    vals = np.bincount(inv, weights=v) / w
+    del keys
+    return vals, w / w.sum()
 
 
 def recompensation_ratio(kappa_cpm, speeds_mps, used: VehicleTrack, new: VehicleTrack) -> np.ndarray:
@@ -228,10 +247,10 @@ def leaky_recompensation_ratio(kappa_cpm, roughness_est, speeds_mps, used: Vehic
     ks = k[:, None] + _KERNEL_D[None, :] * dkappa_cpm
     ks = np.maximum(ks, 1e-6)
     rs = np.exp(np.interp(ks, k, np.log(np.maximum(r, 1e-300))))
-    v = np.asarray(speeds_mps, dtype=float)
+    v, wv = _speed_classes(speeds_mps)
     lf = np.log(v[:, None] * ks.ravel()[None, :])
     lh = np.interp(lf, _LOG_TABLE_F, _log_h2_table(new)) - np.interp(lf, _LOG_TABLE_F, _log_h2_table(used))
-    rho = np.exp(lh).mean(axis=0).reshape(ks.shape)
+    rho = (wv[:, None] * np.exp(lh)).sum(axis=0).reshape(ks.shape)
     wr = _KERNEL[None, :] * rs
     return (wr * rho).sum(axis=1) / wr.sum(axis=1)
 
@@ -737,11 +756,19 @@ def stretch_for(rec: dict, stretches: Sequence[dict]) -> dict | None:
 
 
 def calibrate_records(records: Iterable[dict], stretches: Sequence[dict], max_sigma_db: float = 1.0) -> list[dict]:
-    """calibrate_record of every record with the stretch it lies in.
+    """calibrate_record of every record with the stretch it lies in, then remove_wheel with
+    its sensor's wheel record (kind "wheel" among `stretches`) where there is one.
 
     A record outside every stretch, or without payload, keeps its levels with
     `track_calibrated` null and quality flag "uncalibrated": nothing is dropped.
     """
+    wheels = {(w.get("vehicle_id"), w.get("sensor_id"), w.get("channel")): w
+              for w in stretches if w.get("kind") == "wheel"}
+    return [remove_wheel(r, wheels[_wheel_key(r)]) if _wheel_key(r) in wheels else r
+            for r in _calibrate_each(records, stretches, max_sigma_db)]
+
+
+def _calibrate_each(records: Iterable[dict], stretches: Sequence[dict], max_sigma_db: float) -> list[dict]:
     out = []
     for rec in records:
         s = stretch_for(rec, stretches)
@@ -774,4 +801,202 @@ def calibrate(records: Sequence[dict], prior: VehicleTrack | None = None,
     if not out:
         raise CalibrationError("no summary record carries a calibration payload (derive with "
                                "calibration_data = true, schema_version 2)")
+    out.extend(wheel_spectra(records, out))
     return out, skipped_total
+
+
+def _wheel_key(rec: dict) -> tuple:
+    return (rec.get("vehicle_id"), rec.get("sensor_id"), rec.get("channel"))
+
+
+def wheel_spectra(records: Sequence[dict], stretches: Sequence[dict] = (), min_sections: int = 5,
+                  min_snr: float = 2.0, max_leak: float = 1.0) -> list[dict]:
+    """The wheel's own roughness per sensor from the sections' synchronous averages.
+
+    For each record with a `wheel` payload (edge.core.wheel: harmonic mean squares M_n of
+    the section's wheel-synchronous average over a length L, wheel circumference C) and
+    its PSD T (both compensated with H_used, re-compensated with the stretch's track where
+    a stretch holds it: M_n / rho(n/C), T by recompensated_psd), the rail's leak into the
+    average, T_rail(n/C) / L with T_rail = T - W C (the wheel's lines spread over the
+    section PSD at density W_n C), is taken off:
+
+        W_n = (M_n - T(n/C) / L) / (1 - C / L)                                          (4)
+
+    and W_n is averaged over the passes of each section, then over the sensor's sections
+    (independent stretches of rail: the standard error is over them). Band mean squares are the sums of W_n
+    over the harmonics in each band; a band is reported only where its mean exceeds
+    min_snr standard errors of the mean over sections, at least min_sections sections
+    contributed, and the wheel is at least max_leak times the rail's residue T / L in the
+    band (`rail_leak_mean_square_m2`; the residue is about the rail's level minus
+    10 lg(L_eff / C), 8 dB for 20 m sections, so the default 1 asks the wheel to be
+    within about 8 dB of the rail: below, the leak model's error decides); else null: the wheel cannot be told from the rail there.
+    Returns one "wheel" record per (vehicle_id, sensor_id, channel).
+    """
+    groups: dict[tuple, list[dict]] = {}
+    for rec in records:
+        cal = rec.get("calibration")
+        if isinstance(cal, dict) and isinstance(cal.get("wheel"), dict):
+            groups.setdefault(_wheel_key(rec), []).append(rec)
+    out = []
+    for key, recs in sorted(groups.items(), key=lambda kv: tuple(str(k) for k in kv[0])):
+        circ = float(recs[0]["calibration"]["wheel"]["circumference_m"])
+        bands = np.array(recs[0]["bands_m"], dtype=float)
+        centres = exact_centres_cpm(bands)
+        lo = centres * 10 ** -0.05
+        hi = centres * 10 ** 0.05
+        per_section: list[tuple[int, np.ndarray]] = []
+        leak: list[np.ndarray] = []
+        rail_band = []
+        for rec in recs:
+            obs, _ = observations_from_records([rec])
+            if not obs:
+                continue
+            o = obs[0]
+            w = rec["calibration"]["wheel"]
+            if float(w["circumference_m"]) != circ:
+                raise CalibrationError(f"sensor {key}: wheel circumference changes within the data "
+                                       f"({circ} m, {w['circumference_m']} m)")
+            m = np.array(w["harmonic_ms_m2"], dtype=float)
+            length = float(w["effective_length_m"])
+            if length <= 2 * circ:
+                continue
+            kh = np.arange(1, m.size + 1) / circ
+            ok = np.isfinite(o.psd) & (o.psd > 0)
+            if not ok.any():
+                continue
+            st = stretch_for(rec, stretches)
+            t = o.psd
+            if st is not None:
+                new = track_from_mapping(st["track"])
+                t = recompensated_psd(o.kappa_cpm, o.psd, o.speeds_mps, o.track, new, o.dkappa_cpm)
+                m = m / recompensation_ratio(kh, o.speeds_mps, o.track, new)
+            # only inside the PSD's valid lines (below them G does not invert H: the
+            # cells' response there is not known)
+            inside = (kh >= o.kappa_cpm[ok][0]) & (kh <= o.kappa_cpm[ok][-1])
+            t_h = np.exp(np.interp(kh, o.kappa_cpm[ok], np.log(t[ok])))
+            wn = np.where(inside, (m - t_h / length) / (1 - circ / length), np.nan)
+            per_section.append((int(rec["section"]), wn))
+            leak.append(np.where(inside, t_h / length, np.nan))
+            # the rail's band mean squares in the same section: PSD minus the wheel's density
+            rail_band.append((t, o.kappa_cpm, ok))
+        if len(per_section) < 1:
+            continue
+        # passes over the same section see the same rail: average them first, so that the
+        # scatter (and the standard error) is over independent stretches of rail
+        by_sec: dict[int, list[np.ndarray]] = {}
+        for sec, wn in per_section:
+            by_sec.setdefault(sec, []).append(wn)
+        wmat = np.array([np.mean(v, axis=0) for _, v in sorted(by_sec.items())])  # (sections, harmonics)
+        kh = np.arange(1, wmat.shape[1] + 1) / circ
+        band_ms = np.stack([np.nansum(np.where((kh >= a) & (kh < b), wmat, 0.0), axis=1)
+                            for a, b in zip(lo, hi)], axis=1)           # (sections, bands)
+        has = np.array([np.all(np.isfinite(wmat[:, (kh >= a) & (kh < b)])) and np.any((kh >= a) & (kh < b))
+                        for a, b in zip(lo, hi)])
+        n_s = band_ms.shape[0]
+        mean = band_ms.mean(axis=0)
+        sem = band_ms.std(axis=0, ddof=1) / math.sqrt(n_s) if n_s > 1 else np.full(mean.shape, np.inf)
+        lk = np.nanmean(np.array(leak), axis=0)
+        leak_ms = np.array([np.nansum(lk[(kh >= a) & (kh < b)]) for a, b in zip(lo, hi)])
+        # the rail's residue in the average must not exceed the wheel: where it does, the
+        # estimate rests on the leak model (eq. 4) more than on the wheel
+        ok_b = has & (n_s >= min_sections) & (mean > min_snr * sem) & (mean > 0) & (mean >= max_leak * leak_ms)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            levels = np.where(ok_b, 10 * np.log10(mean / 1e-12), np.nan)
+            sig_db = np.where(ok_b, 10 / math.log(10) * sem / mean, np.nan)
+        out.append({
+            "schema_version": CALIBRATION_SCHEMA_VERSION, "kind": "wheel",
+            "vehicle_id": key[0], "sensor_id": key[1], "channel": key[2],
+            "circumference_m": circ, "n_sections": n_s,
+            "distance_m": float(sum(float(r["calibration"]["wheel"]["effective_length_m"]) for r in recs)),
+            "bands_m": [float(b) for b in bands],
+            "levels_db": [None if not math.isfinite(v) else float(v) for v in levels],
+            "sigma_db": [None if not math.isfinite(v) else float(v) for v in sig_db],
+            "mean_square_m2": [float(v) for v in mean],
+            "rail_leak_mean_square_m2": [float(v) for v in leak_ms],
+            "upper_mean_square_m2": [float(v) if (math.isfinite(v) and h) else None
+                                     for v, h in zip(np.maximum(mean, 0.0) + 2 * sem, has)],
+            "harmonic_ms_m2": [float(v) for v in np.nanmean(wmat, axis=0)],
+        })
+    return out
+
+
+def wheel_band_ms_in_psd(harmonic_ms: Sequence[float], circumference_m: float, bands_m: Sequence[float],
+                         dkappa_cpm: float) -> np.ndarray:
+    """Band mean squares of the wheel as a section's segment PSD holds them [m^2].
+
+    The Hann window spreads harmonic n (kappa_n = n / C, mean square W_n) over the lines
+    kappa_j = j dk as W_n K(j - kappa_n / dk) / sum_i K(i - kappa_n / dk) / dk (K the
+    window's |W|^2, _hann_kernel; by Parseval the lines hold W_n whatever the offset), and
+    the EN 15610 band weights sum those lines: a harmonic near a band edge is shared
+    between two bands as it is in the section's levels.
+    """
+    w = np.asarray(harmonic_ms, dtype=float)
+    w = np.where(np.isfinite(w) & (w > 0), w, 0.0)
+    kn = np.arange(1, w.size + 1) / circumference_m
+    n_lines = int(math.ceil(kn[-1] / dkappa_cpm)) + 8
+    j = np.arange(n_lines)
+    psd = np.zeros(n_lines)
+    for k, wn in zip(kn, w):
+        if wn <= 0:
+            continue
+        u0 = k / dkappa_cpm
+        sel = np.abs(j - u0) <= 6
+        kk = _hann_kernel(j[sel] - u0)
+        psd[sel] += wn * kk / kk.sum() / dkappa_cpm
+    return BandGrid(n_lines, dkappa_cpm, exact_centres_cpm(np.asarray(bands_m, dtype=float))).mean_squares(psd)
+
+
+def remove_wheel(rec: dict, wheel: dict, max_error_db: float = 1.5) -> dict:
+    """The rail's band levels of a (calibrated) record without the wheel's roughness.
+
+    Mean squares add (rail and wheel are uncorrelated): ms_rail = ms - ms_wheel, with the
+    wheel's band mean squares as the section PSD holds them (wheel_band_ms_in_psd). A band is
+    published only where the wheel is known there and the rail's relative uncertainty
+
+        sigma_rel(rail) = sqrt( ((ms_wheel / ms_rail) sigma_rel(wheel))^2
+                               + 4 (ms_wheel / ms_rail) / K )
+
+    (the wheel's uncertainty carried into the difference, and the cross term 2 Re(R W*)
+    of the K averaged segment periodograms, which does not average out within a pass) is
+    at most 10^(max_error_db/10) - 1; otherwise null and listed in
+    `wheel_unsure_bands_m`. A band where the wheel is not determined (null in the wheel
+    record: not told from the rail) keeps the record's level where the wheel's upper bound
+    (`upper_mean_square_m2`: mean + 2 standard errors) would bias it by at most
+    max_error_db, listed in `wheel_not_removed_bands_m`; else null and listed in
+    `wheel_unsure_bands_m`.
+    """
+    out = dict(rec)
+    levels = np.array([np.nan if v is None else v for v in rec["levels_db"]], dtype=float)
+    wl = np.array([np.nan if v is None else v for v in wheel["levels_db"]], dtype=float)
+    if len(wl) != len(levels):
+        raise CalibrationError("wheel record and summary record have different bands")
+    ms = 10 ** (levels / 10)
+    dk = float((rec.get("calibration") or {}).get("dkappa_cpm", 0.25))
+    msw = np.where(np.isfinite(wl), wheel_band_ms_in_psd(wheel["harmonic_ms_m2"], wheel["circumference_m"],
+                                                         rec["bands_m"], dk) / 1e-12, np.nan)
+    rail = ms - np.where(np.isfinite(msw), msw, 0.0)
+    tol = 10 ** (max_error_db / 10) - 1
+    sig_rel = np.array([np.inf if v is None else v for v in (wheel.get("sigma_db") or [None] * len(levels))],
+                       dtype=float) * math.log(10) / 10
+    # a systematic part the sections' scatter does not show (the rail's leak into the
+    # average, the wheel's lines in the section PSD): 1 dB, docs/calibration.md
+    sig_rel = np.hypot(sig_rel, 10 ** 0.1 - 1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x = msw / rail
+        k_seg = max(int(rec.get("segments_used") or 1), 1)
+        sig_rail = np.sqrt((x * sig_rel) ** 2 + 4 * x / k_seg)
+        unsure = np.isfinite(levels) & np.isfinite(msw) & ~((rail > 0) & (sig_rail <= tol))
+    upper = np.array([np.inf if v is None else v for v in (wheel.get("upper_mean_square_m2") or [None] * len(levels))],
+                     dtype=float) / 1e-12
+    unsure |= np.isfinite(levels) & ~np.isfinite(msw) & ~(upper <= tol * ms)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        new = np.where(unsure, np.nan, 10 * np.log10(np.maximum(rail, 1e-300)))
+    new = np.where(np.isfinite(levels), new, np.nan)
+    bands = np.array(rec["bands_m"], dtype=float)
+    limit = np.array([np.nan if v is None else v for v in rec["limit_db"]], dtype=float)
+    out["levels_with_wheel_db"] = rec["levels_db"]
+    out["levels_db"] = [None if not math.isfinite(v) else float(v) for v in new]
+    out["exceedance_db"] = [None if not math.isfinite(v) else float(v) for v in new - limit]
+    out["wheel_unsure_bands_m"] = [float(b) for b in bands[unsure]]
+    out["wheel_not_removed_bands_m"] = [float(b) for b in bands[np.isfinite(levels) & ~np.isfinite(msw) & ~unsure]]
+    return out
