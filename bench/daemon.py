@@ -2,7 +2,7 @@
 
 Reference load: 4 accelerometer channels at 10 kHz, GPS at 10 Hz (NMEA on a real
 pty). The simulated tram is the 1 km `line` scenario with 4 channels, driven lap
-after lap (`edge.commands.run.SimulatedTram`, as `roughlog run --simulate --loop`)
+after lap (`hil.tram.SimulatedTram`, as `roughlog run --simulate --loop`)
 `--speedup` times faster than real time, for `--minutes` of run time.
 
 By default the daemon is measured as deployed and alone: `roughlog run --config
@@ -157,9 +157,9 @@ def thread_cpu_s() -> dict[str, float]:
 
 def lap_lines(scenario, lap: int, duration_s: float) -> list[tuple[float, str, int]]:
     """One lap's NMEA as plain tuples (computed in worker processes before the measurement)."""
-    from edge.commands.run import _lap_gps_lines
+    from hil.tram import lap_gps_lines
 
-    return [(x.receive_time_s, x.text, x.fix_index) for x in _lap_gps_lines(scenario, lap, duration_s)]
+    return [(x.receive_time_s, x.text, x.fix_index) for x in lap_gps_lines(scenario, lap, duration_s)]
 
 
 def print_rss(what: str, samples: list[tuple[float, int]], rss_track: list[tuple[float, int]],
@@ -297,7 +297,7 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("--bus is for the daemon in its own process (the in-process run is on the virtual bus)")
     logging.basicConfig(stream=sys.stderr, level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
 
-    from edge.commands.run import SimulatedTram, load_simulated_run, simulated_config
+    from hil.tram import SimulatedTram, load_simulated_run, simulated_config
     from edge.daemon import Daemon
     from edge.memory import process_memory
     from hil.looped import rss_and_cpu

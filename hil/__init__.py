@@ -6,6 +6,9 @@
 - `hil.netns`: a private network namespace for python-can ``udp_multicast``; vcan0 probe;
 - `hil.rigs`: the transports for a daemon in its own process, the daemon process,
   its sd_notify socket;
+- `hil.tram`: the simulated tram (`SimulatedTram`, `load_simulated_run`) that
+  ``roughlog run --simulate``, the looped daemon and the benches play;
+- `hil.looped`: the real daemon in its own process, fed lap after lap;
 - `hil.harness`: `run_hil`, the checks, the fault matrix (`roughlog hil`);
 - `hil.faults`: ``--faults`` specs and the matrix cases;
 - `hil.timewarp`: the daemon's monotonic clock scaled for ``--speedup``;

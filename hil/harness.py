@@ -805,10 +805,10 @@ def _check_outputs(run: Any, adc: EmulatedAdc, gps: EmulatedGps, data_dir: Path,
 def _compare(records: list[dict], run: Any, tolerance_db: float, segment_length_m: float = 4.0,
              overlap: float = 0.5) -> tuple[list[SectionReport], dict[str, int]]:
     """Per section: the daemon's bands against the truth, by engineer R's comparison
-    (`edge.commands.compare.compare_records`: the truth profile through the same
+    (`edge.depot.compare.compare_records`: the truth profile through the same
     segments and Welch average). A section is checked when it is comparable there
     (the derivation used as many segments as the truth has in its span)."""
-    from edge.commands.compare import compare_records
+    from edge.depot.compare import compare_records
 
     out: list[SectionReport] = []
     total: dict[str, int] = {}

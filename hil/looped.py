@@ -6,7 +6,7 @@
 
 This is the daemon as deployed — ``roughlog run --config FILE`` (`hil.rigs.DaemonProcess`,
 its monotonic clock scaled by `hil.timewarp` when `speedup` != 1, so its periodic work
-comes at its run-time pace) — with the emulators (`edge.commands.run.SimulatedTram`) in
+comes at its run-time pace) — with the emulators (`hil.tram.SimulatedTram`) in
 the caller's process. The ADC reaches it on a serial pty (`hil.emulators.EmulatedSerialAdc`,
 the serial ADC framing) or, given a HIL `rig` (`hil.rigs.open_rig`), as CAN FD frames on
 that rig's bus. What is read off /proc for the daemon's pid is the daemon's alone.
@@ -42,7 +42,7 @@ class LoopedDaemon:
 
     Parameters
     ----------
-    run : edge.commands.run's simulated run (`load_simulated_run`)
+    run : a simulated run (`hil.tram.load_simulated_run`)
     work_dir : Path
         Holds the daemon's configuration (``daemon.toml``), its log (``daemon.log``)
         and its data directory (``data``).
@@ -60,7 +60,7 @@ class LoopedDaemon:
 
     def __init__(self, run: Any, work_dir: Path, speedup: float = 10.0, rig: Any = None,
                  lap_lines: Callable[[int], Any] | None = None, config_path: str | None = None) -> None:
-        from edge.commands.run import SimulatedTram, simulated_mapping
+        from hil.tram import SimulatedTram, simulated_mapping
         from hil.harness import to_toml
 
         self.work_dir = Path(work_dir)

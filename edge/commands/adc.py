@@ -70,7 +70,7 @@ def _f(x, nd=3):
 
 def run(args: argparse.Namespace) -> int:
     from drivers.can_source import BusConfig, CanSource
-    from edge.timeline import ClockFit, min_sample_rate_hz
+    from edge.core.timeline import ClockFit, min_sample_rate_hz
 
     min_rate = min_sample_rate_hz() if args.min_rate is None else args.min_rate
     if args.interval <= 0:

@@ -30,7 +30,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from edge.aggregate import AggregateConfig, AggregateError, aggregate_files, write_jsonl
+    from edge.depot.aggregate import AggregateConfig, AggregateError, aggregate_files, write_jsonl
 
     try:
         config = AggregateConfig(by=args.by, rms_section_m=args.rms_section_m,

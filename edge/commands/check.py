@@ -51,7 +51,7 @@ class Report:
 
 
 def run(args: argparse.Namespace) -> int:
-    from edge.config import ConfigError, config_from_mapping, load_config
+    from edge.service.config import ConfigError, config_from_mapping, load_config
 
     rep = Report()
     try:
@@ -73,7 +73,7 @@ def run(args: argparse.Namespace) -> int:
     live = None
     socket = Path(args.socket) if args.socket else cfg.status.socket
     try:
-        from edge.status import query_status
+        from edge.service.status import query_status
 
         live = query_status(socket, timeout_s=2.0)
     except (OSError, ValueError):
@@ -168,7 +168,7 @@ def check_sources_live(rep: Report, live: dict, cfg) -> float | None:
 
 def check_sources_direct(rep: Report, cfg, duration_s: float) -> float | None:
     """Open the ADC and the GPS here (the daemon is not running) and listen for `duration_s`."""
-    from edge.daemon import AdcInput, GpsInput, TimeScale
+    from edge.service.daemon import AdcInput, GpsInput, TimeScale
 
     ts = TimeScale(1.0)
     adc = gps = None

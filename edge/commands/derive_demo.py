@@ -40,7 +40,7 @@ def _profile(length_m: float, seed: int):
 def _actual_levels(x, r, start, end):
     from scipy import signal
 
-    from edge.bands import band_mean_squares, exact_centres_cpm, level_db, nominal_wavelengths_m
+    from edge.core.bands import band_mean_squares, exact_centres_cpm, level_db, nominal_wavelengths_m
     dx = x[1] - x[0]
     i0, i1 = int(round(start / dx)), int(round(end / dx))
     nper = int(round(4.0 / dx))
@@ -49,7 +49,7 @@ def _actual_levels(x, r, start, end):
 
 
 def run(args: argparse.Namespace) -> int:
-    from edge.derivation import DerivationConfig, derive_sections
+    from edge.core.derivation import DerivationConfig, derive_sections
     from sim.freqdomain import constant_speed_record
 
     if not (args.length >= 30):

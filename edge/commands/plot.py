@@ -43,10 +43,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from edge.aggregate import AggregateError, read_aggregate, read_summaries
+    from edge.depot.aggregate import AggregateError, read_aggregate, read_summaries
 
     try:
-        from edge import plots
+        from edge.depot import plots
 
         if args.plot_kind == "spectrum":
             records = read_summaries(args.summaries)

@@ -49,7 +49,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 def derivation_config(config_file: str | None, settings: Iterable[str]):
     """DerivationConfig from an optional TOML [derivation] table plus KEY=VALUE overrides."""
-    from edge.derivation import DerivationConfig
+    from edge.core.derivation import DerivationConfig
 
     values: dict = {}
     if config_file:
@@ -86,8 +86,8 @@ def replay_files(paths: Iterable[str], config=None, route=None, report: ReplayRe
     `config` is an `edge.pipeline.PipelineConfig`; `progress(n_bytes)` is called per file.
     Raises RawFormatError for a file that is not a raw recording at all.
     """
-    from edge import rawlog
-    from edge.pipeline import Pipeline, PipelineConfig, PipelineMeta
+    from edge.formats import rawlog
+    from edge.core.pipeline import Pipeline, PipelineConfig, PipelineMeta
 
     config = config or PipelineConfig()
     report = report if report is not None else ReplayReport()
@@ -128,17 +128,17 @@ def _counted(records, report: ReplayReport):
 
 
 def run(args: argparse.Namespace) -> int:
-    from edge.params import ParameterError
-    from edge.pipeline import PipelineConfig
+    from edge.core.params import ParameterError
+    from edge.core.pipeline import PipelineConfig
     from edge.progress import Progress
-    from edge.rawlog import RawFormatError
+    from edge.formats.rawlog import RawFormatError
 
     try:
         deriv = derivation_config(args.config, args.set)
         config = PipelineConfig(derivation=deriv, section_origin_m=args.section_origin_m)
         route = None
         if args.route:
-            from edge.route import Route
+            from edge.core.route import Route
 
             route = Route.from_file(args.route)
     except (ValueError, ParameterError, OSError, tomllib.TOMLDecodeError) as exc:

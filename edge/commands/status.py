@@ -19,14 +19,14 @@ def configure(parser: argparse.ArgumentParser) -> None:
 def socket_path(args: argparse.Namespace) -> Path:
     if args.socket:
         return Path(args.socket)
-    from edge.config import load_config
+    from edge.service.config import load_config
 
     return load_config(args.config).status.socket
 
 
 def run(args: argparse.Namespace) -> int:
-    from edge.config import ConfigError
-    from edge.status import format_status, query_status
+    from edge.service.config import ConfigError
+    from edge.service.status import format_status, query_status
 
     try:
         path = socket_path(args)

@@ -68,7 +68,7 @@ def _settings(args: argparse.Namespace) -> tuple[dict, str | None, list[Path], P
     dirs: list[Path] = []
     state_dir = None
     if args.config:
-        from edge.config import load_config
+        from edge.service.config import load_config
 
         cfg = load_config(args.config)
         if cfg.upload is not None:

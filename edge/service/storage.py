@@ -50,8 +50,8 @@ from typing import Any, Callable, Iterable
 
 import numpy as np
 
-from edge import rawlog
-from edge.config import StorageConfig
+from edge.formats import rawlog
+from edge.service.config import StorageConfig
 
 RAW_SUFFIX = ".mcap"
 SUMMARY_SUFFIX = ".jsonl"

@@ -51,7 +51,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 from scipy.signal import lfilter
 
-from edge.derivation import DerivationConfig, Section, SectionDeriver
+from edge.core.derivation import DerivationConfig, Section, SectionDeriver
 
 __all__ = ["RouteSection", "RouteSectionDeriver"]
 

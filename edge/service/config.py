@@ -306,8 +306,8 @@ def _dataclass_from_table(checker: _Checker, where: str, values: Any, build: Cal
 
 def config_from_mapping(mapping: dict, source: str = "configuration") -> DaemonConfig:
     """Validate a parsed TOML mapping into a `DaemonConfig`; raise `ConfigError` listing every problem."""
-    from edge.derivation import DerivationConfig
-    from edge.params import VehicleTrack
+    from edge.core.derivation import DerivationConfig
+    from edge.core.params import VehicleTrack
 
     checker = _Checker()
     top = _Table(checker, "", mapping)
@@ -443,7 +443,7 @@ def config_from_mapping(mapping: dict, source: str = "configuration") -> DaemonC
     rt.finish()
     route = None
     if route_file:
-        from edge.route import Route
+        from edge.core.route import Route
 
         try:
             route = Route.from_file(route_file, off_route_m=off_route_m)

@@ -41,12 +41,12 @@ from typing import Any, Callable
 
 import numpy as np
 
-from edge import rawlog
-from edge.config import DaemonConfig
-from edge import memory
-from edge.sdnotify import Notifier
-from edge.status import StatusServer
-from edge.storage import Quota, RawStore, SummaryStore, recover_data_dir
+from edge.formats import rawlog
+from edge.service.config import DaemonConfig
+from edge.service import memory
+from edge.service.sdnotify import Notifier
+from edge.service.status import StatusServer
+from edge.service.storage import Quota, RawStore, SummaryStore, recover_data_dir
 
 LOG = logging.getLogger("roughlog.daemon")
 
@@ -412,8 +412,8 @@ class Daemon:
             extra={"config": cfg.source, **self._metadata_extra})
 
     def _make_pipeline(self, sample_rate_hz: float, n_channels: int):
-        from edge.pipeline import ChannelMeta, Pipeline, PipelineConfig, PipelineMeta
-        from edge.timeline import TimelineConfig
+        from edge.core.pipeline import ChannelMeta, Pipeline, PipelineConfig, PipelineMeta
+        from edge.core.timeline import TimelineConfig
 
         cfg = self.config
         sensor = next((c.sensor_id for c in cfg.channels if c.sensor_id), None)

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from edge.params import VehicleTrack
+from edge.core.params import VehicleTrack
 
 
 def wheel_receptance(omega_rad_s, params: VehicleTrack = VehicleTrack()) -> np.ndarray:

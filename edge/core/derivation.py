@@ -31,15 +31,15 @@ from datetime import datetime, timezone
 
 import numpy as np
 
-from edge.bands import (EXTENSIONS, BandGrid, band_edges, exact_centres_cpm, iso3095_limit_db,
+from edge.core.bands import (EXTENSIONS, BandGrid, band_edges, exact_centres_cpm, iso3095_limit_db,
                         level_db, nominal_wavelengths_m)
 from scipy import fft as sfft
 
-from edge.inverse import StreamingPrewhitener, cell_means, design_prewhitening, identity_prewhitening
-from edge.receptance import transfer
-from edge.params import ParameterError, VehicleTrack
-from edge.segmenter import DISCARD_REASONS, segment_kinematics
-from edge.spectra import SegmentSpectra
+from edge.core.inverse import StreamingPrewhitener, cell_means, design_prewhitening, identity_prewhitening
+from edge.core.receptance import transfer
+from edge.core.params import ParameterError, VehicleTrack
+from edge.core.segmenter import DISCARD_REASONS, segment_kinematics
+from edge.core.spectra import SegmentSpectra
 
 SCHEMA_VERSION = 1
 MODES = ("paper", "inverse")

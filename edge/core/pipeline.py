@@ -34,8 +34,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from edge.derivation import DerivationConfig, SectionDeriver
-from edge.timeline import Timeline, TimelineConfig
+from edge.core.derivation import DerivationConfig, SectionDeriver
+from edge.core.timeline import Timeline, TimelineConfig
 
 # Histories for the section centres: one entry per block / per fix; ~10 minutes
 # at 20 blocks/s and 10 fixes/s, far longer than a section takes to be emitted.
@@ -138,8 +138,8 @@ class Pipeline:
         self.n_channels = int(n_channels)
         self._chainage = None
         if route is not None:
-            from edge.route import RouteChainage
-            from edge.route_sections import RouteSectionDeriver
+            from edge.core.route import RouteChainage
+            from edge.core.route_sections import RouteSectionDeriver
 
             self._chainage = RouteChainage(route)
             # route chainage: either direction, anchored to the integrated speed, off-route

@@ -438,7 +438,7 @@ def compare_records_with_truth(records: Sequence[dict], truth, channel: int | No
     """The comparable records of one channel and the actual levels over their sections.
 
     The actual levels come from `roughlog compare`'s own computation
-    (`edge.commands.compare.compare_records`: the truth profile through the same
+    (`edge.depot.compare.compare_records`: the truth profile through the same
     segments, window and bands); "comparable" is its definition too (the truth
     has as many whole segments in the section as the derivation used).
 
@@ -449,7 +449,7 @@ def compare_records_with_truth(records: Sequence[dict], truth, channel: int | No
     channel : the channel to compare (default: the lowest present).
     offset_m : truth distance = chainage + offset_m.
     """
-    from edge.commands.compare import compare_records  # noqa: PLC0415 - R's compare logic
+    from edge.depot.compare import compare_records  # noqa: PLC0415
 
     if isinstance(truth, (str, Path)):
         from sim.run import read_truth_csv  # noqa: PLC0415

@@ -28,7 +28,7 @@ import numpy as np
 from scipy import fft as sfft
 from scipy import signal
 
-from edge.inverse import Prewhitening
+from edge.core.inverse import Prewhitening
 
 
 class SegmentSpectra:

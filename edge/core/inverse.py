@@ -32,8 +32,8 @@ import numpy as np
 from scipy import fft as sfft
 from scipy import signal
 
-from edge.params import VehicleTrack
-from edge.receptance import transfer
+from edge.core.params import VehicleTrack
+from edge.core.receptance import transfer
 
 try:  # the compiled kernel behind scipy.signal.sosfilt (in place on (signals, n), zi (signals, sections, 2))
     from scipy.signal._sosfilt import _sosfilt as _sosfilt_kernel

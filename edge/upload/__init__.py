@@ -58,7 +58,7 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, Callable, Iterable
 
-from edge.params import ParameterError
+from edge.core.params import ParameterError
 
 LOG = logging.getLogger("roughlog.upload")
 

@@ -1,0 +1,1 @@
+"""File formats: the raw MCAP recording and the summary records (docs/formats/)."""

@@ -1,0 +1,68 @@
+"""The package layout (docs/architecture.md): the old flat module names still import.
+
+Every name in `edge.MOVED_MODULES` must give the very module object of its new place,
+so users' scripts (README, docs) and `mock.patch` through an old name keep working.
+"""
+
+from __future__ import annotations
+
+import importlib
+import subprocess
+import sys
+from pathlib import Path
+from unittest import mock
+
+import edge
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_every_old_name_is_the_new_module():
+    assert len(edge.MOVED_MODULES) >= 20
+    for old, new in edge.MOVED_MODULES.items():
+        old_mod = importlib.import_module(old)
+        new_mod = importlib.import_module(new)
+        assert old_mod is new_mod, old
+        assert sys.modules[old] is sys.modules[new] is new_mod
+        assert new_mod.__name__ == new and new_mod.__spec__.name == new
+        parent, _, leaf = old.rpartition(".")
+        assert getattr(sys.modules[parent], leaf) is new_mod
+
+
+def test_no_file_left_at_an_old_path():
+    for old in edge.MOVED_MODULES:
+        path = ROOT.joinpath(*old.split("."))
+        assert not path.with_suffix(".py").exists() and not path.is_dir(), path
+
+
+def test_old_names_in_a_fresh_interpreter():
+    # old name first (nothing imported yet), then the new one; `from edge import x` too
+    code = (
+        "import edge.derivation, edge.core.derivation as d\n"
+        "assert edge.derivation is d\n"
+        "from edge import rawlog, daemon\n"
+        "import edge.formats.rawlog, edge.service.daemon\n"
+        "assert rawlog is edge.formats.rawlog and daemon is edge.service.daemon\n"
+    )
+    subprocess.run([sys.executable, "-W", "error", "-c", code], check=True, cwd=ROOT)
+
+
+def test_documented_user_names():
+    from drivers.can_adc import AdcDecoder
+    from edge.derivation import DerivationConfig, SectionDeriver, derive_sections
+    from edge import rawlog
+    import edge.core.derivation as core
+
+    assert derive_sections is core.derive_sections
+    assert SectionDeriver is core.SectionDeriver and DerivationConfig is core.DerivationConfig
+    assert rawlog.RawWriter is importlib.import_module("edge.formats.rawlog").RawWriter
+    assert AdcDecoder.__module__ == "drivers.can_adc"
+
+
+def test_patching_through_an_old_name_patches_the_module_that_runs():
+    import edge.service.daemon as daemon
+
+    sentinel = object()
+    with mock.patch("edge.daemon.Daemon", sentinel):
+        assert daemon.Daemon is sentinel
+    assert daemon.Daemon is not sentinel
