@@ -16,7 +16,7 @@ import pytest
 from edge.depot.calibration import (CalibrationError, FitConfig, calibrate_record, fit_route, fit_track,
                                     observations_from_records, p2_frequency_hz, recompensation_ratio,
                                     stretch_record)
-from edge.commands.compare import truth_levels_db
+from edge.depot.compare import truth_levels_db
 from edge.derivation import DerivationConfig, derive_sections
 from edge.params import VehicleTrack
 from sim.freqdomain import constant_speed_record, random_profile

@@ -44,9 +44,9 @@ from typing import Any
 import numpy as np
 from scipy.optimize import least_squares
 
-from edge.bands import BandGrid, exact_centres_cpm
-from edge.params import VehicleTrack
-from edge.receptance import transfer, transfer_magnitude_sq
+from edge.core.bands import BandGrid, exact_centres_cpm
+from edge.core.params import VehicleTrack
+from edge.core.receptance import transfer, transfer_magnitude_sq
 
 __all__ = [
     "CALIBRATION_SCHEMA_VERSION",
