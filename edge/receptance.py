@@ -56,6 +56,54 @@ def rail_receptance(omega_rad_s, params: VehicleTrack = VehicleTrack()) -> np.nd
     return -(1 + 1j) / (4.0 * params.bending_stiffness_nm2 * k ** 3)
 
 
+def rail_cross_receptance(omega_rad_s, distance_m, params: VehicleTrack = VehicleTrack()) -> np.ndarray:
+    """Transfer receptance of the infinite beam: displacement at distance x per force at 0 [m/N].
+
+    Euler-Bernoulli beam on a damped Winkler foundation, EI y'''' + (k' + i omega c' - m omega^2) y
+    = F delta(x), i.e. EI (y'''' - k^4 y) = F delta(x) with k from :func:`_beam_wavenumber`.
+    Closing the Fourier integral y(x) = (F / 2 pi) int e^{i xi x} / (EI (xi^4 - k^4)) d xi on the
+    poles xi = -k and xi = i k (Re k > 0, Im k < 0: the two in the upper half plane for x > 0):
+
+        H_r(x) = -(e^{-k|x|} + i e^{-i k|x|}) / (4 EI k^3)
+
+    (docs/simulator.md section 6), which is :func:`rail_receptance` at x = 0; even in x
+    (a stationary load: the convective terms of a moving one are dropped). Static limit
+    H_r(x, 0) = e^{-beta|x|} (cos beta x + sin beta|x|) / (8 EI beta^3), beta^4 = k'/(4 EI).
+    Broadcasts omega against distance_m.
+    """
+    k = _beam_wavenumber(omega_rad_s, params)
+    x = np.abs(np.asarray(distance_m, dtype=float))
+    return -(np.exp(-k * x) + 1j * np.exp(-1j * k * x)) / (4.0 * params.bending_stiffness_nm2 * k ** 3)
+
+
+def coupled_transfer(omega_rad_s, positions_m, params: VehicleTrack = VehicleTrack()) -> np.ndarray:
+    """Roughness-to-acceleration transfer matrix of several wheels on one rail [(m/s^2)/m].
+
+    Wheels i at positions x_i (e.g. a bogie's axles at 0 and -1.8 m), each a mass m_w on a
+    contact spring k_H, all loading the same rail. With F_i the contact forces and
+    delta_i the roughness under wheel i, per frequency (docs/simulator.md section 6):
+
+        (H_w + 1/k_H) F_i + sum_j H_r(x_i - x_j) F_j = delta_i,   a_i = F_i / m_w,
+
+    so T = A^{-1} / m_w with A_ij = (H_w + 1/k_H) delta_ij + H_r(x_i - x_j), and
+    T[..., i, j] is the acceleration of wheel i per unit roughness under wheel j.
+    For one wheel this is :func:`transfer`. Returns shape omega.shape + (n, n);
+    omega must be non-zero (H_w is infinite in the static limit).
+    """
+    w = np.asarray(omega_rad_s, dtype=float)
+    if np.any(w == 0):
+        raise ValueError("coupled_transfer needs omega != 0")
+    x = np.asarray(positions_m, dtype=float).reshape(-1)
+    dist = x[:, None] - x[None, :]
+    n = len(x)
+    wf = w.reshape(-1)
+    a = rail_cross_receptance(wf[:, None, None], dist[None, :, :], params)
+    diag = wheel_receptance(wf, params) + contact_receptance(params)
+    a = a + diag[:, None, None] * np.eye(n)[None]
+    t = np.linalg.inv(a) / params.wheel_mass_kg
+    return t.reshape(w.shape + (n, n))
+
+
 def contact_receptance(params: VehicleTrack = VehicleTrack()) -> float:
     """Receptance of the linearised Hertzian contact spring, 1 / k_H [m/N]."""
     return 1.0 / params.contact_stiffness_n_per_m

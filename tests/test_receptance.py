@@ -74,3 +74,92 @@ def test_bad_parameters_named(name, value):
 def test_unknown_key_named():
     with pytest.raises(ParameterError, match="vehicle_track.wheel_mass"):
         VehicleTrack.from_mapping({"wheel_mass": 3.0})
+
+
+# --- cross-receptance at a distance and several wheels on one rail (docs/simulator.md section 6)
+
+from edge.receptance import _beam_wavenumber, coupled_transfer, rail_cross_receptance  # noqa: E402
+
+_TRACKS = {
+    "ballast": VehicleTrack(),
+    "street": VehicleTrack(foundation_stiffness_n_per_m2=40e6, foundation_damping_ns_per_m2=250e3),
+    "slab": VehicleTrack(foundation_stiffness_n_per_m2=300e6),
+}
+
+
+def _green_by_integration(omega, x, p):
+    """(1/pi) int_0^inf cos(xi x) / (EI (xi^4 - k^4)) d xi by adaptive quadrature (no closed form)."""
+    from scipy.integrate import quad
+
+    k = _beam_wavenumber(omega, p)
+    k4 = (p.rail_mass_kg_per_m * omega**2 - p.foundation_stiffness_n_per_m2
+          - 1j * omega * p.foundation_damping_ns_per_m2) / p.bending_stiffness_nm2
+    top = 20 * abs(k) + 20
+    pts = sorted({abs(k.real), abs(k.imag)})
+    val = 0j
+    for part, unit in ((np.real, 1.0), (np.imag, 1j)):
+        g = lambda xi: part(1.0 / (p.bending_stiffness_nm2 * (xi**4 - k4)))  # noqa: E731
+        a = quad(lambda xi: g(xi) * np.cos(xi * x), 0, top, points=pts, limit=2000, epsabs=0, epsrel=1e-10)[0]
+        if x > 0:
+            b = quad(g, top, np.inf, weight="cos", wvar=x, limit=200)[0]
+        else:
+            b = quad(g, top, np.inf, limit=200)[0]
+        val += unit * (a + b)
+    return val / np.pi
+
+
+@pytest.mark.parametrize("track", sorted(_TRACKS))
+def test_cross_receptance_against_numerical_green_function(track):
+    p = _TRACKS[track]
+    for f in (10.0, 44.0, 200.0, 500.0, 1000.0):
+        w = 2 * np.pi * f
+        for x in (0.0, 0.5, 1.8, 3.0):
+            expected = _green_by_integration(w, x, p)
+            got = rail_cross_receptance(w, x, p)
+            # relative to the value, or to the point receptance where the wave has decayed
+            # to a few per cent (the quadrature's absolute error)
+            scale = max(abs(expected), 0.05 * abs(rail_receptance(np.array([w]), p)[0]))
+            assert abs(got - expected) <= 1e-5 * scale, (track, f, x, got, expected)
+
+
+def test_cross_receptance_limits():
+    p = VehicleTrack()
+    w = 2 * np.pi * np.array([5.0, 44.0, 300.0])
+    # x = 0 is the point receptance
+    np.testing.assert_allclose(rail_cross_receptance(w, 0.0, p), rail_receptance(w, p), rtol=1e-13)
+    # even in x
+    np.testing.assert_allclose(rail_cross_receptance(w, -1.8, p), rail_cross_receptance(w, 1.8, p), rtol=1e-13)
+    # static: the Winkler beam's deflection line e^{-bx}(cos bx + sin bx) / (8 EI b^3)
+    beta = (p.foundation_stiffness_n_per_m2 / (4 * p.bending_stiffness_nm2)) ** 0.25
+    x = np.array([0.3, 1.0, 1.8, 4.0])
+    static = np.exp(-beta * x) * (np.cos(beta * x) + np.sin(beta * x)) / (8 * p.bending_stiffness_nm2 * beta**3)
+    np.testing.assert_allclose(rail_cross_receptance(1e-6, x, p).real, static, rtol=1e-6, atol=1e-15)
+
+
+def test_coupled_transfer_reduces_to_single_wheel():
+    p = VehicleTrack()
+    w = 2 * np.pi * np.array([10.0, 44.0, 250.0, 1000.0])
+    np.testing.assert_allclose(coupled_transfer(w, [0.0], p)[:, 0, 0], transfer(w, p), rtol=1e-12)
+    # two wheels 200 m apart do not see each other
+    far = coupled_transfer(w, [0.0, -200.0], p)
+    np.testing.assert_allclose(far[:, 0, 0], transfer(w, p), rtol=1e-9)
+    assert np.all(np.abs(far[:, 0, 1]) < 1e-9 * np.abs(far[:, 0, 0]))
+    # reciprocity: a stationary symmetric system has T_12 = T_21
+    t = coupled_transfer(w, [0.0, -1.8], p)
+    np.testing.assert_allclose(t[:, 0, 1], t[:, 1, 0], rtol=1e-12)
+
+
+def test_coupled_transfer_solves_the_two_wheel_equations():
+    # independent of the matrix inverse: insert the forces back into the contact equations
+    p = VehicleTrack()
+    w = 2 * np.pi * 80.0
+    t = coupled_transfer(w, [0.0, -1.8], p)
+    delta = np.array([1.0, 0.0])
+    forces = t @ delta * p.wheel_mass_kg  # F = m_w a
+    hw = wheel_receptance(np.array([w]), p)[0]
+    h0 = rail_receptance(np.array([w]), p)[0]
+    h12 = rail_cross_receptance(w, 1.8, p)
+    for i in range(2):
+        other = forces[1 - i]
+        lhs = (hw + 1.0 / p.contact_stiffness_n_per_m + h0) * forces[i] + h12 * other
+        assert abs(lhs - delta[i]) < 1e-10
