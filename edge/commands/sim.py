@@ -16,11 +16,14 @@ import sys
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
+    from sim.day import builtin_day_names
     from sim.scenario import builtin_names
 
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
     parser.epilog = (
         f"built-in scenarios: {', '.join(builtin_names())} (default: paper)\n"
+        f"built-in service days: {', '.join(builtin_day_names())} (DIR/pass-NN/raw.mcap, rail.csv, wheel.csv, "
+        "track.json, day.json)\n"
         "examples:\n"
         "  roughlog sim --out run1                    # the paper's 30.5 m at 10 m/s\n"
         "  roughlog sim paper-accel --out run2\n"
@@ -29,11 +32,58 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("scenario", nargs="?", default=None, metavar="SCENARIO",
                         help="scenario TOML file or built-in name (default: paper)")
     parser.add_argument("--out", required=True, metavar="DIR", help="output directory (created if needed)")
+    parser.add_argument("--passes", type=int, default=None, metavar="K",
+                        help="a service day (docs/scenario.md): simulate only its first K passes")
     parser.add_argument("--json", action="store_true", help="print the run's report as JSON")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
+def run_day(args: argparse.Namespace) -> int:
+    """A service day: every pass's raw MCAP and route, and the truth files (docs/scenario.md)."""
+    from edge.progress import Progress
+    from sim.day import load_day, write_day
+    from sim.scenario import ScenarioError
+
+    try:
+        day = load_day(args.scenario)
+        if args.passes is not None:
+            if args.passes < 1:
+                raise ScenarioError(f"--passes must be >= 1, got {args.passes}")
+            day = day.with_passes(args.passes)
+    except ScenarioError as exc:
+        print(f"roughlog sim: {exc}", file=sys.stderr)
+        return 2
+    from sim.day import plan_passes
+
+    total = sum(p.duration_s for p in plan_passes(day))
+    enabled = False if args.no_progress else None
+    try:
+        with Progress(total=total, label=f"sim {day.run.name}", unit="s", enabled=enabled) as bar:
+            report = write_day(day, args.out, progress=bar.update, log=None if args.json else print)
+    except ScenarioError as exc:
+        print(f"roughlog sim: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        print(f"roughlog sim: cannot write {args.out}: {exc.strerror or exc}"
+              + (f" ({exc.filename})" if exc.filename else ""), file=sys.stderr)
+        return 1
+    if args.json:
+        print(json.dumps({"scenario": day.run.name, **report}, indent=2))
+    else:
+        print(f"{day.run.name}: {report['passes']} passes, {report['duration_s']:.1f} s of recording, "
+              f"{report['samples']} samples; wrote {report['dir']}/day.json, rail.csv, wheel.csv, track.json, "
+              "pass-NN/raw.mcap")
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
+    from sim.day import is_day_file
+
+    if args.scenario is not None and is_day_file(args.scenario):
+        return run_day(args)
+    if args.passes is not None:
+        print("roughlog sim: --passes is for a service-day scenario", file=sys.stderr)
+        return 2
     from edge.progress import Progress
     from sim.run import write_scenario
     from sim.scenario import ScenarioError, load_scenario

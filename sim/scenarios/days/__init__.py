@@ -1,0 +1,1 @@
+"""Built-in service-day scenarios (TOML), loaded by name with sim.day.load_day."""
