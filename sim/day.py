@@ -372,8 +372,7 @@ class DaySimulator:
 
     def __init__(self, day: ServiceDay) -> None:
         from sim.roughness import generate_profile
-        from sim.run import roughness_spec
-        from sim.scenario import Scenario
+        from sim.scenario import Scenario, roughness_spec
 
         self.day = day
         seed = day.roughness.seed if day.roughness.seed is not None else day.run.seed

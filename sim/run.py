@@ -30,43 +30,13 @@ import numpy as np
 
 from edge import rawlog
 from sim.gps import GpsTrack, build_route, synthesize_gps
-from sim.scenario import Scenario, ScenarioError
+from sim.scenario import Scenario, ScenarioError, roughness_spec  # noqa: F401 (roughness_spec: its old home)
 from sim.sensor import SensorModel
 
 MONOTONIC_BASE_S = 1000.0  # the simulated computer's CLOCK_MONOTONIC at t = 0 (an uptime)
 CHUNK_S = 5.0
 WARMUP_S = 1.0
 TAIL_SAMPLES = 256
-
-
-def roughness_spec(scenario: Scenario):
-    """The scenario's roughness as a `sim.roughness.RoughnessSpec` (errors name roughness.* keys)."""
-    from sim.roughness import RoughnessSpec, WheelRoughnessSpec
-
-    r = scenario.roughness
-    envelope = "iso3095" if r.envelope == "iso3095" else tuple(tuple(row) for row in r.envelope_table)
-    corr = tuple((c.wavelength_m, c.amplitude_m) if c.phase_rad is None else (c.wavelength_m, c.amplitude_m, c.phase_rad)
-                 for c in r.corrugations)
-    wheel = None
-    if r.wheel is not None:
-        w = r.wheel
-        wenv = "iso3095" if w.envelope == "iso3095" else tuple(tuple(row) for row in w.envelope_table)
-        wheel = _named(lambda: WheelRoughnessSpec(
-            circumference_m=w.circumference_m, lambda_min_m=w.lambda_min_m, lambda_max_m=w.lambda_max_m,
-            envelope=wenv, extension=w.extension, offset_db=w.offset_db,
-            corrugations=tuple((c.wavelength_m, c.amplitude_m) for c in w.corrugations)), "roughness.wheel")
-    return _named(lambda: RoughnessSpec(
-        length_m=r.length_m, lambda_min_m=r.lambda_min_m, lambda_max_m=r.lambda_max_m, envelope=envelope,
-        extension=r.extension, offset_db=r.offset_db, corrugations=corr, taper_m=r.taper_m,
-        spacing_m=r.spacing_m, wheel=wheel), "roughness")
-
-
-def _named(build: Callable, where: str):
-    """Run a constructor of S's; prefix its ValueError (which names the field) with the table."""
-    try:
-        return build()
-    except ValueError as exc:
-        raise ScenarioError(f"{where}.{exc}") from None
 
 
 def model_options(scenario: Scenario):

@@ -25,7 +25,7 @@ import tomllib
 import typing
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
 from edge.params import ParameterError, VehicleTrack
 
@@ -500,10 +500,38 @@ class RouteConfig:
 def _read_roughness(values: Any, where: str) -> RoughnessConfig:
     cfg = _read_table(RoughnessConfig, values, where, {"corrugations": _read_corrugations, "wheel": _read_wheel})
     # S's RoughnessSpec has further rules (band centres, grid resolution): apply them now, by key.
-    from sim.run import roughness_spec
-
     roughness_spec(Scenario(roughness=cfg))
     return cfg
+
+
+def roughness_spec(scenario: "Scenario"):
+    """The scenario's roughness as a `sim.roughness.RoughnessSpec` (errors name roughness.* keys)."""
+    from sim.roughness import RoughnessSpec, WheelRoughnessSpec
+
+    r = scenario.roughness
+    envelope = "iso3095" if r.envelope == "iso3095" else tuple(tuple(row) for row in r.envelope_table)
+    corr = tuple((c.wavelength_m, c.amplitude_m) if c.phase_rad is None else (c.wavelength_m, c.amplitude_m, c.phase_rad)
+                 for c in r.corrugations)
+    wheel = None
+    if r.wheel is not None:
+        w = r.wheel
+        wenv = "iso3095" if w.envelope == "iso3095" else tuple(tuple(row) for row in w.envelope_table)
+        wheel = _named(lambda: WheelRoughnessSpec(
+            circumference_m=w.circumference_m, lambda_min_m=w.lambda_min_m, lambda_max_m=w.lambda_max_m,
+            envelope=wenv, extension=w.extension, offset_db=w.offset_db,
+            corrugations=tuple((c.wavelength_m, c.amplitude_m) for c in w.corrugations)), "roughness.wheel")
+    return _named(lambda: RoughnessSpec(
+        length_m=r.length_m, lambda_min_m=r.lambda_min_m, lambda_max_m=r.lambda_max_m, envelope=envelope,
+        extension=r.extension, offset_db=r.offset_db, corrugations=corr, taper_m=r.taper_m,
+        spacing_m=r.spacing_m, wheel=wheel), "roughness")
+
+
+def _named(build: Callable, where: str):
+    """Run a constructor of S's; prefix its ValueError (which names the field) with the table."""
+    try:
+        return build()
+    except ValueError as exc:
+        raise ScenarioError(f"{where}.{exc}") from None
 
 
 def _read_vehicle_track(values: Any, where: str) -> VehicleTrack:
