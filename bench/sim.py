@@ -27,6 +27,15 @@ well. Wall and CPU (process) times are both printed: on a loaded machine the CPU
 time is the fairer figure.
 
 Usage: python bench/sim.py [--ivp-length-m 2] [--full-ivp] [--seed 1]
+
+``--varying``: a pass at varying speed (5 m/s + 1.6 m/s^2 over the paper's 30.5 m
+profile, Table 2), today's stepper (sim.model.simulate, method "step") beside the
+fast pass (sim.route_model.PassModel: closed-form impulse responses + FFT
+convolution), each with its largest band-level difference from |H|^2 S_dd (the
+validation's metric) and from each other; then one pass of the built-in service
+day (transitions stepped, the rest convolved). ``--day DIR``: the whole built-in
+service day written to DIR (wall and CPU time). The load average is printed: the
+machine is shared, CPU time is the fairer figure.
 """
 
 from __future__ import annotations
@@ -211,15 +220,107 @@ def validation() -> None:
           f"0.005 m/s differ by {diff:.2e} rms relative")
 
 
+def _load() -> str:
+    return "load average " + " ".join(f"{x:.2f}" for x in os.getloadavg())
+
+
+def varying(seed: int, day_pass: int) -> None:
+    """Today's stepper vs the fast pass at varying speed (see the module docstring)."""
+    from edge.receptance import transfer_magnitude_sq
+    from sim import route_model as rm
+    from sim.speed import ConstantAcceleration
+
+    print(_load(), flush=True)
+    params = VehicleTrack()
+    profile = generate_profile(RoughnessSpec(), seed=seed)
+    speed = ConstantAcceleration(5.0, 1.6)
+    end = profile.length_m - 0.01
+    duration = float(speed.time_to_distance(end))
+    t0, c0 = time.perf_counter(), time.process_time()
+    old = simulate(profile, speed, params, FS_HZ, 0.0, end, ModelOptions(method="step"))
+    wall_o, cpu_o = time.perf_counter() - t0, time.process_time() - c0
+    t0, c0 = time.perf_counter(), time.process_time()
+    model = rm.PassModel(rm.TrackLayout.uniform(params), params, ModelOptions(), (0.0,), sample_rate_hz=FS_HZ)
+    n_int = (len(old.accel_mps2) - 1) * model.ratio + 1
+    t = np.arange(n_int) * model.dt
+    s_m, v, a = (np.asarray(x, float) for x in speed.state(t))
+    s_m = np.minimum(s_m, end)
+    delta = profile.contact_at(s_m)
+    new = model.accel(rm.PassInput(s_m, v, a, delta[:, None], 1), len(old.accel_mps2))
+    wall_n, cpu_n = time.perf_counter() - t0, time.process_time() - c0
+    # the validation's metric: simulated vs |H|^2 S_dd in third octaves, bands inside the
+    # roughness's range at the lowest and highest speed of the run
+    f, pdd = sg.welch(old.roughness_m, fs=FS_HZ, nperseg=8192)
+    pred = pdd * transfer_magnitude_sq(f, params)
+    centres = 10.0 ** (np.arange(10, 31) / 10.0)
+    lo, hi = bands.band_edges(centres)
+    centres = centres[(lo >= float(v.max()) / 1.0) & (hi <= float(v.min()) / 0.02)]
+    ref = 10 * np.log10(bands.band_mean_squares(pred, f[1], centres))
+
+    def lev(acc):
+        _, p = sg.welch(acc, fs=FS_HZ, nperseg=8192)
+        return 10 * np.log10(bands.band_mean_squares(p, f[1], centres))
+
+    l_o, l_n = lev(old.accel_mps2), lev(new)
+    print(f"varying speed 5 m/s + 1.6 m/s^2 over {end:.2f} m = {duration:.3f} s simulated, {len(centres)} bands "
+          f"{centres[0]:.0f}..{centres[-1]:.0f} Hz")
+    for name, wall, cpu, lv in (("today: simulate step (Newmark banded LU)", wall_o, cpu_o, l_o),
+                                ("fast pass (closed-form IR + FFT)", wall_n, cpu_n, l_n)):
+        print(f"{name:44s} wall {wall:7.2f} s  cpu {cpu:7.2f} s  sim/cpu {duration / cpu:8.1f}  "
+              f"max |dL| vs |H|^2 S_dd {np.max(np.abs(lv - ref)):.3f} dB", flush=True)
+    rel = float(np.sqrt(np.mean((new - old.accel_mps2) ** 2) / np.mean(old.accel_mps2 ** 2)))
+    print(f"fast pass vs today's stepper: max |dL| {np.max(np.abs(l_n - l_o)):.4f} dB, {rel:.2e} rms relative; "
+          f"real-time factor (cpu) {duration / cpu_n:.1f} vs {duration / cpu_o:.1f}: {cpu_o / cpu_n:.1f}x faster")
+    # one pass of the built-in service day: three transitions stepped, the rest convolved
+    from sim.day import DaySimulator, load_day
+
+    t0, c0 = time.perf_counter(), time.process_time()
+    sim_day = DaySimulator(load_day("service-day"))
+    setup_c = time.process_time() - c0
+    plan = sim_day.plans[day_pass - 1]
+    t0, c0 = time.perf_counter(), time.process_time()
+    sim_day.simulate_pass(plan)
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    st = sim_day.model.stats
+    print(f"service-day pass {plan.index} ({plan.length_m:.0f} m, cruise {'/'.join(f'{x:.1f}' for x in plan.cruise_mps)} "
+          f"m/s, {plan.duration_s:.1f} s): wall {wall:.2f} s cpu {cpu:.2f} s sim/cpu {plan.duration_s / cpu:.1f} "
+          f"(stepped {st.stepped_samples * sim_day.model.dt:.1f} s of it across the transitions; day setup "
+          f"{setup_c:.1f} s cpu: the 2 km rail profile)")
+    print(_load())
+
+
+def whole_day(out_dir: str) -> None:
+    from sim.day import load_day, plan_passes, write_day
+
+    print(_load(), flush=True)
+    day = load_day("service-day")
+    total = sum(p.duration_s for p in plan_passes(day))
+    t0, c0 = time.perf_counter(), time.process_time()
+    report = write_day(day, out_dir, log=lambda m: print(m, flush=True))
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    print(f"built-in service day: {report['passes']} passes, {total:.0f} s of recording, wall {wall:.0f} s, "
+          f"cpu {cpu:.0f} s (sim/cpu {total / cpu:.1f}); stepped {report['stats']['stepped_samples'] / 20000.0:.0f} s")
+    print(_load())
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--ivp-length-m", type=float, default=2.0, help="length for the solve_ivp comparison [m]")
     ap.add_argument("--full-ivp", action="store_true", help="also run solve_ivp (rtol 0.05) on the full 30.5 m")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--validation", action="store_true", help="print the validation figures instead of timing")
+    ap.add_argument("--varying", action="store_true", help="real-time factor at varying speed, today's vs the fast pass")
+    ap.add_argument("--day-pass", type=int, default=11, help="with --varying: which pass of the built-in day to time")
+    ap.add_argument("--day", metavar="DIR", default=None, help="write the built-in service day to DIR and time it")
     args = ap.parse_args(argv)
     if args.validation:
         validation()
+        return 0
+    if args.varying:
+        varying(args.seed, args.day_pass)
+        return 0
+    if args.day:
+        whole_day(args.day)
         return 0
 
     params = VehicleTrack()

@@ -676,3 +676,51 @@ def _transition_windows(where: np.ndarray, h_len: int, fade: int, n: int) -> lis
         else:
             out.append([a, b])
     return [(a, b) for a, b in out]
+
+
+_FAST_MODELS: dict[tuple, "PassModel"] = {}
+
+
+def simulate_fast(profile, speed, params: VehicleTrack = VehicleTrack(), sample_rate_hz: float = 10000.0,
+                  start_m: float = 0.0, end_m: float | None = None, options: ModelOptions = ModelOptions()):
+    """``sim.model.simulate``'s contract (one wheel, uniform track ``params``, linear contact), by the fast pass.
+
+    The same internal grid, roughness at the contact and decimation as ``sim.model.simulate``;
+    the contact force is the convolution of the roughness samples with the closed-form
+    impulse response (``impulse_responses``), started at rest with zero roughness before
+    start_m. Used by ``sim.run`` (scenario key simulation.model = "fast", the default);
+    its difference from the stepper is printed by ``python bench/sim.py --varying``.
+    """
+    from sim.model import SimResult, _contact_roughness
+
+    if options.contact != "linear":
+        raise ParameterError("the fast pass needs the linear contact (simulation.model = 'step' for Hertz)")
+    dist = np.asarray(profile.distance_m, dtype=float)
+    if end_m is None:
+        end_m = float(dist[-1])
+    if not (dist[0] <= start_m < end_m <= dist[-1] + 1e-9):
+        raise ParameterError(f"need {dist[0]} <= start_m ({start_m}) < end_m ({end_m}) <= {dist[-1]}")
+    key = (params, options, float(sample_rate_hz))
+    model = _FAST_MODELS.get(key)
+    if model is None:
+        model = PassModel(TrackLayout.uniform(params), params, options, (0.0,), sample_rate_hz=sample_rate_hz)
+        _FAST_MODELS.clear()
+        _FAST_MODELS[key] = model
+    t0 = float(speed.time_to_distance(start_m))
+    t1 = float(speed.time_to_distance(end_m))
+    n_out = int(math.floor((t1 - t0) * sample_rate_hz + 1e-9)) + 1
+    n_int = (n_out - 1) * model.ratio + 1
+    t_int = t0 + np.arange(n_int) * model.dt
+    s_int, v_int, a_int = (np.asarray(x, float) for x in speed.state(t_int))
+    s_int = np.minimum(s_int, end_m)
+    if np.any(v_int < 0):
+        raise ParameterError("speed profile gives a negative speed")
+    delta = _contact_roughness(profile, s_int)
+    h = model.impulse(0)[0]
+    force = signal.oaconvolve(delta, h)[:n_int] if n_int > 1 else delta * h[0]
+    accel = _decimate(force / params.wheel_mass_kg, model.ratio, model.fir, n_out)
+    sel = slice(0, n_int, model.ratio)
+    return SimResult(time_s=t_int[sel], accel_mps2=accel, position_m=s_int[sel], speed_mps=v_int[sel],
+                     roughness_m=delta[sel], sample_rate_hz=float(sample_rate_hz),
+                     internal_rate_hz=float(model.internal_rate_hz), contact_force_n=force[sel],
+                     loss_of_contact=0, method="fast", factorisations=0)

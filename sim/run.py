@@ -223,6 +223,9 @@ class ScenarioRun:
                       progress: Callable[[float], None] | None) -> Iterator[SimChunk]:
         from sim.model import simulate
 
+        sim_cfg = self.scenario.simulation
+        if sim_cfg.model == "fast" or (sim_cfg.model == "auto" and sim_cfg.contact == "linear"):
+            from sim.route_model import simulate_fast as simulate  # noqa: F811 (docs/simulator.md section 7)
         fs = self.true_rate_hz
         per = max(1, int(round(chunk_s * fs)))
         warm = int(round(warmup_s * fs))

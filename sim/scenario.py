@@ -333,8 +333,14 @@ class SimulationConfig:
     end_m: float | None = None
     contact: str = "linear"
     lead_in_s: float = 0.0
+    model: str = "auto"
 
     def _validate(self, where: str) -> None:
+        if self.model not in ("auto", "fast", "step"):
+            raise ScenarioError(f"{where}.model must be 'auto' (fast with the linear contact), 'fast' (convolution) "
+                                f"or 'step' (time stepping), got {self.model!r}")
+        if self.model == "fast" and self.contact != "linear":
+            raise ScenarioError(f"{where}.model = 'fast' needs {where}.contact = 'linear' (use model = 'step')")
         _positive(where, "start_m", self.start_m, allow_zero=True)
         _positive(where, "lead_in_s", self.lead_in_s, allow_zero=True)
         if self.end_m is not None and self.end_m <= self.start_m:
