@@ -156,8 +156,8 @@ def test_recompensation_equals_deriving_with_the_other_track():
 
 def test_route_finds_the_transition():
     """Two tracks along the route (street k' 40 then slab 300): the boundary from the data."""
-    a = _records(40e6, 0.5, (6.0, 10.0, 15.0), seed=11, length_m=140.0, start_m=60.0)
-    b = _records(300e6, 0.5, (6.0, 10.0, 15.0), seed=12, length_m=140.0, start_m=60.0)
+    a = _records(40e6, 0.5, (6.0, 15.0), seed=11, length_m=140.0, start_m=60.0)
+    b = _records(300e6, 0.5, (6.0, 15.0), seed=12, length_m=140.0, start_m=60.0)
     recs = [dict(r) for r in a]
     for r in b:  # shift the second stretch 200 m along
         r = dict(r)

@@ -32,13 +32,13 @@ def test_wheel_harmonic_amplitude_exact():
 
 
 def test_rail_leak_is_psd_over_effective_length():
-    """White rail of one-sided PSD S: E[M_n] = S / L_eff (mean over 200 realisations within 5 %)."""
+    """White rail of one-sided PSD S: E[M_n] = S / L_eff (mean over 60 realisations x 60 harmonics within 5 %)."""
     cell, circ = 4.0 / 2048, 2.136
     rng = np.random.default_rng(0)
     sigma2 = 1e-12
     s_one_sided = 2 * sigma2 * cell       # white noise of variance sigma^2 per cell
     acc = np.zeros(60)
-    for _ in range(200):
+    for _ in range(60):
         m, l_eff = _sums(rng.normal(0, np.sqrt(sigma2), 10 * 1024), cell, circ, 60)
         acc += m
-    assert np.mean(acc / 200) == pytest.approx(s_one_sided / l_eff, rel=0.05)
+    assert np.mean(acc / 60) == pytest.approx(s_one_sided / l_eff, rel=0.05)

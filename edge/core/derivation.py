@@ -40,7 +40,7 @@ from edge.core.params import ParameterError, VehicleTrack
 from edge.core.receptance import transfer
 from edge.core.segmenter import DISCARD_REASONS, segment_kinematics
 from edge.core.spectra import SegmentSpectra
-from edge.core.wheel import harmonic_basis, harmonic_mean_squares, sync_harmonic_sums
+from edge.core.wheel import decimation_response, harmonic_basis, harmonic_mean_squares, sync_harmonic_sums
 
 SCHEMA_VERSION = 1
 CALIBRATION_SCHEMA_VERSION = 2  # records carrying the `calibration` payload (docs/calibration.md)
@@ -527,7 +527,10 @@ class SectionDeriver:
                 k_hi = 1.0 / (cfg.band_lambda_min_m * 10 ** -0.05)
                 self._wheel_harmonics = int(math.floor(cfg.wheel_circumference_m * k_hi))
                 self._wheel_step_cells = int(round(self._step / self._dx))
-                self._wheel_basis = harmonic_basis(self._wheel_step_cells, self._dx, cfg.wheel_circumference_m,
+                # cells averaged in fours first (Nyquist 64 cycles/m > 56.2): a quarter of the work
+                self._wheel_dec = 4 if self._wheel_step_cells % 4 == 0 else 1
+                self._wheel_basis = harmonic_basis(self._wheel_step_cells // self._wheel_dec,
+                                                   self._dx * self._wheel_dec, cfg.wheel_circumference_m,
                                                    self._wheel_harmonics)
                 self._wheel_bins = self._wheel_harmonics
             from scipy import signal as _signal
@@ -1186,8 +1189,9 @@ class SectionDeriver:
         sync = None
         if self._wheel_bins:
             # the first step of each segment: the kept segments' cells without overlap
-            n_step = self._wheel_step_cells
-            sync = [sync_harmonic_sums(x[j, :, :n_step], pending[j][0] * self._step, dx,
+            n_step, q = self._wheel_step_cells, self._wheel_dec
+            sync = [sync_harmonic_sums(x[j, :, :n_step].reshape(n_ch, n_step // q, q).mean(axis=2),
+                                       pending[j][0] * self._step, dx * q,
                                        self.config.wheel_circumference_m, self._wheel_basis,
                                        taper_m=self.config.section_hop_m) for j in range(n_b)]
         x *= self._cell_window
@@ -1325,8 +1329,9 @@ class SectionDeriver:
             resp = (acc.sync_resp if acc.sync_resp is not None else np.ones(self._n_lines)) / acc.used
             k_h = np.arange(1, self._wheel_harmonics + 1) / cfg.wheel_circumference_m
             hm = hm / np.interp(k_h, np.arange(self._n_lines) / self._l, resp)[None, :]
+            hm = hm / decimation_response(k_h, self._dx, self._wheel_dec)[None, :]
             wheel = [{"circumference_m": float(cfg.wheel_circumference_m),
-                      "effective_length_m": float(acc.sync_u1 ** 2 / max(acc.sync_u2, 1e-300) * self._dx),
+                      "effective_length_m": float(acc.sync_u1 ** 2 / max(acc.sync_u2, 1e-300) * self._dx * self._wheel_dec),
                       "harmonic_ms_m2": [float(f"{v:.4g}") for v in hm[ch]]} for ch in range(c)]
         out = []
         for ch in range(c):

@@ -20,7 +20,21 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["harmonic_basis", "sync_harmonic_sums", "harmonic_mean_squares"]
+__all__ = ["harmonic_basis", "sync_harmonic_sums", "harmonic_mean_squares", "decimation_response"]
+
+
+def decimation_response(kappa_cpm, cell_m: float, factor: int) -> np.ndarray:
+    """|mean of `factor` consecutive cells|^2 response at kappa: (sin(pi f kappa dx) / (f sin(pi kappa dx)))^2.
+
+    The derivation averages `factor` cells before the harmonic sums (the harmonics end at
+    56 cycles/m, the cells' Nyquist is 256): a deterministic response it divides out.
+    """
+    k = np.asarray(kappa_cpm, dtype=float)
+    num = np.sin(np.pi * factor * k * cell_m)
+    den = factor * np.sin(np.pi * k * cell_m)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        r = np.where(np.abs(den) > 1e-300, num / den, 1.0)
+    return r * r
 
 
 def harmonic_basis(n_cells: int, cell_m: float, circumference_m: float, n_harmonics: int) -> np.ndarray:
@@ -52,7 +66,8 @@ def sync_harmonic_sums(cells: np.ndarray, x0_m: float, cell_m: float, circumfere
     n_h = basis.shape[1] // 2
     n = np.arange(1, n_h + 1)
     phase = np.exp(-2j * np.pi * n * (x0_m % circumference_m) / circumference_m)
-    ri = (c * u) @ basis
+    # einsum's own loop, not BLAS: a threaded GEMM of this size costs more than it saves
+    ri = np.einsum("ci,ih->ch", c * u, basis, optimize=False)
     sums = (ri[:, :n_h] + 1j * ri[:, n_h:]) * phase[None, :]
     return sums, float(u.sum()), float(np.sum(u * u))
 
