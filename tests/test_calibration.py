@@ -75,6 +75,11 @@ def test_record_carries_payload_and_schema_2():
     assert len(cal["segment_speeds_mps"]) == 10
     assert cal["segment_speeds_mps"][0] == pytest.approx(8.0, rel=1e-3)
     assert cal["dkappa_cpm"] == 0.25
+    import jsonschema
+    from pathlib import Path
+
+    docs = Path(__file__).resolve().parents[1] / "docs"
+    jsonschema.validate(recs[0], json.loads((docs / "summary.schema.json").read_text()))
     # without the key the record stays schema 1, no payload
     x, r = random_profile(length_m=60.0, seed=1)
     rec = constant_speed_record(x, r, 10.0, FS_HZ, pad_m=5.0)
@@ -173,7 +178,11 @@ def test_route_finds_the_transition():
     assert stretches[1].fit.track.foundation_stiffness_n_per_m2 == pytest.approx(300e6, rel=0.1)
     rec = stretch_record(stretches[1], "s1")
     assert rec["kind"] == "stretch" and rec["method"] == "multi-speed"
-    json.dumps(rec, allow_nan=False)
+    import jsonschema
+    from pathlib import Path
+
+    schema = json.loads((Path(__file__).resolve().parents[1] / "docs" / "calibration.schema.json").read_text())
+    jsonschema.validate(json.loads(json.dumps(rec, allow_nan=False)), schema)
 
 
 def test_bad_payload_is_named():
@@ -267,6 +276,12 @@ def test_wheel_separated_and_removed(wheel_level):
             if s.segments_used == 10 and s.chainage_start_m >= 60 and s.chainage_end_m <= 195:
                 recs.append(json.loads(json.dumps(s.record(run_id=f"run{run}", sensor_id="A1"))))
     out, _ = calibrate(recs)
+    import jsonschema
+    from pathlib import Path
+
+    schema = json.loads((Path(__file__).resolve().parents[1] / "docs" / "calibration.schema.json").read_text())
+    for o in out:
+        jsonschema.validate(json.loads(json.dumps(o, allow_nan=False)), schema)
     stretch = [o for o in out if o["kind"] == "stretch"]
     wheel = [o for o in out if o["kind"] == "wheel"]
     assert len(stretch) == 1 and len(wheel) == 1
