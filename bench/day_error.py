@@ -7,7 +7,7 @@ derivation's and not the GPS's), the rail's truth (rail.csv) and the stretches
 (track.json). Each pass is derived with ``edge.derivation.derive_sections`` and the
 default ``DerivationConfig()`` (Table 2 everywhere, the default inverse mode); each
 section's run-distance span is mapped to route chainage, and its band levels are
-compared with the rail truth's over that chainage (``edge.commands.compare.truth_levels_db``,
+compared with the rail truth's over that chainage (``edge.depot.compare.truth_levels_db``,
 the derivation's own Welch). A section counts for a kind of track when its chainage
 span, widened by 12 m each side (the moving mesh's reach plus the transition), lies
 in one stretch. The truth is the rail alone: the measured levels also hold the
@@ -32,9 +32,9 @@ sys.path[:] = [p for p in sys.path if os.path.abspath(p or os.curdir) != _HERE]
 
 import numpy as np  # noqa: E402
 
-from edge import rawlog  # noqa: E402
-from edge.commands.compare import truth_levels_db  # noqa: E402
-from edge.derivation import DerivationConfig, derive_sections  # noqa: E402
+from edge.formats import rawlog  # noqa: E402
+from edge.depot.compare import truth_levels_db  # noqa: E402
+from edge.core.derivation import DerivationConfig, derive_sections  # noqa: E402
 from sim.run import read_truth_csv  # noqa: E402
 from sim.speed import SpeedTable  # noqa: E402
 

@@ -33,7 +33,7 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
-from edge.params import VehicleTrack
+from edge.core.params import VehicleTrack
 from sim.scenario import (BUILTIN_DIR, AcquisitionConfig, GpsConfig, RoughnessConfig, RouteConfig, RunInfo,
                           ScenarioError, SpeedConfig, _read_channels, _read_outages, _read_roughness, _read_table,
                           _read_vehicle_track, _as_mapping)
@@ -424,33 +424,76 @@ class DaySimulator:
         run = dataclasses.replace(self.day.run, name=f"{self.day.run.name}-pass{plan.index:02d}",
                                   run_id=f"sim-{self.day.run.name}-{self.day.run.seed}-pass{plan.index:02d}",
                                   start_utc=start.strftime("%Y-%m-%dT%H:%M:%S") + f".{start.microsecond:06d}Z")
+        from sim.scenario import SimulationConfig
+
         return Scenario(run=run, vehicle_track=self.day.vehicle_track, acquisition=self.day.acquisition,
-                        gps=self.day.gps, route=self.day.route,
+                        gps=self.day.gps, route=pass_route_config(self.day, plan),
+                        simulation=SimulationConfig(end_m=plan.length_m),
                         speed=SpeedConfig(profile="table", against="time", points=plan.speed_points),
                         roughness=dataclasses.replace(self.day.roughness, length_m=max(plan.length_m + 2.0, 2.0),
                                                       corrugations=()),
                         )
 
 
-def _route_for(day: ServiceDay, plan: PassPlan):
-    """The route on Earth along the direction of travel, and the chainage offset of the pass's start."""
-    from edge.route import Route
-    from sim.gps import build_route
+    def pass_run(self, plan: PassPlan):
+        """One pass as the simulated tram plays it (hil.tram: counts, NMEA lines, truth, clocks).
+
+        The truth is the roughness under the measured wheel (rail + wheel) against run
+        distance, every 1 mm.
+        """
+        from types import SimpleNamespace
+
+        from sim.gps import synthesize_gps
+        from sim.run import _RunSpeed
+        from sim.sensor import SensorModel
+        from sim.speed import SpeedTable
+
+        day = self.day
+        acc, chain, speed = self.simulate_pass(plan)
+        sensor = SensorModel(day.acquisition, seed=day.run.seed * 1000 + plan.index)
+        so = sensor.process(acc)
+        route, offset = _route_for(day, plan)
+        sp = _RunSpeed(SpeedTable(points=plan.speed_points, against="time"), 0.0, 0.0, 0.0)
+        gps = synthesize_gps(day.gps, route, sp, plan.duration_s, plan.recording_start_utc_ns,
+                             altitude_m=day.route.altitude_m, chainage_offset_m=offset, seed=day.run.seed + plan.index)
+        x = np.arange(0.0, plan.length_m, 0.001)
+        c = plan.start_chainage_m + plan.direction * x
+        truth = self.profile.at(c) + self.profile.wheel_at(plan.wheel_start_m + plan.direction * x)
+        return SimpleNamespace(scenario=self.pass_scenario(plan), counts=so.counts, clipped=so.clipped,
+                               scale_mps2_per_count=sensor.scale_mps2_per_count,
+                               sample_rate_hz=day.acquisition.sample_rate_hz, true_sample_rate_hz=self.true_rate_hz,
+                               first_counter=day.acquisition.counter_start, gps=gps, accel_mps2=acc,
+                               position_m=np.abs(chain - plan.start_chainage_m), speed_mps=speed,
+                               truth_distance_m=x, truth_roughness_m=truth,
+                               start_utc_ns=plan.recording_start_utc_ns, route=route, route_offset_m=offset)
+
+
+def pass_route_config(day: ServiceDay, plan: PassPlan) -> RouteConfig:
+    """The route on Earth of one pass: a straight line from where it starts, along its direction of travel.
+
+    Chainage 0 of this route is the pass's start (route chainage start_chainage_m of the
+    day's line, which runs from [route]'s start point along its heading).
+    """
+    from sim.gps import _course_deg, build_route
 
     fwd = build_route(day.route, day.roughness.length_m + 20.0)
-    if plan.direction > 0:
-        return fwd, plan.start_chainage_m
-    lat, lon = fwd.lat_deg[::-1], fwd.lon_deg[::-1]
-    rev = Route.from_points(lat, lon, name="straight line, the way back")
-    return rev, fwd.length_m - plan.start_chainage_m
+    lat, lon = fwd.point_at(plan.start_chainage_m)
+    course = float(_course_deg(fwd, np.asarray([plan.start_chainage_m]))[0])
+    heading = course if plan.direction > 0 else (course + 180.0) % 360.0
+    return dataclasses.replace(day.route, start_lat_deg=float(lat), start_lon_deg=float(lon), heading_deg=heading)
+
+
+def _route_for(day: ServiceDay, plan: PassPlan):
+    """The pass's route (``pass_route_config``) and the chainage offset of its start on it (0)."""
+    from sim.gps import build_route
+
+    return build_route(pass_route_config(day, plan), plan.length_m + 20.0), 0.0
 
 
 def write_day(day: ServiceDay, out_dir: str | os.PathLike, progress: Callable[[float], None] | None = None,
               log: Callable[[str], None] | None = None) -> dict:
     """Simulate the day and write every pass and the truth files (docs/scenario.md "Service day files")."""
-    from sim.gps import synthesize_gps
     from sim.run import SimChunk, _write_stream, run_metadata, write_truth_csv
-    from sim.sensor import SensorModel
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -459,22 +502,14 @@ def write_day(day: ServiceDay, out_dir: str | os.PathLike, progress: Callable[[f
     for plan in sim.plans:
         pdir = out / f"pass-{plan.index:02d}"
         pdir.mkdir(exist_ok=True)
-        acc, chain, speed = sim.simulate_pass(plan)
-        scen = sim.pass_scenario(plan)
-        sensor = SensorModel(day.acquisition, seed=day.run.seed * 1000 + plan.index)
-        so = sensor.process(acc)
+        pr = sim.pass_run(plan)
+        scen = pr.scenario
+        n = len(pr.accel_mps2)
         fs = sim.true_rate_hz
-        n = len(acc)
-        dist = np.abs(chain - plan.start_chainage_m)
-        chunk = SimChunk(0, np.arange(n) / fs, acc, so.counts, so.clipped, dist, speed)
-        route, offset = _route_for(day, plan)
-        from sim.run import _RunSpeed
-        from sim.speed import SpeedTable
-
-        sp = _RunSpeed(SpeedTable(points=plan.speed_points, against="time"), 0.0, 0.0, 0.0)
-        gps = synthesize_gps(day.gps, route, sp, plan.duration_s, plan.recording_start_utc_ns,
-                             altitude_m=day.route.altitude_m, chainage_offset_m=offset, seed=day.run.seed + plan.index)
-        meta = run_metadata(scen, sensor.scale_mps2_per_count, 0.0)
+        chunk = SimChunk(0, np.arange(n) / fs, pr.accel_mps2, pr.counts, pr.clipped, pr.position_m, pr.speed_mps)
+        route, offset, gps = pr.route, pr.route_offset_m, pr.gps
+        so = pr
+        meta = run_metadata(scen, pr.scale_mps2_per_count, 0.0)
         meta = dataclasses.replace(meta, extra={**meta.extra, "service_day": {
             "pass": plan.index, "direction": plan.direction, "start_chainage_m": plan.start_chainage_m,
             "end_chainage_m": plan.end_chainage_m, "wheel_start_m": plan.wheel_start_m,

@@ -45,7 +45,7 @@ import scipy.linalg.lapack as lapack
 import scipy.signal as signal
 import scipy.sparse as sp
 
-from edge.params import ParameterError, VehicleTrack
+from edge.core.params import ParameterError, VehicleTrack
 from sim.model import ModelOptions, _decimate, _decimation_filter, _hermite
 
 _KL = 4
@@ -486,7 +486,7 @@ def impulse_responses(params: VehicleTrack, wheel_positions_m: Sequence[float], 
     """Contact-force responses of the measured wheel to a unit roughness sample under each wheel [N/m].
 
     (n_wheels, N) on the internal grid dt: the inverse DFT on N lines of
-    m_w T_0j(omega~) (``edge.receptance.coupled_transfer``: the infinite beam on a uniform
+    m_w T_0j(omega~) (``edge.core.receptance.coupled_transfer``: the infinite beam on a uniform
     foundation, several wheels), at the warped frequency omega~ = (2/dt) tan(omega dt / 2),
     i.e. the trapezoidal rule's (the Newmark stepper's) discretisation of the same
     continuous system. N is doubled until the energy of the last eighth (low-passed by the
@@ -494,7 +494,7 @@ def impulse_responses(params: VehicleTrack, wheel_positions_m: Sequence[float], 
     wrap-around is negligible. The convective (moving-load) terms are left out: at tram
     speeds they change the transfer by < 0.01 dB (docs/simulator.md section 7).
     """
-    from edge.receptance import coupled_transfer
+    from edge.core.receptance import coupled_transfer
 
     n = n_min
     while True:

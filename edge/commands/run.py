@@ -102,16 +102,16 @@ def _run_service(args: argparse.Namespace) -> int:
 
 def run_simulated(scenario_name: str, data_dir: Path, speedup: float = DEFAULT_SPEEDUP, loop: bool = False,
                   config_path: str | None = None, out=sys.stdout) -> int:
-    from edge.service.config import ConfigError
-    from edge.service.daemon import Daemon
-    from edge.progress import Progress, stream_is_terminal
-    from hil.tram import SimulatedTram, load_simulated_run, simulated_config
-    from sim.run import write_truth_csv
+    from hil.tram import load_simulated_run
     from sim.scenario import ScenarioError, load_scenario
 
     if not (speedup > 0 and math.isfinite(speedup)):
         print(f"roughlog run: --speedup must be > 0, got {speedup}", file=sys.stderr)
         return 2
+    from sim.day import is_day_file
+
+    if is_day_file(scenario_name):
+        return run_simulated_day(scenario_name, data_dir, speedup, config_path, out)
     try:
         scenario = load_scenario(scenario_name)
     except (ScenarioError, OSError) as exc:
@@ -120,6 +120,45 @@ def run_simulated(scenario_name: str, data_dir: Path, speedup: float = DEFAULT_S
     data_dir.mkdir(parents=True, exist_ok=True)
     # ROUGHLOG_SIM_CACHE: where simulated runs are kept (tests share one); default DATA_DIR/.simcache
     run = load_simulated_run(scenario, Path(os.environ.get("ROUGHLOG_SIM_CACHE") or data_dir / ".simcache"))
+    return _play(scenario, run, data_dir, speedup, loop, config_path, out)
+
+
+def run_simulated_day(name: str, data_dir: Path, speedup: float, config_path: str | None, out=sys.stdout,
+                      passes: int | None = None) -> int:
+    """A service day (docs/scenario.md): its passes played one after the other, each its own run.
+
+    Each pass is simulated when it is reached (sim.day.DaySimulator.pass_run) and played
+    through the daemon as a run of its own (its own run id, raw file and truth CSV
+    DATA_DIR/truth/<day>-passNN.csv); the exit status is the worst of the passes'.
+    """
+    from sim.day import DaySimulator, load_day
+    from sim.scenario import ScenarioError
+
+    try:
+        day = load_day(name)
+    except (ScenarioError, OSError) as exc:
+        print(f"roughlog run: scenario {name!r}: {exc}", file=sys.stderr)
+        return 2
+    if passes is not None:
+        day = day.with_passes(passes)
+    data_dir.mkdir(parents=True, exist_ok=True)
+    sim = DaySimulator(day)
+    print(f"roughlog: service day {day.run.name!r}: {len(sim.plans)} passes played in sequence", file=out, flush=True)
+    worst = 0
+    for plan in sim.plans:
+        run = sim.pass_run(plan)
+        worst = max(worst, _play(run.scenario, run, data_dir, speedup, False, config_path, out))
+    return worst
+
+
+def _play(scenario, run, data_dir: Path, speedup: float, loop: bool, config_path: str | None, out) -> int:
+    """Play one simulated run through the daemon (see run_simulated)."""
+    from edge.service.config import ConfigError
+    from edge.service.daemon import Daemon
+    from edge.progress import Progress, stream_is_terminal
+    from hil.tram import SimulatedTram, simulated_config
+    from sim.run import write_truth_csv
+
     truth = data_dir / "truth" / f"{scenario.run.name}.csv"
     truth.parent.mkdir(exist_ok=True)
     write_truth_csv(truth, run.truth_distance_m, run.truth_roughness_m)
