@@ -69,31 +69,23 @@ def _f(x, nd=3):
 
 
 def run(args: argparse.Namespace) -> int:
-    from drivers.can_source import BusConfig, CanSource
+    from drivers.adc_source import open_adc_source
+    from drivers.can_source import BusConfig
     from edge.core.timeline import ClockFit, min_sample_rate_hz
 
     min_rate = min_sample_rate_hz() if args.min_rate is None else args.min_rate
     if args.interval <= 0:
         print("roughlog adc: --interval must be > 0", file=sys.stderr)
         return 2
-    source = None
-    serial_reader = None
-    if args.serial:
-        from drivers.serial_adc import SerialAdcReader
-        serial_reader = SerialAdcReader(args.serial, args.baud, adc_id=args.adc_id)
-        decoder = serial_reader.decoder
-        describe = f"serial {args.serial} @ {args.baud}"
-    else:
-        from drivers.can_adc import AdcDecoder
-        try:
-            cfg = BusConfig.parse(args.bus)
-            decoder = AdcDecoder(args.adc_id)
-        except ValueError as exc:
-            print(f"roughlog adc: {exc}", file=sys.stderr)
-            return 2
-        source = CanSource(cfg)
-        describe = cfg.describe()
-    counters = decoder.counters
+    try:
+        if args.serial:
+            source = open_adc_source("serial", port=args.serial, baud=args.baud, adc_id=args.adc_id)
+        else:
+            source = open_adc_source("can", BusConfig.parse(args.bus), adc_id=args.adc_id)
+    except ValueError as exc:
+        print(f"roughlog adc: {exc}", file=sys.stderr)
+        return 2
+    describe = source.description
     clock: ClockFit | None = None
     totals = _Totals()
     win = _Totals()
@@ -101,7 +93,7 @@ def run(args: argparse.Namespace) -> int:
     t_end = None if args.duration is None else t0 + args.duration
     next_report = t0 + args.interval
     last_effective = math.nan
-    (source or serial_reader).start()
+    source.start()
     out = sys.stdout
     if not args.json:
         out.write(f"listening on {describe} for ADC {args.adc_id} (minimum rate {min_rate:.1f} Hz)\n")
@@ -113,13 +105,7 @@ def run(args: argparse.Namespace) -> int:
             now = time.monotonic()
             if t_end is not None and now >= t_end:
                 break
-            if source is not None:
-                msgs, ts = source.get_batch(timeout_s=0.05)
-                blocks = decoder.decode_messages(msgs, ts) if msgs else decoder.poll(now)
-            else:
-                time.sleep(0.05)
-                blocks = serial_reader.get_blocks()
-            for b in blocks:
+            for b in source.read(0.05):
                 if first_rx is None:
                     first_rx = b.receive_monotonic_s
                 else:
@@ -133,36 +119,35 @@ def run(args: argparse.Namespace) -> int:
             if now >= next_report:
                 dt = now - win_t0
                 last_effective = win.n_valid / dt if dt > 0 else math.nan
-                _report(out, args, decoder, counters, source or serial_reader.reader, clock, totals,
-                        last_effective, min_rate, now - t0)
+                _report(out, args, source, clock, totals, last_effective, min_rate, now - t0)
                 win = _Totals()
                 win_t0 = now
                 next_report = now + args.interval
     except KeyboardInterrupt:
         pass
     finally:
-        (source or serial_reader).stop()
+        for b in source.close():
+            totals.add(b, args.clip_margin)
     # the final figure: valid samples per second over the whole run (from the
     # first block's arrival to the last's), not the last, possibly short, window
     now = time.monotonic()
     if first_rx is not None and last_rx > first_rx:
         last_effective = valid_after_first / (last_rx - first_rx)
-    _report(out, args, decoder, counters, source or serial_reader.reader, clock, totals,
-            last_effective, min_rate, now - t0, final=True)
+    _report(out, args, source, clock, totals, last_effective, min_rate, now - t0, final=True)
     if totals.n_valid == 0:
         return 1
     return 0 if (math.isfinite(last_effective) and last_effective >= min_rate) or \
         (clock is not None and clock.rate_hz >= min_rate and not math.isfinite(last_effective)) else 1
 
 
-def _report(out, args, decoder, counters, src, clock, totals, effective_hz, min_rate, elapsed_s,
+def _report(out, args, source, clock, totals, effective_hz, min_rate, elapsed_s,
             final: bool = False) -> None:
     import numpy as np
-    cfg = decoder.last_config_frame
+    cfg = source.last_config_frame
     rate = clock.rate_hz if clock is not None and clock.ready else math.nan
     nom = clock.nominal_rate_hz if clock is not None else math.nan
     rms = (np.sqrt(totals.sumsq / totals.n_valid).tolist() if totals.n_valid else [])
-    c = counters.as_dict()
+    c = source.totals().as_dict()
     rep = {
         "elapsed_s": _f(elapsed_s, 1), "final": final,
         "config_frame": None if cfg is None else {
@@ -175,14 +160,9 @@ def _report(out, args, decoder, counters, src, clock, totals, effective_hz, min_
         "clipped": [] if totals.clipped is None else totals.clipped.tolist(),
         "rms_mps2": [round(x, 4) for x in rms],
         "counters": {k: v for k, v in c.items() if v},
-        "bus_open": bool(getattr(src, "is_open", False)),
-        "last_error": getattr(src, "last_error", None),
+        "bus_open": source.is_open,
+        "last_error": source.last_error,
     }
-    if hasattr(src, "counters"):
-        sc = src.counters.as_dict()
-        for k in ("bus_errors", "bus_off", "reopens", "buffer_overflow"):
-            if sc.get(k):
-                rep["counters"][k] = rep["counters"].get(k, 0) + sc[k]
     if args.json:
         out.write(json.dumps(rep) + "\n")
         out.flush()

@@ -3,8 +3,8 @@
 Threads (each loop body guarded: nothing a sensor, a file or the network sends can
 end a thread; errors are counted, logged and shown in the status):
 
-- ``adc``: the ADC driver's reader (`drivers.can_source.CanSource` + decoder
-  `drivers.can_adc.AdcDecoder`, or `drivers.serial_adc.SerialAdcReader`) into the
+- ``adc``: the ADC source (`drivers.adc_source.AdcSource`, opened by kind through
+  its registry: CAN on any python-can bus, or the serial line) into the
   bounded ADC queue. When the queue is full the newest block is dropped; its
   counter range is remembered, the sections it falls in are flagged
   ``queue-overflow`` and the count is in the status and the log.
@@ -134,9 +134,12 @@ def default_run_id(vehicle_id: str | None) -> str:
 
 
 class AdcInput:
-    """The ADC driver behind one interface: `read(timeout) -> [SampleBlock]`, `state()`, `close()`."""
+    """The configured ADC: a `drivers.adc_source.AdcSource` opened by kind through the
+    registry (``[sources.adc] kind``), on the daemon's time base; `read(timeout) ->
+    [SampleBlock]`, `close()`, counters (`totals()`), `last_error`."""
 
     def __init__(self, config: DaemonConfig, timescale: TimeScale, bus: Any = None) -> None:
+        from drivers.adc_source import AdcSource, open_adc_source
         from drivers.types import AdcConfig as WireAdcConfig
 
         a = config.adc
@@ -150,68 +153,49 @@ class AdcInput:
         expected = WireAdcConfig(adc_id=a.adc_id, sample_rate_hz=a.sample_rate_hz, n_channels=n_channels,
                                  scale_mps2_per_count=scale or 1.0)
         self.expected = expected
-        decoder_config = expected if scale else None
-        self.description: str
-        if a.kind == "can":
-            from drivers.can_adc import AdcDecoder
-            from drivers.can_source import BusConfig, CanSource
-
-            options = dict(a.can.options)
-            options.setdefault("fd", a.can.fd)
-            if a.can.bitrate is not None:
-                options.setdefault("bitrate", a.can.bitrate)
-            bus_config = BusConfig(a.can.interface, a.can.channel, options)
-            self.description = bus_config.describe()
-            self.source = CanSource(bus_config, capacity_frames=65536, bus=bus)
-            self.decoder = AdcDecoder(a.adc_id, decoder_config)
-            self.counters = self.decoder.counters
-            self.source.start()
-        else:
-            from drivers.serial_adc import SerialAdcReader
-
-            self.description = f"serial:{a.serial.port}@{a.serial.baud}"
-            self.source = SerialAdcReader(a.serial.port, a.serial.baud, a.adc_id, decoder_config)
-            self.decoder = self.source.decoder
-            self.counters = self.source.counters
-            self.source.start()
+        self.source: AdcSource = open_adc_source(a.kind, adc_id=a.adc_id, config=expected if scale else None,
+                                                 time_map=timescale.array, **_adc_transport(a, bus))
+        self.description = self.source.description
+        self.counters = self.source.counters
+        self.source.start()
 
     @property
     def is_open(self) -> bool:
-        if self.kind == "can":
-            return bool(self.source.is_open)
-        return bool(self.source.reader.is_open)
+        return self.source.is_open
 
     @property
     def last_error(self) -> str | None:
-        return self.source.last_error if self.kind == "can" else self.source.reader.last_error
+        return self.source.last_error
+
+    def totals(self) -> Any:
+        """The decoder's and the transport's counters together (`DriverCounters`)."""
+        return self.source.totals()
 
     @property
     def source_overflow(self) -> int:
-        return int(self.source.counters.buffer_overflow) if self.kind == "can" else int(
-            self.counters.buffer_overflow)
+        return int(self.source.totals().buffer_overflow)
 
     @property
     def adc_config(self):
-        return getattr(self.decoder, "config", None) or self.expected
+        return self.source.config or self.expected
 
     def read(self, timeout_s: float) -> list:
-        if self.kind == "can":
-            msgs, rx = self.source.get_batch(8192, timeout_s)
-            blocks = self.decoder.decode_messages(msgs, self.timescale.array(rx)) if msgs else []
-            blocks += self.decoder.poll(self.timescale.now())
-            return blocks
-        blocks = self.source.get_blocks()
-        if not blocks:
-            time.sleep(timeout_s)
-        return blocks
+        return self.source.read(timeout_s)
 
     def close(self) -> list:
         """Stop the driver; return the blocks its decoder still held."""
-        self.source.stop()
-        try:
-            return list(self.decoder.flush())
-        except Exception:  # noqa: BLE001 - a decoder failing at the end must not block the stop
-            return []
+        return self.source.close()
+
+
+def _adc_transport(adc: Any, bus: Any) -> dict:
+    """The registry's transport options for the ``[sources.adc]`` table (docs/config.md)."""
+    if adc.kind == "serial":
+        return {"port": adc.serial.port, "baud": adc.serial.baud}
+    options = dict(adc.can.options)
+    options.setdefault("fd", adc.can.fd)
+    if adc.can.bitrate is not None:
+        options.setdefault("bitrate", adc.can.bitrate)
+    return {"interface": adc.can.interface, "channel": adc.can.channel, "bus_options": options, "bus": bus}
 
 
 class GpsInput:
@@ -801,7 +785,7 @@ class Daemon:
         rate = self.measured_rate_hz()
         sources = []
         if self.adc is not None:
-            c = self.adc.counters
+            c = self.adc.totals()
             acfg = self.adc.adc_config
             sources.append({
                 "name": "adc", "kind": cfg.adc.kind, "device": self.adc.description,
