@@ -36,12 +36,14 @@ from edge.core.bands import (EXTENSIONS, BandGrid, band_edges, exact_centres_cpm
 from scipy import fft as sfft
 
 from edge.core.inverse import StreamingPrewhitener, cell_means, design_prewhitening, identity_prewhitening
-from edge.core.receptance import transfer
 from edge.core.params import ParameterError, VehicleTrack
+from edge.core.receptance import transfer
 from edge.core.segmenter import DISCARD_REASONS, segment_kinematics
 from edge.core.spectra import SegmentSpectra
+from edge.core.wheel import harmonic_basis, harmonic_mean_squares, sync_harmonic_sums
 
 SCHEMA_VERSION = 1
+CALIBRATION_SCHEMA_VERSION = 2  # records carrying the `calibration` payload (docs/calibration.md)
 MODES = ("paper", "inverse")
 _EPS_M = 1e-9          # positions within 1 nm of a segment boundary count as on it
 _CHUNK = 8192          # most input samples processed at a time (bounds the buffer)
@@ -98,6 +100,14 @@ class DerivationConfig:
             position jump (a GPS correction): the segments around it are gps-gap.
         iso3095_extension: "slope" or "flat", the ISO 3095 limit from 40 cm to 1 m.
         include_psd: put the section's roughness PSD into the record.
+        calibration_data: put what the depot needs to re-compensate with another track
+            into the record (`calibration`: the receptance's parameters, the kept
+            segments' speeds, the PSD on the fine grid; schema_version 2,
+            docs/calibration.md).
+        wheel_circumference_m: inverse mode with calibration_data: the wheel-synchronous
+            average of the compensated roughness over each section, modulo this
+            circumference, its harmonics' mean squares in the payload (`wheel`;
+            edge.core.wheel, docs/calibration.md). None: not computed.
         vehicle_track: the vehicle-track parameters of H.
         sample_rate_hz: if given, checked against the sampling-rate rule.
     """
@@ -128,6 +138,8 @@ class DerivationConfig:
     position_jump_m: float = 0.1
     iso3095_extension: str = "slope"
     include_psd: bool = False
+    calibration_data: bool = False
+    wheel_circumference_m: float | None = None
     vehicle_track: VehicleTrack = field(default_factory=VehicleTrack)
     sample_rate_hz: float | None = None
 
@@ -161,6 +173,14 @@ class DerivationConfig:
         num("inverse_v_min_mps", 0)
         num("snr_min_db")
         num("inverse_min_response", 0, hi=1)
+        for name in ("include_psd", "calibration_data", "prewhiten"):
+            if not isinstance(getattr(self, name), bool):
+                raise ParameterError(f"derivation parameter {name} must be true or false, got {getattr(self, name)!r}")
+        if self.wheel_circumference_m is not None:
+            num("wheel_circumference_m", 0)
+            if self.mode != "inverse" or not self.calibration_data:
+                raise ParameterError("derivation parameter wheel_circumference_m needs mode = \"inverse\" "
+                                     "and calibration_data = true")
         if self.noise_from_standstill not in (None, True, False):
             raise ParameterError(f"derivation parameter noise_from_standstill must be true, false or unset, "
                                  f"got {self.noise_from_standstill!r}")
@@ -272,6 +292,10 @@ class Section:
         quality: flag strings.
         snr_db: per band, 10 lg(band power / expected noise power), when a noise model
             is configured (else None).
+        kept_speeds_mps: the average speed of each kept segment [m/s].
+        vehicle_track: the parameters of the H the PSD was compensated with, when the
+            record is to carry the calibration payload (else None).
+        line_spacing_cpm: 1 / l_s, the spacing of kappa_cpm [cycle/m].
     """
 
     index: int
@@ -298,6 +322,10 @@ class Section:
     quality: tuple
     include_psd: bool = False
     snr_db: np.ndarray | None = None
+    kept_speeds_mps: tuple = ()
+    vehicle_track: VehicleTrack | None = None
+    line_spacing_cpm: float = 0.25
+    wheel: dict | None = None
 
     @property
     def exceedance_db(self) -> np.ndarray:
@@ -351,11 +379,39 @@ class Section:
         if self.snr_db is not None:
             rec["snr_db"] = _nan_to_none(self.snr_db)
         rec.update(meta)
+        if self.vehicle_track is not None:
+            rec["schema_version"] = CALIBRATION_SCHEMA_VERSION
+            rec["calibration"] = self.calibration_payload()
         if self.include_psd:
             sel = np.isfinite(self.roughness_psd)
             rec["psd"] = {"kappa_cpm": [float(k) for k in self.kappa_cpm[sel]],
                           "roughness_m2_per_cpm": [float(r) for r in self.roughness_psd[sel]]}
         return rec
+
+
+    def calibration_payload(self) -> dict:
+        """What the depot needs to re-compensate this section with another track.
+
+        {"track": the VehicleTrack fields of the H used, "segment_speeds_mps": the kept
+        segments' average speeds, "line0": index j0 of the first line given,
+        "dkappa_cpm": 1 / l_s, "roughness_m2_per_cpm": the section's roughness PSD on
+        kappa_j = j dkappa, j = j0, j0 + 1, ... (null where not valid)}; the lines from the
+        first to the last valid one (docs/calibration.md, "What the vehicle keeps").
+        """
+        r = np.asarray(self.roughness_psd, dtype=float)
+        ok = np.flatnonzero(np.isfinite(r))
+        j0, j1 = (int(ok[0]), int(ok[-1]) + 1) if ok.size else (0, 0)
+        vt = self.vehicle_track or VehicleTrack()
+        out = {
+            "track": {f.name: float(getattr(vt, f.name)) for f in fields(vt)},
+            "segment_speeds_mps": [round(float(v), 4) for v in self.kept_speeds_mps],
+            "line0": j0,
+            "dkappa_cpm": float(self.line_spacing_cpm),
+            "roughness_m2_per_cpm": [None if not math.isfinite(x) else float(f"{x:.5g}") for x in r[j0:j1]],
+        }
+        if self.wheel is not None:
+            out["wheel"] = self.wheel
+        return out
 
 
 class _SectionAccumulator:
@@ -374,6 +430,11 @@ class _SectionAccumulator:
         self.noise_measured = False
         self.speeds: list[float] = []      # v1, v2 of segments with kinematics (<= 2K values)
         self.v_avgs: list[float] = []
+        self.kept_v: list[float] = []      # v_avg of the kept segments (<= K values)
+        self.sync_sum: np.ndarray | None = None   # wheel harmonics' tapered sums (C, harmonics), complex
+        self.sync_u1 = 0.0                         # sum of the taper weights
+        self.sync_resp: np.ndarray | None = None  # sum over the segments of the cells' response per line
+        self.sync_u2 = 0.0                         # sum of the squared taper weights
         self.t0 = math.inf
         self.t1 = -math.inf
         self.u0 = math.inf
@@ -457,10 +518,18 @@ class SectionDeriver:
             jj = np.arange(self._nw // 2 + 1)
             self._nw_smooth = (np.clip(np.minimum(np.floor(jj / 1.06), jj - 1), 1, None).astype(np.intp),
                                np.clip(np.maximum(np.ceil(jj * 1.06), jj + 1), None, self._nw // 2).astype(np.intp))
+        self._wheel_bins = 0
         if self._inverse:
             nc = cfg.inverse_cells_per_segment
             self._nc = nc
             self._dx = l / nc
+            if cfg.wheel_circumference_m is not None:
+                k_hi = 1.0 / (cfg.band_lambda_min_m * 10 ** -0.05)
+                self._wheel_harmonics = int(math.floor(cfg.wheel_circumference_m * k_hi))
+                self._wheel_step_cells = int(round(self._step / self._dx))
+                self._wheel_basis = harmonic_basis(self._wheel_step_cells, self._dx, cfg.wheel_circumference_m,
+                                                   self._wheel_harmonics)
+                self._wheel_bins = self._wheel_harmonics
             from scipy import signal as _signal
             self._cell_window = _signal.get_window("hann", nc)
             s2 = float(np.sum(self._cell_window ** 2))
@@ -920,13 +989,27 @@ class SectionDeriver:
         noise = self._paper_noise(nseg, valid) if self._noise_available() else None
         return self._accumulate(g, p, r, valid, noise, ms, kin)
 
-    def _accumulate(self, g: int, p, r, valid, noise, ms, kin) -> list[Section]:
+    def _accumulate(self, g: int, p, r, valid, noise, ms, kin, sync=None) -> list[Section]:
         """Add one kept segment's periodograms to its sections; emit those it completes."""
         out: list[Section] = []
         for i in self._sections_of(g):
             acc = self._acc_for(i)
             acc.used += 1
+            if kin is not None and math.isfinite(kin[1]):
+                acc.kept_v.append(float(kin[1]))
             acc.sum_r += r
+            if sync is not None:
+                resp_j = sync[3] if len(sync) > 3 else np.ones(self._n_lines)
+                if acc.sync_sum is None:
+                    acc.sync_sum = sync[0].copy()
+                    acc.sync_u1 = float(sync[1])
+                    acc.sync_resp = np.array(resp_j, dtype=float)
+                    acc.sync_u2 = float(sync[2])
+                else:
+                    acc.sync_sum += sync[0]
+                    acc.sync_u1 += float(sync[1])
+                    acc.sync_resp += resp_j
+                    acc.sync_u2 += float(sync[2])
             acc.sum_p += p
             acc.valid &= valid
             acc.sum_ms += ms
@@ -945,10 +1028,11 @@ class SectionDeriver:
         if not self._pending:
             return []
         pending, self._pending = self._pending, []
-        p, r, valid, noise = self._inverse_batch(pending)
+        p, r, valid, noise, sync = self._inverse_batch(pending)
         out: list[Section] = []
         for j, (g, _i0, _i1, kin, ms) in enumerate(pending):
-            out.extend(self._accumulate(g, p[j], r[j], valid[j], None if noise is None else noise[j], ms, kin))
+            out.extend(self._accumulate(g, p[j], r[j], valid[j], None if noise is None else noise[j], ms, kin,
+                                        None if sync is None else sync[j]))
         return out
 
     def _noise_available(self) -> bool:
@@ -1099,6 +1183,13 @@ class SectionDeriver:
         for j in range(n_b):  # B <= _BATCH copies (a strided view costs more to set up)
             x[j] = cells[:, j * cps: j * cps + nc]
         x -= np.add.reduce(x, axis=2, keepdims=True) / nc  # the mean, as ndarray.mean
+        sync = None
+        if self._wheel_bins:
+            # the first step of each segment: the kept segments' cells without overlap
+            n_step = self._wheel_step_cells
+            sync = [sync_harmonic_sums(x[j, :, :n_step], pending[j][0] * self._step, dx,
+                                       self.config.wheel_circumference_m, self._wheel_basis,
+                                       taper_m=self.config.section_hop_m) for j in range(n_b)]
         x *= self._cell_window
         cl = self._cell_lines
         spec = sfft.rfft(x, axis=-1)[..., :cl]
@@ -1138,6 +1229,10 @@ class SectionDeriver:
             resp = np.add.reduce(gs, axis=1) / gs.shape[1]  # as np.mean over the stretches
             resp *= self._sinc2_cell[ks]
             resp[~ok] = 1.0
+            if sync is not None:
+                resp_full = np.ones((n_b, self._n_lines))
+                resp_full[:, ks] = resp
+                sync = [(a, u1, u2, resp_full[j]) for j, (a, u1, u2) in enumerate(sync)]
             rk = r[:, :, ks]
             np.divide(p[:, :, ks], resp[:, None, :], out=rk, where=ok[:, None, :])
             if noise is not None:
@@ -1145,7 +1240,7 @@ class SectionDeriver:
                 nk = np.add.reduce(vp[None, :, :, None] * na * gn[None], axis=2) / gs.shape[1]
                 nk *= (self._sinc2_cell[ks] / resp)[None]
                 np.copyto(noise[:, :, ks], nk.transpose(1, 0, 2), where=ok[:, None, :])
-        return p, r, valid, noise
+        return p, r, valid, noise, sync
 
     @staticmethod
     def _note_kin(acc: _SectionAccumulator, kin) -> None:
@@ -1223,6 +1318,16 @@ class SectionDeriver:
         vmax = float(max(sp)) if sp else None
         vmean = float(np.mean(acc.v_avgs)) if acc.v_avgs else None
         start = acc.index * cfg.section_hop_m
+        wheel = None
+        if acc.sync_sum is not None:
+            hm = harmonic_mean_squares(acc.sync_sum, acc.sync_u1)
+            # the cells carry the response |G H|^2 sinc^4 sinc^2 (as the segment spectra)
+            resp = (acc.sync_resp if acc.sync_resp is not None else np.ones(self._n_lines)) / acc.used
+            k_h = np.arange(1, self._wheel_harmonics + 1) / cfg.wheel_circumference_m
+            hm = hm / np.interp(k_h, np.arange(self._n_lines) / self._l, resp)[None, :]
+            wheel = [{"circumference_m": float(cfg.wheel_circumference_m),
+                      "effective_length_m": float(acc.sync_u1 ** 2 / max(acc.sync_u2, 1e-300) * self._dx),
+                      "harmonic_ms_m2": [float(f"{v:.4g}") for v in hm[ch]]} for ch in range(c)]
         out = []
         for ch in range(c):
             out.append(Section(
@@ -1238,7 +1343,11 @@ class SectionDeriver:
                 utc_start_s=acc.u0 if math.isfinite(acc.u0) else None,
                 utc_end_s=acc.u1 if math.isfinite(acc.u1) else None,
                 quality=tuple(quality), include_psd=cfg.include_psd,
-                snr_db=None if snr is None else snr[ch]))
+                snr_db=None if snr is None else snr[ch],
+                kept_speeds_mps=tuple(acc.kept_v),
+                vehicle_track=cfg.vehicle_track if cfg.calibration_data else None,
+                wheel=None if wheel is None else wheel[ch],
+                line_spacing_cpm=1.0 / self._l))
         return out
 
 
