@@ -54,6 +54,8 @@ MAX_ERRORS_KEPT = 20
 STATUS_EVERY_S = 10.0
 RAW_STATUS_EVERY_S = 30.0
 QUOTA_EVERY_S = 2.0
+#: longest pause of raw recording after repeated write errors while the quota sees room (s)
+RAW_BACKOFF_MAX_S = 8.0
 READY_WAIT_S = 10.0
 #: how often the storage loop gives malloc's free pages back to the system (see edge.memory)
 TRIM_EVERY_S = 5.0
@@ -300,6 +302,10 @@ class Daemon:
         self.records_duplicate = 0
         self.records_pending: collections.deque = collections.deque(maxlen=100000)
         self.records_lost = 0
+        self.summary_write_errors = 0
+        self.raw_write_errors = 0
+        self._raw_hold_until = 0.0  # monotonic s: raw recording paused after a write error until then
+        self._raw_backoff_s = 0.0
         self._raw_key: tuple | None = None
         self._raw_early: collections.deque = collections.deque(maxlen=4096)
         self._scale_override = next((c.scale_mps2_per_count for c in config.channels
@@ -639,9 +645,13 @@ class Daemon:
                 if now >= next_quota:
                     self.quota.enforce(open_raw=self.raw.path, margin_bytes=self.config.storage.chunk_size_bytes)
                     next_quota = now + QUOTA_EVERY_S
-                if self.raw.path is not None and not self.quota.state.raw_recording:
-                    self.raw.rotate()  # close the file cleanly while recording is paused
-                self.raw.sync()
+                try:
+                    if self.raw.path is not None and not self._raw_recording():
+                        self.raw.rotate()  # close the file cleanly while recording is paused
+                    self.raw.sync()
+                except OSError as exc:
+                    self._raw_write_failed(exc)
+                self._storage_repair(now)
                 if now - summary_opened >= self.config.storage.rotate_interval_s:
                     self.summaries.rotate()
                     summary_opened = now
@@ -664,17 +674,57 @@ class Daemon:
             except Exception as exc:  # noqa: BLE001
                 self.error(f"storage: closing the {what}: {exc}")
         if self.records_pending:
-            self.error(f"storage: {len(self.records_pending)} summary records could not be written at stop")
+            self._retry_pending()
+        if self.records_pending:
+            self.records_lost += len(self.records_pending)  # the status and the log say it as it is
+            self.error(f"storage: {len(self.records_pending)} summary records could not be written at stop: LOST")
         self._storage_done.set()
+
+    def _storage_repair(self, now: float) -> None:
+        """After a write error: resume raw recording once the quota sees space and the back-off
+        has passed, rewrite the raw files given up into valid MCAP, close set-aside summaries."""
+        if self._raw_hold_until and now >= self._raw_hold_until and self.quota.state.raw_recording:
+            self._raw_hold_until = 0.0
+            LOG.warning("storage: raw recording resumes after the write error")
+        if self.raw.broken and self.quota.state.raw_recording and not self._raw_hold_until:
+            for r in self.raw.salvage():
+                (LOG.info if r.result != "failed" else LOG.warning)("storage: %s", r.describe())
+        if self.summaries.damaged:
+            self.summaries.repair()
+
+    def _raw_recording(self) -> bool:
+        return self.quota.state.raw_recording and not self._raw_hold_until
+
+    def _raw_write_failed(self, exc: OSError) -> None:
+        """A raw write failed (ENOSPC, EIO): give the file up (kept for salvage), pause raw recording."""
+        self.raw_write_errors += 1
+        self.raw.abandon()
+        now = time.monotonic()
+        self._raw_backoff_s = min(RAW_BACKOFF_MAX_S, max(QUOTA_EVERY_S, self._raw_backoff_s * 2))
+        self._raw_hold_until = now + self._raw_backoff_s
+        self.quota.state.raw_recording = False  # until the quota sees space again (enforce)
+        self.quota.state.full_events += 1
+        self.error(f"storage: raw write failed ({exc.strerror or exc}): raw recording paused for at least "
+                   f"{self._raw_backoff_s:g} s, the file is kept and rewritten when space is back; "
+                   f"derivation and summaries go on")
 
     def _store(self, item: tuple) -> None:
         kind = item[0]
         if kind == "record":
             self._append_record(item[1])
             return
-        if not self.quota.state.raw_recording:
+        if not self._raw_recording():
             self.raw_skipped_full += 1
             return
+        try:
+            self._store_raw(kind, item)
+        except OSError as exc:
+            self.raw_skipped_full += 1
+            self._raw_write_failed(exc)
+        else:
+            self._raw_backoff_s = 0.0
+
+    def _store_raw(self, kind: str, item: tuple) -> None:
         if kind == "block":
             b = item[1]
             key = (float(b.sample_rate_hz), int(b.n_channels), float(b.scale_mps2_per_count))
@@ -707,31 +757,61 @@ class Daemon:
             w.write_status(item[1], time.time_ns())
 
     def _append_record(self, rec: dict) -> None:
+        if self.records_pending:
+            # keep the order: behind those already waiting (retried by the storage loop)
+            self._keep_pending(rec, None)
+            return
         try:
-            if self.summaries.append(rec):
-                self.records_written += 1
-            else:
-                self.records_duplicate += 1
-            if self.raw is not None and self.quota.state.raw_recording and self._raw_key is not None:
-                self.raw.writer().write_summary(rec, time.time_ns())
+            stored = self.summaries.append(rec)
         except OSError as exc:
-            # disk full or failing: keep the record (bounded) and retry, never drop it silently
-            if len(self.records_pending) == self.records_pending.maxlen:
-                self.records_lost += 1
-                self.error(f"storage: {self.records_lost} summary record(s) LOST: {self.records_pending.maxlen} "
-                           f"already waiting for a writable disk")
-            self.records_pending.append(rec)
-            self.error(f"storage: summary record kept in memory ({len(self.records_pending)} waiting): {exc}")
+            # disk full or failing: `append` left no partial line; keep the record (bounded), retry
+            self._keep_pending(rec, exc)
+            return
+        if stored:
+            self.records_written += 1
+        else:
+            self.records_duplicate += 1
+        self._mirror_record(rec)
+
+    def _mirror_record(self, rec: dict) -> None:
+        # the raw file's copy of the record (convenience; the summaries file is the record of truth)
+        if self.raw is not None and self._raw_recording() and self._raw_key is not None:
+            try:
+                self.raw.writer().write_summary(rec, time.time_ns())
+            except OSError as exc:
+                self._raw_write_failed(exc)
+
+    def _keep_pending(self, rec: dict, exc: OSError | None) -> None:
+        if exc is not None:
+            self.summary_write_errors += 1
+        if len(self.records_pending) == self.records_pending.maxlen:
+            self.records_lost += 1  # the deque drops its oldest to take this one
+            self.error(f"storage: {self.records_lost} summary record(s) LOST: {self.records_pending.maxlen} "
+                       f"already waiting for a writable disk")
+        self.records_pending.append(rec)
+        if exc is not None and (len(self.records_pending) == 1 or self.summary_write_errors % 100 == 0):
+            self.error(f"storage: summary record kept in memory ({len(self.records_pending)} waiting, "
+                       f"{self.summary_write_errors} write errors): {exc.strerror or exc}")
 
     def _retry_pending(self) -> None:
         while self.records_pending:
             rec = self.records_pending[0]
             try:
-                if self.summaries.append(rec):
-                    self.records_written += 1
-            except OSError:
+                stored = self.summaries.append(rec)
+            except OSError as exc:
+                self.summary_write_errors += 1
+                if self.summary_write_errors % 100 == 0:
+                    self.error(f"storage: {len(self.records_pending)} summary records waiting, "
+                               f"{self.summary_write_errors} write errors: {exc.strerror or exc}")
                 return
             self.records_pending.popleft()
+            if stored:
+                self.records_written += 1
+            else:
+                self.records_duplicate += 1
+            self._mirror_record(rec)
+        LOG.warning("storage: the summary records kept in memory are written (%d write errors so far)",
+                    self.summary_write_errors)
 
     def _upload_loop(self) -> None:
         while not self.stop_event.is_set():
@@ -839,7 +919,14 @@ class Daemon:
                      "raw_skipped_full": self.raw_skipped_full,
                      "raw_file": self.raw.path.name if self.raw and self.raw.path else None,
                      "summaries_file": self.summaries.path.name if self.summaries and self.summaries.path else None,
-                     "records_pending": len(self.records_pending), "records_lost": self.records_lost})
+                     "records_pending": len(self.records_pending), "records_lost": self.records_lost,
+                     "summary_write_errors": self.summary_write_errors, "raw_write_errors": self.raw_write_errors,
+                     "raw_recording": bool(self.quota is not None and self._raw_recording()),
+                     "raw_files_set_aside": [p.name for p in self.raw.broken] if self.raw else [],
+                     "raw_files_abandoned": self.raw.files_abandoned if self.raw else 0,
+                     "raw_messages_lost": self.raw.messages_lost if self.raw else 0,
+                     "summaries_files_set_aside": [p.name for p in self.summaries.damaged]
+                     if self.summaries else []})
         upload = None
         if self.uploader is not None:
             try:

@@ -526,9 +526,11 @@ class RawWriter:
         self._last_flush = self._clock()
         if fsync:
             try:
-                os.fsync(self._file.fileno())
+                fd = self._file.fileno()
             except (AttributeError, io.UnsupportedOperation, OSError):
-                pass  # a stream without a file descriptor (BytesIO) cannot be fsynced
+                fd = None  # a stream without a file descriptor (BytesIO) cannot be fsynced
+            if fd is not None:
+                os.fsync(fd)  # EIO/ENOSPC here is the caller's to handle (edge.storage), never hidden
             self._last_fsync = self._last_flush
         self._dirty = False
 
@@ -635,11 +637,13 @@ class RawWriter:
         self._w.finish()
         self._closed = True
         if self._fsync_interval_s is not None:
+            self._file.flush()  # ENOSPC/EIO: the file is not complete on disk; the caller must know
             try:
-                self._file.flush()
-                os.fsync(self._file.fileno())
+                fd = self._file.fileno()
             except (AttributeError, io.UnsupportedOperation, OSError):
-                pass
+                fd = None
+            if fd is not None:
+                os.fsync(fd)
         if self._owns:
             self._file.close()
 

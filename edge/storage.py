@@ -259,8 +259,12 @@ class SummaryStore:
         self._next_key = 0
         self._load_recent_keys()
         self._index = _next_index(self.directory, run_id, (SUMMARY_SUFFIX, SUMMARY_SUFFIX + PARTIAL))
-        self._file = None
+        self._fd: int | None = None
         self._path: Path | None = None
+        self._size = 0  # bytes of complete, fsynced lines in the open file
+        self._damaged: list[Path] = []
+        self._unrenamed: list[Path] = []
+        self.damaged_files = 0
         self.written = 0
         self.duplicates = 0
         self.bytes_written = 0
@@ -293,38 +297,130 @@ class SummaryStore:
     def path(self) -> Path | None:
         return self._path
 
+    @property
+    def damaged(self) -> list[Path]:
+        """Files set aside because a failed write could not be undone (repaired when the disk lets us)."""
+        return list(self._damaged)
+
+    def _open(self) -> None:
+        name = f"{self.run_id}-{self._index:05d}{SUMMARY_SUFFIX}{PARTIAL}"
+        path = self.directory / name
+        # unbuffered: a failed write leaves nothing in a Python buffer to be written again later
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_APPEND | os.O_CLOEXEC, 0o644)
+        self._fd, self._path = fd, path
+        self._size = os.fstat(fd).st_size
+        fsync_dir(self.directory)
+
     def append(self, record: dict) -> bool:
-        """Append one record (fsynced before returning); False if its key was already stored."""
+        """Append one record (fsynced before returning); False if its key was already stored.
+
+        All or nothing: an `OSError` (ENOSPC, EIO at open, write or fsync) is raised
+        only after the file is cut back to its last complete line, so the caller may
+        retry the same record later without a duplicate or a torn line. If even the
+        cut fails, the file is set aside (`damaged`: closed by `recover_summaries_file`
+        once the disk allows, never offered while torn) and the next append opens a
+        new file.
+        """
         key = record_key(record)
         if self._known(key):
             self.duplicates += 1
             return False
         line = (json.dumps(record, separators=(",", ":"), allow_nan=False) + "\n").encode()
-        if self._file is None:
-            name = f"{self.run_id}-{self._index:05d}{SUMMARY_SUFFIX}{PARTIAL}"
-            self._path = self.directory / name
-            self._file = open(self._path, "ab")
-            fsync_dir(self.directory)
-        self._file.write(line)
-        self._file.flush()
-        os.fsync(self._file.fileno())
+        if self._fd is None:
+            self._index_in_use()
+            self._open()
+        assert self._fd is not None
+        try:
+            view = memoryview(line)
+            while view:
+                n = os.write(self._fd, view)
+                view = view[n:]
+            os.fsync(self._fd)
+        except OSError:
+            self._undo()
+            raise
+        self._size += len(line)
         self._remember(key)
         self.written += 1
         self.bytes_written += len(line)
+        if self._damaged or self._unrenamed:
+            self.repair()
         return True
 
-    def rotate(self) -> Path | None:
-        """Close the current file (rename to .jsonl) and hand it to `on_closed`; the next append opens a new one."""
-        if self._file is None:
-            return None
-        self._file.close()
-        self._file = None
-        assert self._path is not None
-        final = self._path.with_name(self._path.name[: -len(PARTIAL)])
-        os.replace(self._path, final)
-        fsync_dir(self.directory)
-        self._path = None
+    def _index_in_use(self) -> None:
+        # a file set aside keeps its name; never append to it again
+        while any(p.name.startswith(f"{self.run_id}-{self._index:05d}{SUMMARY_SUFFIX}")
+                  for p in (*self._damaged, *self._unrenamed)):
+            self._index += 1
+
+    def _undo(self) -> None:
+        """Cut the open file back to its last complete line after a failed append."""
+        fd = self._fd
+        assert fd is not None and self._path is not None
+        try:
+            os.ftruncate(fd, self._size)
+            os.fsync(fd)
+            return
+        except OSError:
+            pass
+        self.damaged_files += 1
+        self._damaged.append(self._path)
+        self._fd, self._path = None, None
         self._index += 1
+        try:
+            os.close(fd)
+        except OSError:
+            pass
+
+    def repair(self) -> list[RecoveryReport]:
+        """Close the files set aside by failed writes or renames, if the disk now lets us."""
+        reports = []
+        for path in list(self._damaged):
+            try:
+                report = recover_summaries_file(path, self.directory / "torn")
+            except OSError:
+                continue
+            self._damaged.remove(path)
+            reports.append(report)
+            if report.output and self.on_closed is not None:
+                self.on_closed(Path(report.output))
+        for path in list(self._unrenamed):
+            final = path.with_name(path.name[: -len(PARTIAL)])
+            try:
+                os.replace(path, final)
+                fsync_dir(self.directory)
+            except OSError:
+                continue
+            self._unrenamed.remove(path)
+            if self.on_closed is not None:
+                self.on_closed(final)
+        return reports
+
+    def rotate(self) -> Path | None:
+        """Close the current file (rename to .jsonl) and hand it to `on_closed`; the next append opens a new one.
+
+        Every line in it is complete and fsynced (`append`); a failed rename keeps the
+        ``.partial`` aside and retries at the next `repair` (never appended to again).
+        """
+        if self._damaged or self._unrenamed:
+            self.repair()
+        if self._fd is None:
+            return None
+        fd, path = self._fd, self._path
+        assert path is not None
+        self._fd, self._path = None, None
+        self._index += 1
+        try:
+            os.close(fd)
+        except OSError:
+            pass  # Linux frees the descriptor whatever close says; the data was fsynced line by line
+        final = path.with_name(path.name[: -len(PARTIAL)])
+        try:
+            os.replace(path, final)
+            fsync_dir(self.directory)
+        except OSError:
+            self._unrenamed.append(path)
+            raise
         if self.on_closed is not None:
             self.on_closed(final)
         return final
@@ -364,7 +460,11 @@ class RawStore:
         self._writer: rawlog.RawWriter | None = None
         self._path: Path | None = None
         self._opened_s = 0.0
+        self._broken: list[Path] = []
         self.files_closed = 0
+        self.files_abandoned = 0
+        self._abandoned_messages: dict[Path, int] = {}
+        self.messages_lost = 0  # raw messages written to a file given up and not in its salvaged copy
 
     @property
     def path(self) -> Path | None:
@@ -385,10 +485,19 @@ class RawStore:
             self._path = self.directory / name
             meta = dataclasses.replace(self.metadata, file_index=self._index,
                                        start_utc=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
-            self._writer = rawlog.RawWriter(self._path, meta, chunk_size_bytes=self.config.chunk_size_bytes,
-                                            flush_interval_s=self.config.fsync_interval_s,
-                                            fsync_interval_s=self.config.fsync_interval_s,
-                                            compression=self.config.compression, clock=self._clock)
+            try:
+                self._writer = rawlog.RawWriter(self._path, meta, chunk_size_bytes=self.config.chunk_size_bytes,
+                                                flush_interval_s=self.config.fsync_interval_s,
+                                                fsync_interval_s=self.config.fsync_interval_s,
+                                                compression=self.config.compression, clock=self._clock)
+            except OSError:
+                # ENOSPC/EIO at open or writing the header: nothing measured is in it yet
+                path, self._path = self._path, None
+                try:
+                    path.unlink()
+                except OSError:
+                    pass
+                raise
             fsync_dir(self.directory)
             self._opened_s = self._clock()
         return self._writer
@@ -399,19 +508,31 @@ class RawStore:
             self._writer._maybe_sync()  # noqa: SLF001 - the writer's own interval logic, on an idle stream
 
     def rotate(self) -> Path | None:
+        """Close the open file into a valid MCAP (footer written, renamed to ``.mcap``) and offer it.
+
+        If closing fails (ENOSPC/EIO writing the last chunk or the footer) the file
+        is not renamed: a torn file is never offered as closed. It is set aside
+        (`abandon`) and rewritten by `salvage` when the disk lets us.
+        """
         if self._writer is None:
             return None
         writer, path = self._writer, self._path
-        self._writer = None
-        self._path = None
-        self._index += 1
         assert path is not None
         try:
             writer.close()
-        finally:
-            final = path.with_name(path.name[: -len(PARTIAL)])
+        except (OSError, rawlog.RawFormatError):
+            self.abandon()
+            raise
+        self._writer = None
+        self._path = None
+        self._index += 1
+        final = path.with_name(path.name[: -len(PARTIAL)])
+        try:
             os.replace(path, final)
             fsync_dir(self.directory)
+        except OSError:
+            self._broken.append(path)  # complete but unrenamed: salvage rewrites it
+            raise
         self.files_closed += 1
         if self.on_closed is not None:
             self.on_closed(final)
@@ -419,6 +540,67 @@ class RawStore:
 
     def close(self) -> Path | None:
         return self.rotate()
+
+    @property
+    def broken(self) -> list[Path]:
+        """``.partial`` files given up after a failed write, waiting for `salvage`."""
+        return list(self._broken)
+
+    def abandon(self) -> Path | None:
+        """Give up the open file after a failed write: drop its writer (its buffered chunk is lost
+        with it) and keep the ``.partial`` for `salvage`; the next `writer()` opens a new file.
+
+        The writer's state after a failed write is unknown (the mcap writer may have
+        written part of a record), so it is never written to again.
+        """
+        writer, path = self._writer, self._path
+        if writer is None or path is None:
+            return None
+        self._writer, self._path = None, None
+        self._index += 1
+        self.files_abandoned += 1
+        raw_file = getattr(writer, "_file", None)
+        if raw_file is not None:
+            try:
+                raw_file.close()  # flushes what it can; the descriptor is freed either way
+            except (OSError, ValueError):
+                pass
+        self._broken.append(path)
+        self._abandoned_messages[path] = max(0, writer.messages_written - 1)  # less its metadata message
+        return path
+
+    def salvage(self) -> list[RecoveryReport]:
+        """Rewrite the abandoned files into valid MCAP (`recover_raw_file`) and offer them.
+
+        A file that cannot be rewritten yet (the disk is still full) stays for the next call.
+        """
+        reports = []
+        for path in list(self._broken):
+            final = path.with_name(path.name[: -len(PARTIAL)])
+            if not path.exists():
+                self._broken.remove(path)
+                continue
+            try:
+                report = recover_raw_file(path, self.config.compression, self.config.chunk_size_bytes)
+            except (OSError, rawlog.RawFormatError) as exc:
+                tmp = path.with_name(final.name + RECOVERING)
+                try:
+                    tmp.unlink()
+                except OSError:
+                    pass
+                reports.append(RecoveryReport(str(path), "raw", "failed", detail=str(exc)))
+                continue
+            self._broken.remove(path)
+            reports.append(report)
+            written = self._abandoned_messages.pop(path, None)
+            if written is not None:
+                # the chunk the writer still held when the write failed is gone: say how much
+                self.messages_lost += max(0, written - report.messages)
+            if report.output:
+                self.files_closed += 1
+                if self.on_closed is not None:
+                    self.on_closed(Path(report.output))
+        return reports
 
 
 # ---------------------------------------------------------------------------
