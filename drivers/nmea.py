@@ -240,9 +240,30 @@ def _angle(value: str, hemi: str, max_deg: float) -> float:
 
 
 def _tod(ts) -> float:
-    if ts is None:
-        raise ValueError("no time")
+    if not isinstance(ts, _dt.time):
+        # pynmea2 hands back the raw text when it cannot read the time ("256199")
+        raise BadDate(f"time of day {ts!r}")
     return ts.hour * 3600 + ts.minute * 60 + ts.second + ts.microsecond * 1e-6
+
+
+class BadDate(ValueError):
+    """A date or time field that is no calendar date/time (an RMC's 310299, a ZDA's month 13)."""
+
+
+#: the dates a fix may carry: a GPS receiver cannot be before GPS time began, and a year
+#: beyond this is a receiver's garbage (it also keeps `timedelta` and `timegm` in range)
+_MIN_DATE = _dt.date(1980, 1, 6)
+_MAX_DATE = _dt.date(2200, 1, 1)
+
+
+def _date(value) -> _dt.date:
+    """A date field as pynmea2 gives it, checked: a `datetime.date` in [1980-01-06, 2200-01-01)."""
+    if not isinstance(value, _dt.date) or isinstance(value, _dt.datetime):
+        # pynmea2 returns the raw text of a date it cannot read (Feb 31, month 00)
+        raise BadDate(f"date {value!r} is no calendar date")
+    if not (_MIN_DATE <= value < _MAX_DATE):
+        raise BadDate(f"date {value.isoformat()} outside {_MIN_DATE.isoformat()}..{_MAX_DATE.isoformat()}")
+    return value
 
 
 @dataclass
@@ -326,8 +347,13 @@ class NmeaParser:
         if stype not in ("RMC", "GGA", "VTG", "GNS", "ZDA"):
             st.ignored[stype] += 1
             return []
+        # a field's error rejects this sentence only: `_use` changes no state before
+        # every field of the sentence has been read and checked
         try:
             return self._use(msg, stype, talker, rx_s)
+        except BadDate:
+            st.malformed["bad-date"] += 1
+            return []
         except (ValueError, TypeError, AttributeError, IndexError, OverflowError):
             st.malformed["bad-field"] += 1
             return []
@@ -336,7 +362,10 @@ class NmeaParser:
         st = self.stats
         out: list[Fix] = []
         if stype == "ZDA":
-            d = _dt.date(int(msg.year), int(msg.month), int(msg.day))
+            try:
+                d = _date(_dt.date(int(msg.year), int(msg.month), int(msg.day)))
+            except (TypeError, ValueError, OverflowError) as exc:
+                raise BadDate(f"ZDA date {msg.year!r}-{msg.month!r}-{msg.day!r}: {exc}") from None
             tod = _tod(msg.timestamp)
             st.parsed += 1
             self._date = d
@@ -380,8 +409,8 @@ class NmeaParser:
                 raise ValueError(f"RMC status {status!r}")
             fields["speed"] = _f(msg.spd_over_grnd) * KNOT_MPS
             fields["course"] = _f(msg.true_course)
-            if msg.datestamp is not None:
-                fields["date"] = msg.datestamp
+            if msg.datestamp not in (None, ""):
+                fields["date"] = _date(msg.datestamp)
         elif stype == "GGA":
             q = msg.gps_qual
             if q not in (None, ""):
@@ -438,7 +467,7 @@ class NmeaParser:
             date = e.date
         elif self._date is not None:
             date = self._date
-            if self._last_tod is not None and e.tod < self._last_tod - 43200:
+            if self._last_tod is not None and e.tod < self._last_tod - 43200 and date < _MAX_DATE:
                 date = date + _dt.timedelta(days=1)
         else:
             date = None
@@ -446,7 +475,10 @@ class NmeaParser:
             self._date = date
         self._last_tod = e.tod
         self._emitted_tod = e.tod
-        utc = (calendar.timegm(date.timetuple()) + e.tod) if date is not None else math.nan
+        try:
+            utc = (calendar.timegm(date.timetuple()) + e.tod) if date is not None else math.nan
+        except (AttributeError, OverflowError, ValueError):  # unreachable with _date's checks; never raise here
+            utc = math.nan
         has_pos = not (math.isnan(e.lat) or math.isnan(e.lon))
         valid = bool(e.says_valid and not e.says_invalid and has_pos)
         fix = Fix(receive_monotonic_s=e.rx, utc_s=float(utc), lat_deg=e.lat, lon_deg=e.lon,

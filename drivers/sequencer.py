@@ -208,8 +208,47 @@ class Sequencer:
     def pending_frames(self) -> int:
         return int(self._p_start.size)
 
+    def _trim_overlaps(self) -> None:
+        """Make the pending frames disjoint and at or after `next_counter`.
+
+        Frames whose slots overlap (a repeated half frame, a counter off by a few, a
+        fuzzer) would otherwise put two values in one slot or move the stream
+        backwards. In counter order, a slot already covered (by an earlier-starting
+        frame, or already emitted) keeps its first value; the overlapping head of the
+        later frame is cut off, and a frame left with nothing new is a duplicate
+        (moved from `frames_ok` to `frames_duplicated`, so `consistent` holds).
+        """
+        nxt = self.next_counter
+        st, ln = self._p_start, self._p_len
+        if st.size == 0 or nxt is None:
+            return
+        order = np.argsort(st, kind="stable")
+        ends = (st + ln)[order]
+        covered = np.maximum.accumulate(np.concatenate(([nxt], ends)))[:-1]
+        if not np.any(st[order] < covered):
+            return  # the usual case: disjoint
+        keep = []
+        for j, i in enumerate(order.tolist()):
+            cut = int(covered[j] - st[i])
+            if cut <= 0:
+                keep.append(i)
+            elif cut < ln[i]:
+                st[i] += cut
+                ln[i] -= cut
+                self._p_vals[i] = self._p_vals[i][cut:]
+                keep.append(i)
+            else:
+                self.counters.frames_ok -= 1
+                self.counters.frames_duplicated += 1
+        keep.sort()
+        self._p_start, self._p_len, self._p_t = st[keep], ln[keep], self._p_t[keep]
+        self._p_vals = [self._p_vals[i] for i in keep]
+
     def _emit(self, n_channels: int, meta: dict, now_s: float, force: bool) -> list[SampleBlock]:
         if self._p_start.size == 0 or self.next_counter is None:
+            return []
+        self._trim_overlaps()
+        if self._p_start.size == 0:
             return []
         order = np.argsort(self._p_start, kind="stable")
         st = self._p_start[order]

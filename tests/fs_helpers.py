@@ -11,8 +11,8 @@ import contextlib
 import os
 import subprocess
 import threading
-from pathlib import Path
 from collections.abc import Iterator
+from pathlib import Path
 
 
 @contextlib.contextmanager

@@ -330,3 +330,58 @@ def test_nmea_command_stops_after_count_fixes_file_and_live_pty(capsys):
         os.close(slave)
     lines = capsys.readouterr().out.splitlines()
     assert rc == 0 and len(lines) - 1 == 3, lines
+
+
+def _checksummed(body: str) -> str:
+    cs = 0
+    for ch in body.encode():
+        cs ^= ch
+    return f"${body}*{cs:02X}\r\n"
+
+
+def test_roughlog_nmea_names_an_impossible_date_without_a_traceback(tmp_path):
+    # issue 16: a valid-checksum RMC dated 31 Feb printed a traceback (and poisoned the parser)
+    p = tmp_path / "bad-date.nmea"
+    p.write_text(_checksummed("GPRMC,123519,A,4807.038,N,01131.000,E,022.4,084.4,310299,003.1,W")
+                 + _checksummed("GPRMC,123520,A,4807.038,N,01131.000,E,022.4,084.4,160126,003.1,W")
+                 + _checksummed("GPRMC,123521,A,4807.038,N,01131.000,E,022.4,084.4,160126,003.1,W"))
+    import subprocess
+    import sys
+    r = subprocess.run([sys.executable, "-m", "edge.cli", "nmea", str(p)], capture_output=True, text=True,
+                       timeout=60, check=False)
+    assert "Traceback" not in r.stderr + r.stdout
+    assert "malformed: bad-date 1" in r.stdout
+    assert "2 fixes (2 valid)" in r.stdout and r.returncode == 0
+
+
+_PEAK_OF_NMEA = """
+import sys
+from edge.cli import main
+rc = main(["nmea", sys.argv[1]])
+print([x for x in open("/proc/self/status") if x.startswith("VmHWM")][0].strip(), file=sys.stderr)
+sys.exit(0 if rc == 0 else 3)
+"""
+
+
+def test_roughlog_nmea_file_memory_does_not_grow_with_the_file(tmp_path):
+    # issue 16: the file was read whole and split (~90 bytes of memory per input byte)
+    import subprocess
+    import sys
+
+    rmc = _checksummed("GPRMC,123519,A,4807.038,N,01131.000,E,022.4,084.4,160126,003.1,W")
+    chunk = ("# a capture comment line, skipped\n" + "noise without a sentence start " * 6 + "\n") * 99 + rmc
+
+    def peak_rss_kib(n_chunks: int) -> int:
+        path = tmp_path / f"cap{n_chunks}.nmea"
+        with open(path, "w") as f:
+            for _ in range(n_chunks):
+                f.write(chunk)
+        # VmHWM of the child's own address space (ru_maxrss would carry the parent's over exec)
+        r = subprocess.run([sys.executable, "-c", _PEAK_OF_NMEA, str(path)], capture_output=True, text=True,
+                           timeout=120, check=False)
+        assert r.returncode == 0, r.stderr
+        return int(r.stderr.split()[-2])
+
+    small = peak_rss_kib(20)      # ~0.4 MB
+    large = peak_rss_kib(150)     # ~3.2 MB (the whole-file read grew the peak by ~10 MiB here)
+    assert large - small < 2 * 1024, f"peak RSS grew by {large - small} KiB for 2.8 MB more input"

@@ -1,7 +1,7 @@
 """`roughlog nmea FILE_OR_PORT`: parse a GPS capture or a live port, print the fixes
 and a tally of what was malformed and why.
 
-A regular file is read whole (lines starting with ``#`` are capture comments, as in
+A regular file is streamed (lines starting with ``#`` are capture comments, as in
 gpsd's test logs, and skipped unless ``--keep-comments``); anything else (a serial
 device, a pseudo-terminal) is opened with pyserial at ``--baud`` and read for
 ``--duration`` seconds or ``--count`` fixes (default: until Ctrl-C).
@@ -18,6 +18,7 @@ import os
 import stat
 import sys
 import time
+from collections.abc import Iterator
 from datetime import datetime, timezone
 
 
@@ -68,6 +69,22 @@ def _fix_line(f) -> str:
             f"sats={f.sats:d} {f.talker}")
 
 
+#: longest piece of a line handed to the decoder at once (a capture without newlines is cut here)
+_READ_BYTES = 4096
+
+
+def _lines(fh, keep_comments: bool) -> Iterator[bytes]:
+    """A binary file's lines (ends kept) in pieces of at most `_READ_BYTES`, without the
+    ``#`` comment lines (all their pieces) unless `keep_comments`."""
+    at_line_start, comment = True, False
+    while piece := fh.readline(_READ_BYTES):
+        if at_line_start:
+            comment = piece.startswith(b"#") and not keep_comments
+        at_line_start = piece.endswith(b"\n")
+        if not comment:
+            yield piece
+
+
 def run(args: argparse.Namespace) -> int:
     from drivers.nmea import NmeaDecoder
 
@@ -98,19 +115,18 @@ def run(args: argparse.Namespace) -> int:
             return 2
         is_file = False
     if is_file:
+        # streamed line by line: memory bounded by the longest line kept (the splitter
+        # cuts sentences at its max length), whatever the capture's size
+        t = time.monotonic()
+        go = True
         try:
             with open(src, "rb") as fh:
-                data = fh.read()
+                for line in _lines(fh, args.keep_comments):
+                    if not (go := emit(dec.feed(line, t))):
+                        break
         except OSError as exc:
             print(f"roughlog nmea: cannot read {src}: {exc.strerror}", file=sys.stderr)
             return 2
-        if not args.keep_comments:
-            data = b"".join(l for l in data.splitlines(keepends=True) if not l.startswith(b"#"))
-        t = time.monotonic()
-        go = True
-        for i in range(0, len(data), 4096):
-            if not (go := emit(dec.feed(data[i:i + 4096], t))):
-                break
         if go:
             emit(dec.flush(t))
     else:
