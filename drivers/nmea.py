@@ -213,6 +213,20 @@ class NmeaSplitter:
         return tail
 
 
+#: distinct tally keys kept from the wire (sentence types, talkers): beyond, "other"
+MAX_TALLY_KEYS = 32
+_TALLY_UNSAFE = re.compile(r"[^A-Za-z0-9-]")
+
+
+def _tally(counter: collections.Counter, key: str) -> None:
+    """Count a key taken from the wire: made safe for logs and the status (letters, digits,
+    '-'; at most 16) and bounded in number, so hostile sentences cannot grow memory."""
+    key = _TALLY_UNSAFE.sub("?", key)[:16] or "?"
+    if key not in counter and len(counter) >= MAX_TALLY_KEYS:
+        key = "other"
+    counter[key] += 1
+
+
 def _f(text: str) -> float:
     try:
         v = float(text)
@@ -321,7 +335,7 @@ class NmeaParser:
             head = text[1:star].split(",", 1)[0]
             if head.startswith("P") or (len(head) == 5 and head.isalnum()):
                 # well-formed container, a type pynmea2 cannot read: not our business
-                st.ignored[head[2:] if len(head) == 5 and not head.startswith("P") else "proprietary"] += 1
+                _tally(st.ignored, head[2:] if len(head) == 5 and not head.startswith("P") else "proprietary")
                 return None
             return "parse"
         return msg
@@ -342,10 +356,10 @@ class NmeaParser:
             st.ignored["proprietary"] += 1
             return []
         if talker not in TALKERS:
-            st.ignored[f"talker-{talker}"] += 1
+            _tally(st.ignored, f"talker-{talker}")
             return []
         if stype not in ("RMC", "GGA", "VTG", "GNS", "ZDA"):
-            st.ignored[stype] += 1
+            _tally(st.ignored, stype)
             return []
         # a field's error rejects this sentence only: `_use` changes no state before
         # every field of the sentence has been read and checked

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -156,6 +157,33 @@ def min_sample_rate_hz(derivation: Any) -> float:
 
 
 # ---------------------------------------------------------------------------
+# Identifiers
+
+#: what an identifier from the configuration or the wire may be before it reaches a
+#: file name, an upload path or a log line (the uploader's vehicle rule, edge.upload)
+IDENTIFIER_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
+IDENTIFIER_RULE = "1-64 letters, digits, '.', '_' or '-', starting with a letter or digit"
+
+
+def identifier_problem(value: object) -> str | None:
+    """Why `value` is not a safe identifier (`IDENTIFIER_RULE`), or None when it is."""
+    if not isinstance(value, str):
+        return f"must be a string ({IDENTIFIER_RULE})"
+    if not IDENTIFIER_RE.fullmatch(value):  # fullmatch: "$" alone would let a trailing newline in
+        return (f"must be {IDENTIFIER_RULE} (it becomes part of file names, upload paths and log lines; "
+                f"no '/', spaces or control characters)")
+    return None
+
+
+def check_identifier(key: str, value: object) -> str:
+    """`value` if it is a safe identifier, else ValueError naming `key`."""
+    problem = identifier_problem(value)
+    if problem:
+        raise ValueError(f"{key} = {value!r}: {problem}")
+    return str(value)
+
+
+# ---------------------------------------------------------------------------
 # Validation helpers: each check appends to `problems` and returns a usable value,
 # so that one pass reports everything.
 
@@ -222,6 +250,16 @@ class _Table:
             self.checker.problem(
                 f"{self.key(name)} = {value!r}: not allowed, must be one of {', '.join(repr(c) for c in choices)}")
             return default
+        return value
+
+    def identifier(self, name: str, default: str | None) -> str | None:
+        """A string that becomes part of file names, upload paths and log lines: `IDENTIFIER_RULE`."""
+        value = self.string(name, default)
+        if value is not None and value is not default:
+            problem = identifier_problem(value)
+            if problem:
+                self.checker.problem(f"{self.key(name)} = {value!r}: {problem}")
+                return default
         return value
 
     def boolean(self, name: str, default: bool) -> bool:
@@ -314,7 +352,7 @@ def config_from_mapping(mapping: dict, source: str = "configuration") -> DaemonC
 
     # [vehicle]
     vehicle = top.table("vehicle")
-    vehicle_id = vehicle.string("id", None)
+    vehicle_id = vehicle.identifier("id", None)
     vehicle.finish()
 
     # [sources.adc], [sources.adc.can], [sources.adc.serial], [sources.gps]
@@ -379,9 +417,9 @@ def config_from_mapping(mapping: dict, source: str = "configuration") -> DaemonC
             side = ch.string("side", None, choices=("left", "right"))
             scale = ch.number("scale_mps2_per_count", None, lo=0.0, lo_open=True, hi=1.0e3,
                               unit="m/s^2 per count")
-            channels.append(ChannelConfig(id=cid if cid is not None else i, axle_box=ch.string("axle_box", None),
+            channels.append(ChannelConfig(id=cid if cid is not None else i, axle_box=ch.identifier("axle_box", None),
                                           side=side, scale_mps2_per_count=scale,
-                                          sensor_id=ch.string("sensor_id", None)))
+                                          sensor_id=ch.identifier("sensor_id", None)))
             ch.finish()
 
     scales = {c.scale_mps2_per_count for c in channels}

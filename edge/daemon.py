@@ -42,7 +42,7 @@ from typing import Any, Callable
 import numpy as np
 
 from edge import rawlog
-from edge.config import DaemonConfig
+from edge.config import DaemonConfig, check_identifier
 from edge import memory
 from edge.sdnotify import Notifier
 from edge.status import StatusServer
@@ -272,7 +272,8 @@ class Daemon:
                  metadata_extra: dict | None = None, stop_when: Callable[[], bool] | None = None,
                  source_label: str = "daemon") -> None:
         self.config = config
-        self.run_id = run_id or default_run_id(config.vehicle_id)
+        # checked before anything is created: it becomes file names and log lines
+        self.run_id = check_identifier("run_id", run_id or default_run_id(config.vehicle_id))
         self.timescale = TimeScale(speedup)
         self.notifier = notifier or Notifier()
         self._adc_bus = adc_bus

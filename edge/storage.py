@@ -51,7 +51,7 @@ from typing import Any, Callable, Iterable
 import numpy as np
 
 from edge import rawlog
-from edge.config import StorageConfig
+from edge.config import StorageConfig, check_identifier
 
 RAW_SUFFIX = ".mcap"
 SUMMARY_SUFFIX = ".jsonl"
@@ -247,9 +247,9 @@ class SummaryStore:
     """Append-only JSON Lines of section records, fsynced per record, deduplicated by key."""
 
     def __init__(self, directory: Path, run_id: str, on_closed: Callable[[Path], None] | None = None) -> None:
+        self.run_id = check_identifier("run_id", run_id)  # it becomes the file names
         self.directory = Path(directory)
         self.directory.mkdir(parents=True, exist_ok=True)
-        self.run_id = run_id
         self.on_closed = on_closed
         # the newest DEDUP_WINDOW keys in a ring allocated once (fixed memory from the
         # start; a set and a deque would grow for hours until the window is full)
@@ -449,10 +449,10 @@ class RawStore:
 
     def __init__(self, config: StorageConfig, run_id: str, metadata: rawlog.RunMetadata,
                  on_closed: Callable[[Path], None] | None = None, clock: Callable[[], float] = time.monotonic) -> None:
+        self.run_id = check_identifier("run_id", run_id)  # it becomes the file names
         self.config = config
         self.directory = config.raw_dir
         self.directory.mkdir(parents=True, exist_ok=True)
-        self.run_id = run_id
         self.metadata = metadata
         self.on_closed = on_closed
         self._clock = clock

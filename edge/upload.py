@@ -781,7 +781,7 @@ class Uploader:
                  rng: random.Random | None = None) -> None:
         if not config.enabled or not config.base_url:
             raise ParameterError("upload is not enabled (upload.enabled = false or no upload.base_url)")
-        if not isinstance(vehicle, str) or not _VEHICLE_RE.match(vehicle) or vehicle in (".", ".."):
+        if not isinstance(vehicle, str) or not _VEHICLE_RE.fullmatch(vehicle) or vehicle in (".", ".."):
             raise ParameterError(f"vehicle id {vehicle!r}: must be 1-64 letters, digits, '.', '_' or '-' "
                                  f"(it is a path segment on the depot)")
         self.config = config
