@@ -348,6 +348,12 @@ class Daemon:
         # before any thread of ours exists: fixed malloc tunables, whatever the environment
         # (a flat RSS for months; edge.memory says why). No glibc: nothing to tune.
         self.malloc_tuned = memory.tune_malloc()
+        # 0. what would refuse the start, checked before anything is created on disk
+        if cfg.upload is not None:
+            from edge.upload import Uploader
+
+            Uploader.preflight(cfg.upload, cfg.vehicle_id or "")
+        StatusServer(cfg.status.socket, self.status).preflight()
         for d in (st.data_dir, st.raw_dir, st.summaries_dir):
             d.mkdir(parents=True, exist_ok=True)
         # 1. recover what a power cut left unfinished, before anything new is written

@@ -14,21 +14,38 @@ from __future__ import annotations
 import json
 import math
 import os
+import selectors
 import socket
 import stat
 import threading
+import time
 from pathlib import Path
 from typing import Any, Callable
 
 SOCKET_MODE = 0o660
 
 
+#: pending connections the kernel keeps for us (capped by net.core.somaxconn)
+BACKLOG = 1024
+#: connections being written at once; beyond, the newest wait in the kernel's backlog
+MAX_CLIENTS = 512
+#: a client that has not taken its status after this long is dropped (it cannot delay others)
+CLIENT_TIMEOUT_S = 2.0
+
+
 class StatusServer:
     """Serves `snapshot()` (a JSON-serialisable dict) to every client of `path`.
 
-    A stale socket file left by a killed daemon is removed at start; a live one
-    (another daemon answering) is refused, so two daemons never share a data dir
-    unnoticed.
+    One thread, never blocking on a client: the listening socket and every
+    connection are non-blocking under one `selectors` loop, so hundreds of clients
+    connecting at once are all accepted (backlog `BACKLOG`), each is written as much
+    as its socket takes, and a client that does not read is dropped after
+    `CLIENT_TIMEOUT_S` without delaying anyone else. The clients accepted together
+    (one wake-up of the loop) share one snapshot; a client that comes later gets a new one.
+
+    A stale socket left by a killed daemon is removed at start; a live one (another
+    daemon answering) is refused, so two daemons never share a data dir unnoticed;
+    anything at `path` that is not a socket is refused (never deleted).
     """
 
     def __init__(self, path: str | Path, snapshot: Callable[[], dict], log: Callable[[str], None] = print) -> None:
@@ -40,13 +57,31 @@ class StatusServer:
         self._stop = threading.Event()
         self.served = 0
         self.errors = 0
+        self.dropped_slow = 0
+        self.snapshots = 0
+        self._last_log_t = -1e9
+
+    def preflight(self) -> None:
+        """Raise (naming the path) if the socket cannot be ours: another daemon answers
+        there, or something that is not a socket is in the way. Creates nothing."""
+        p = self.path
+        if p.is_symlink() or p.exists():
+            try:
+                mode = os.lstat(p).st_mode
+            except OSError as exc:
+                raise RuntimeError(f"status.socket {str(p)!r}: cannot inspect ({exc.strerror})") from None
+            if not stat.S_ISSOCK(mode):
+                raise RuntimeError(f"status.socket {str(p)!r}: exists and is not a socket "
+                                   f"({'a symlink' if stat.S_ISLNK(mode) else 'a file or directory'}); "
+                                   f"refusing to delete it")
+            if _answers(p):
+                raise RuntimeError(f"another roughlog daemon is answering on {p}")
 
     def start(self) -> None:
+        self.preflight()
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        if self.path.exists() or self.path.is_symlink():
-            if _answers(self.path):
-                raise RuntimeError(f"another roughlog daemon is answering on {self.path}")
-            self.path.unlink()
+        if self.path.is_symlink() or self.path.exists():
+            self.path.unlink()  # a stale socket (preflight: a socket, nobody answering)
         sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM | socket.SOCK_CLOEXEC)
         # Bind under a umask that leaves no access for others, then set the exact mode:
         # there is no instant at which the socket is reachable by everyone.
@@ -56,34 +91,103 @@ class StatusServer:
         finally:
             os.umask(old)
         os.chmod(self.path, SOCKET_MODE)
-        sock.listen(8)
-        sock.settimeout(0.2)
+        sock.listen(BACKLOG)
+        sock.setblocking(False)
         self._sock = sock
         self._thread = threading.Thread(target=self._serve, name="status", daemon=True)
         self._thread.start()
 
+    def _new_payload(self) -> bytes:
+        self.snapshots += 1
+        return json.dumps(json_safe(self._snapshot()), allow_nan=False).encode() + b"\n"
+
+    def _note_error(self, text: str) -> None:
+        self.errors += 1
+        now = time.monotonic()
+        if now - self._last_log_t >= 10.0:  # a storm of failing clients must not flood the log
+            self._last_log_t = now
+            self._log(f"status: {text} ({self.errors} errors so far)")
+
     def _serve(self) -> None:
         assert self._sock is not None
-        while not self._stop.is_set():
+        sel = selectors.DefaultSelector()
+        sel.register(self._sock, selectors.EVENT_READ, None)
+        clients: dict[socket.socket, list] = {}  # conn -> [memoryview left to send, deadline]
+        try:
+            while not self._stop.is_set():
+                timeout = 0.2
+                if clients:
+                    timeout = max(0.0, min(timeout, min(d for _, d in clients.values()) - time.monotonic()))
+                for key, _ in sel.select(timeout):
+                    if key.data is None:
+                        self._accept(sel, clients)
+                    else:
+                        self._write(sel, clients, key.fileobj)
+                now = time.monotonic()
+                for conn in [c for c, (_, d) in clients.items() if d <= now]:
+                    self.dropped_slow += 1
+                    self._drop(sel, clients, conn)
+        finally:
+            for conn in list(clients):
+                self._drop(sel, clients, conn)
+            sel.close()
+
+    def _accept(self, sel, clients) -> None:
+        """Accept every connection waiting, then take one snapshot for them all: taken after
+        each of them connected, so no client gets a status older than its request."""
+        assert self._sock is not None
+        new: list[socket.socket] = []
+        while len(clients) + len(new) < MAX_CLIENTS:
             try:
                 conn, _ = self._sock.accept()
-            except socket.timeout:
-                continue
-            except OSError:
-                if self._stop.is_set():
-                    return
-                self.errors += 1
-                continue
-            try:
-                conn.settimeout(2.0)
-                payload = json.dumps(json_safe(self._snapshot()), allow_nan=False)
-                conn.sendall(payload.encode() + b"\n")
-                self.served += 1
-            except Exception as exc:  # a client that hangs up, or a snapshot that fails: keep serving
-                self.errors += 1
-                self._log(f"status: could not serve a client: {exc}")
-            finally:
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError as exc:
+                if not self._stop.is_set():
+                    self._note_error(f"accept failed: {exc}")
+                break
+            conn.setblocking(False)
+            new.append(conn)
+        if not new:
+            return
+        try:
+            payload = self._new_payload()
+        except Exception as exc:  # noqa: BLE001 - a snapshot that fails: say so, keep serving
+            self._note_error(f"the snapshot failed: {type(exc).__name__}: {exc}")
+            for conn in new:
                 conn.close()
+            return
+        deadline = time.monotonic() + CLIENT_TIMEOUT_S
+        for conn in new:
+            clients[conn] = [memoryview(payload), deadline]
+            sel.register(conn, selectors.EVENT_WRITE, True)
+            self._write(sel, clients, conn)
+
+    def _write(self, sel, clients, conn) -> None:
+        entry = clients.get(conn)
+        if entry is None:
+            return
+        try:
+            n = conn.send(entry[0])
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError as exc:  # the client hung up
+            self._note_error(f"could not serve a client: {exc}")
+            self._drop(sel, clients, conn)
+            return
+        entry[0] = entry[0][n:]
+        if not entry[0]:
+            self.served += 1
+            self._drop(sel, clients, conn)
+
+    @staticmethod
+    def _drop(sel, clients, conn) -> None:
+        clients.pop(conn, None)
+        try:
+            sel.unregister(conn)
+        except (KeyError, ValueError):
+            pass
+        conn.close()
 
     def close(self) -> None:
         self._stop.set()
@@ -93,7 +197,7 @@ class StatusServer:
             self._sock.close()
             self._sock = None
         try:
-            if self.path.exists() and stat.S_ISSOCK(self.path.stat().st_mode):
+            if stat.S_ISSOCK(os.lstat(self.path).st_mode):
                 self.path.unlink()
         except OSError:
             pass
@@ -116,11 +220,21 @@ def json_safe(obj: Any) -> Any:
 
 
 def _answers(path: Path) -> bool:
+    return probe_daemon(path, timeout_s=1.0)[0] != "absent"
+
+
+def probe_daemon(path: str | Path, timeout_s: float = 3.0) -> tuple[str, dict | str]:
+    """Is a daemon behind the status socket `path`? ``("answering", status)``,
+    ``("absent", why)`` when none can be (no socket file, or nobody listening on it:
+    connection refused), or ``("busy", why)`` when one may be there but gave no
+    status in time (a full backlog, a timeout, a torn reply): then it must be taken
+    as running, e.g. its devices are not to be opened by anyone else."""
     try:
-        query_status(path, timeout_s=1.0)
-        return True
-    except (OSError, ValueError):
-        return False
+        return "answering", query_status(path, timeout_s=timeout_s)
+    except (FileNotFoundError, ConnectionRefusedError) as exc:
+        return "absent", f"{path}: {exc.strerror or exc}"
+    except (OSError, ValueError) as exc:
+        return "busy", f"{path}: a daemon may be running but did not answer in {timeout_s:g} s ({exc})"
 
 
 def query_status(path: str | Path, timeout_s: float = 3.0) -> dict:

@@ -778,7 +778,7 @@ class Uploader:
     """
 
     def __init__(self, config: UploadConfig, outbox: Outbox, vehicle: str, *,
-                 rng: random.Random | None = None) -> None:
+                 rng: random.Random | None = None, warn: bool = True) -> None:
         if not config.enabled or not config.base_url:
             raise ParameterError("upload is not enabled (upload.enabled = false or no upload.base_url)")
         if not isinstance(vehicle, str) or not _VEHICLE_RE.fullmatch(vehicle) or vehicle in (".", ".."):
@@ -815,7 +815,18 @@ class Uploader:
         self._next_try_monotonic = 0.0
         self._state = "idle"
         self.last_transfer: dict[str, float] = {}  # timings of the last verified file
-        self._warn_security()
+        if warn:
+            self._warn_security()
+
+    @classmethod
+    def preflight(cls, config: UploadConfig, vehicle: str) -> None:
+        """The checks the constructor makes (vehicle id, token file, CA bundle), creating
+        nothing: `roughlog check --config-only` and the daemon before it makes any directory.
+
+        Raises:
+            ParameterError, CredentialError: as the constructor.
+        """
+        cls(config, None, vehicle, warn=False)  # type: ignore[arg-type]  # the outbox is only kept, not used
 
     # -- helpers ------------------------------------------------------------
     def _warn_security(self) -> None:
@@ -871,7 +882,12 @@ class Uploader:
             self._note_error(f"probe {self.config.depot}: TLS certificate verification failed: "
                              f"{exc.verify_message or exc.reason}")
             ok = False
-        except (OSError, http.client.HTTPException, ssl.SSLError):
+        except (OSError, http.client.HTTPException, ssl.SSLError) as exc:
+            # unreachable is normal away from the depot, but the status must say why (a
+            # depot that accepts the connection and then never answers is a fault to see)
+            what = (f"timed out after {self.config.probe_timeout_s:g} s"
+                    if isinstance(exc, (socket.timeout, TimeoutError)) else _describe(exc))
+            self._note_error(f"probe {self.config.depot}: {what}", quiet_repeat=True)
             ok = False
         finally:
             if conn is not None:
@@ -998,9 +1014,16 @@ class Uploader:
                                f"the file's {e.sha256[:16]}...; will send it again")
 
     # -- passes -----------------------------------------------------------------
-    def _note_error(self, message: str) -> None:
-        LOG.warning("upload: %s", message)
-        self.outbox.write_status(last_error=message, last_error_utc=_utc_iso(time.time()))
+    def _note_error(self, message: str, quiet_repeat: bool = False) -> None:
+        """Record `message` as the last error (the status shows it); with `quiet_repeat`
+        the same message again is recorded but not logged again (a probe every poll)."""
+        if not (quiet_repeat and message == getattr(self, "_last_noted", None)):
+            LOG.warning("upload: %s", message)
+        self._last_noted = message
+        try:
+            self.outbox.write_status(last_error=message, last_error_utc=_utc_iso(time.time()))
+        except OSError as exc:  # a full disk must not turn a network error into a crash of the pass
+            LOG.warning("upload: could not record the last error: %s", _describe(exc))
 
     def run_pass(self, stop: threading.Event | None = None) -> PassResult:
         """Probe; if the depot answers, send every due file in order.

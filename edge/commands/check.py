@@ -39,8 +39,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 class Report:
-    def __init__(self, out=sys.stdout) -> None:
-        self.out = out
+    def __init__(self, out=None) -> None:
+        self.out = out if out is not None else sys.stdout  # the stdout of the call, not of the import
         self.failed = 0
 
     def line(self, ok: bool | None, name: str, text: str) -> None:
@@ -64,22 +64,34 @@ def run(args: argparse.Namespace) -> int:
         for p in exc.problems:
             print(f"     - {p}", flush=True)
         cfg = None
+    if cfg is not None and cfg.upload is not None:
+        # what `run` refuses at start (the token file's mode and content, the CA bundle)
+        from edge.upload import Uploader
+
+        try:
+            Uploader.preflight(cfg.upload, cfg.vehicle_id or "")
+        except Exception as exc:  # noqa: BLE001 - CredentialError, ParameterError: both refuse the start
+            rep.line(False, "upload", f"roughlog run would refuse to start: {exc}")
     if args.config_only:
         return 1 if rep.failed else 0
     if cfg is None:
         cfg = config_from_mapping({})  # the remaining checks on the defaults
     data_dir = Path(args.data_dir) if args.data_dir else cfg.storage.data_dir
     check_disk(rep, data_dir, cfg.storage.reserve_bytes)
-    live = None
-    socket = Path(args.socket) if args.socket else cfg.status.socket
-    try:
-        from edge.status import query_status
+    from edge.status import probe_daemon
 
-        live = query_status(socket, timeout_s=2.0)
-    except (OSError, ValueError):
-        live = None
-    if live is not None:
+    socket = Path(args.socket) if args.socket else cfg.status.socket
+    # never open a device a running daemon holds: only a daemon that cannot be there
+    # (no socket, or nobody listening on it) lets us open the ADC and GPS ourselves
+    presence, live = probe_daemon(socket, timeout_s=2.0)
+    if presence == "busy":
+        presence, live = probe_daemon(socket, timeout_s=5.0)  # loaded, not gone: ask once more
+    if presence == "answering":
         gps_utc = check_sources_live(rep, live, cfg)
+    elif presence == "busy":
+        rep.line(False, "sources", f"not opening the ADC and GPS: {live}; they may be in use by it "
+                                   f"(stop the daemon, or retry)")
+        gps_utc = "skip"
     else:
         gps_utc = check_sources_direct(rep, cfg, args.duration)
     if gps_utc != "skip":
