@@ -8,9 +8,9 @@ import operator
 
 import pytest
 
-from edge.config import ConfigError, config_from_mapping
-from edge.daemon import Daemon
-from edge.storage import RawStore, SummaryStore
+from edge.service.config import ConfigError, config_from_mapping
+from edge.service.daemon import Daemon
+from edge.service.storage import RawStore, SummaryStore
 
 HOSTILE = ["../../etc/x", "a/b", "tram 7", "tram\n7", "-rf", ".hidden", "", "x" * 65, "trä", "a;rm"]
 

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import pytest
 
-from edge.status import StatusServer, probe_daemon, query_status
+from edge.service.status import StatusServer, probe_daemon, query_status
 
 
 def _cli(capsys, *args: str) -> tuple[int, str]:
@@ -137,8 +137,8 @@ def _upload_config(tmp_path: Path, token_mode: int, port: int = 9) -> Path:
 
 
 def test_check_config_only_fails_a_token_file_run_refuses_and_run_creates_nothing(tmp_path, capsys):
-    from edge.config import load_config
-    from edge.daemon import Daemon
+    from edge.service.config import load_config
+    from edge.service.daemon import Daemon
 
     cfg = _upload_config(tmp_path, 0o644)
     rc, out = _cli(capsys, "check", "--config", str(cfg), "--config-only")

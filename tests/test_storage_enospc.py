@@ -18,10 +18,10 @@ import numpy as np
 from mcap.reader import make_reader
 
 from drivers.types import SampleBlock
-from edge import rawlog
-from edge.config import MiB, config_from_mapping
-from edge.daemon import Daemon
-from edge.storage import Quota, RawStore, SummaryStore, record_key
+from edge.formats import rawlog
+from edge.service.config import MiB, config_from_mapping
+from edge.service.daemon import Daemon
+from edge.service.storage import Quota, RawStore, SummaryStore, record_key
 from tests.fs_helpers import DiskHog, small_tmpfs
 
 RATE_HZ = 10000.0

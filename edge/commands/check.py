@@ -51,7 +51,7 @@ class Report:
 
 
 def run(args: argparse.Namespace) -> int:
-    from edge.config import ConfigError, config_from_mapping, load_config
+    from edge.service.config import ConfigError, config_from_mapping, load_config
 
     rep = Report()
     try:
@@ -78,7 +78,7 @@ def run(args: argparse.Namespace) -> int:
         cfg = config_from_mapping({})  # the remaining checks on the defaults
     data_dir = Path(args.data_dir) if args.data_dir else cfg.storage.data_dir
     check_disk(rep, data_dir, cfg.storage.reserve_bytes)
-    from edge.status import probe_daemon
+    from edge.service.status import probe_daemon
 
     socket = Path(args.socket) if args.socket else cfg.status.socket
     # never open a device a running daemon holds: only a daemon that cannot be there
@@ -180,7 +180,7 @@ def check_sources_live(rep: Report, live: dict, cfg) -> float | None:
 
 def check_sources_direct(rep: Report, cfg, duration_s: float) -> float | None:
     """Open the ADC and the GPS here (the daemon is not running) and listen for `duration_s`."""
-    from edge.daemon import AdcInput, GpsInput, TimeScale
+    from edge.service.daemon import AdcInput, GpsInput, TimeScale
 
     ts = TimeScale(1.0)
     adc = gps = None
