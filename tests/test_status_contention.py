@@ -35,6 +35,7 @@ def _cli(capsys, *args: str) -> tuple[int, str]:
     return rc, out.out + out.err
 
 
+@pytest.mark.load
 def test_200_concurrent_clients_all_served_and_a_silent_client_delays_nobody(tmp_path):
     big = {"pad": "x" * 300_000}  # more than a socket buffer: a client that does not read holds it
     srv = StatusServer(tmp_path / "s.sock", lambda: {"ok": True, **big}, log=lambda m: None)

@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 from mcap.reader import make_reader
 
 from drivers.types import SampleBlock
@@ -23,6 +24,8 @@ from edge.service.config import MiB, config_from_mapping
 from edge.service.daemon import Daemon
 from edge.service.storage import Quota, RawStore, SummaryStore, record_key
 from tests.fs_helpers import DiskHog, small_tmpfs
+
+pytestmark = pytest.mark.load  # also run with four CPU hogs (README, Run the tests)
 
 RATE_HZ = 10000.0
 N_CH = 4

@@ -237,7 +237,11 @@ def check_sources_direct(rep: Report, cfg, duration_s: float) -> float | None:
         _gps_line(rep, fix.valid, fix.sats if fix.sats >= 0 else None,
                   fix.hdop if math.isfinite(fix.hdop) else None,
                   fix.speed_mps if math.isfinite(fix.speed_mps) else None, cfg.gps.port)
-        return fix.utc_s if fix.valid and math.isfinite(fix.utc_s) else None
+        if not (fix.valid and math.isfinite(fix.utc_s)):
+            return None
+        # the GPS's UTC carried forward to now by the host's monotonic clock: the fix was
+        # received up to the whole listening window (and, on a loaded host, more) ago
+        return fix.utc_s + max(0.0, time.monotonic() - fix.receive_monotonic_s)
     elif not cfg.gps.enabled:
         rep.line(None, "gps", "disabled in the configuration")
     return None

@@ -561,10 +561,14 @@ class RawStore:
         self.files_abandoned += 1
         raw_file = getattr(writer, "_file", None)
         if raw_file is not None:
-            try:
-                raw_file.close()  # flushes what it can; the descriptor is freed either way
-            except (OSError, ValueError):
-                pass
+            # close the descriptor under Python's buffer first: what is still buffered never
+            # reached the disk and must not land there later (the accounting says it is lost)
+            for closer in (getattr(getattr(raw_file, "raw", None), "close", None), raw_file.close):
+                if closer is not None:
+                    try:
+                        closer()
+                    except (OSError, ValueError):
+                        pass
         self._broken.append(path)
         self._abandoned_messages[path] = max(0, writer.messages_written - 1)  # less its metadata message
         return path
