@@ -1,10 +1,14 @@
 """Benchmark of the derivation: 4 channels at 10 kHz fed in 100 ms blocks on one core.
 
 Prints samples per second (channel-samples) and the real-time factor per mode (CPU time
-of this process), the cost ratio inverse / paper measured in the same run, whether each
-mode meets the goal (>= 500x), and the peak of the derivation's own allocations
-(tracemalloc, in a separate short pass so the timing is not slowed by tracing).
-Run: python bench/derive.py [--seconds S]
+of this process: median and spread of --repeat interleaved rounds, after one warm-up
+round reported apart), the baseline measured in the same rounds, scipy.signal.welch over
+the same samples (4 m segments at the bench speed, 50 % overlap, Hann: the ratio
+derivation / welch per round), the cost ratio inverse / paper, whether each mode meets
+the goals (>= 500x real time, <= 1.2x welch), the load average, and the peak of the
+derivation's own allocations (tracemalloc, in a separate short pass so the timing is not
+slowed by tracing). BLAS/OpenMP threads are pinned to one before numpy is imported.
+Run: python bench/derive.py [--seconds S] [--repeat N] [--accuracy]
 """
 
 from __future__ import annotations
@@ -21,12 +25,29 @@ import tracemalloc
 _HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != _HERE]
 
-import numpy as np
+# one core: the derivation is single-threaded; BLAS/OpenMP pools are sized when numpy
+# is imported, so the limits are set before that import (afterwards they do nothing)
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
 
-from edge.derivation import DerivationConfig, SectionDeriver
+import numpy as np  # noqa: E402
+
+from edge.derivation import DerivationConfig, SectionDeriver  # noqa: E402
 
 
 GOAL_RTF = 500.0  # issue 2 / issue 9: real-time factor for 4 channels at 10 kHz on one core
+GOAL_WELCH = 1.2  # issue 21: derivation CPU <= 1.2 x scipy.signal.welch's on the same samples
+
+
+def welch_cpu(seconds: float, fs: float, n_ch: int, speed_mps: float) -> float:
+    """CPU time of scipy.signal.welch over the samples `_blocks` feeds (4 m segments, 50 %, Hann)."""
+    from scipy import signal
+
+    a = np.concatenate([blk.copy() for blk, _ in _blocks(seconds, fs, n_ch, speed_mps, 0.1)], axis=0)
+    nper = int(round(4.0 / speed_mps * fs))
+    t0 = time.process_time()
+    signal.welch(a, fs=fs, window="hann", nperseg=nper, noverlap=nper // 2, axis=0)
+    return time.process_time() - t0
 
 
 def _blocks(seconds: float, fs: float, n_ch: int, speed_mps: float, block_s: float, seed: int = 0):
@@ -178,7 +199,8 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--seconds", type=float, default=120.0, help="simulated run length [s] (default 120)")
     ap.add_argument("--speed", type=float, default=10.0, help="constant speed [m/s] (default 10)")
-    ap.add_argument("--repeat", type=int, default=5, help="rounds of the three modes; the best is reported (default 5)")
+    ap.add_argument("--repeat", type=int, default=5,
+                    help="interleaved rounds of the three modes and welch; medians are reported (default 5)")
     ap.add_argument("--accuracy", action="store_true",
                     help="also print the round-trip error per band, speed and mode")
     ap.add_argument("--modes", action="store_true",
@@ -187,34 +209,56 @@ def main() -> int:
     if args.modes:
         modes_table()
         return 0
-    # one core: the derivation is single-threaded; keep BLAS/FFT threads out of it
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
     fs, n_ch = 10000.0, 4
     modes = (("paper, pre-whitened", DerivationConfig(mode="paper")),
              ("paper, as written (no pre-whitening)", DerivationConfig(mode="paper", prewhiten=False)),
              ("inverse (default)", DerivationConfig(mode="inverse")))
-    # the modes interleaved, --repeat rounds: a shared machine slows single runs by up
-    # to ~40 %, so the best round is the figure (as timeit does) and the median is shown
+    # warm-up: first use of each mode (imports, FFT plans, response tables), reported apart
+    warm = {}
+    for name, cfg in modes:
+        warm[name] = run(args.seconds, fs, n_ch, args.speed, cfg, trace=False)[0]
+    warm_welch = welch_cpu(args.seconds, fs, n_ch, args.speed)
+    # the modes and the welch baseline interleaved, --repeat rounds: a shared machine slows
+    # single runs by tens of %, so every figure is a median over rounds with its spread,
+    # and each ratio is taken within a round
     runs: dict[str, list[float]] = {name: [] for name, _ in modes}
+    welch: list[float] = []
     n_secs: dict[str, int] = {}
     for _ in range(args.repeat):
+        welch.append(welch_cpu(args.seconds, fs, n_ch, args.speed))
         for name, cfg in modes:
             cpu, n_sec, _ = run(args.seconds, fs, n_ch, args.speed, cfg, trace=False)
             runs[name].append(cpu)
             n_secs[name] = n_sec
-    cpus = {name: min(v) for name, v in runs.items()}
+    med = statistics.median
+    load = os.getloadavg()
+    print(f"derive: load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}; threads OMP={os.environ['OMP_NUM_THREADS']} "
+          f"OPENBLAS={os.environ['OPENBLAS_NUM_THREADS']}; {args.repeat} rounds after one warm-up round")
+    print("derive warm-up round (excluded) CPU: " + ", ".join(f"{name} {cpu:.3f} s" for name, cpu in warm.items())
+          + f", welch {warm_welch:.3f} s")
+    samples = args.seconds * fs * n_ch
     for name, _ in modes:
-        cpu = cpus[name]
-        samples = args.seconds * fs * n_ch
+        v = runs[name]
         print(f"derive [{name}]: {args.seconds:.0f} s of {n_ch} ch x {fs:.0f} Hz at {args.speed:g} m/s in "
-              f"{cpu:.2f} s CPU (best of {args.repeat}; median {statistics.median(runs[name]):.2f} s): "
-              f"{samples / cpu:,.0f} samples/s, real-time factor {args.seconds / cpu:,.0f}x "
-              f"(median {args.seconds / statistics.median(runs[name]):,.0f}x), {n_secs[name]} section records")
-    paper_cpu, inverse_cpu = cpus["paper, pre-whitened"], cpus["inverse (default)"]
-    print(f"derive cost ratio inverse / paper (pre-whitened): {inverse_cpu / paper_cpu:.2f}")
-    rtf = {"paper (pre-whitened)": args.seconds / paper_cpu, "inverse": args.seconds / inverse_cpu}
-    verdict = ", ".join(f"{name} {x:,.0f}x {'meets' if x >= GOAL_RTF else 'MISSES'}" for name, x in rtf.items())
-    print(f"derive goal: >= {GOAL_RTF:.0f}x real time for 4 ch x 10 kHz on one core: {verdict}")
+              f"{med(v):.3f} s CPU (median of {args.repeat}; min {min(v):.3f}, max {max(v):.3f}): "
+              f"{samples / med(v):,.0f} samples/s, real-time factor {args.seconds / med(v):,.0f}x "
+              f"({args.seconds / max(v):,.0f}-{args.seconds / min(v):,.0f}x), {n_secs[name]} section records")
+    print(f"derive baseline [scipy.signal.welch, same samples, 4 m segments at {args.speed:g} m/s, 50 %, Hann]: "
+          f"{med(welch):.3f} s CPU (min {min(welch):.3f}, max {max(welch):.3f})")
+    for name, _ in modes:
+        r = [c / w for c, w in zip(runs[name], welch)]
+        print(f"derive ratio [{name}] / welch, per round: median {med(r):.2f} (min {min(r):.2f}, max {max(r):.2f})")
+    ri = [a / b for a, b in zip(runs["inverse (default)"], runs["paper, pre-whitened"])]
+    print(f"derive cost ratio inverse / paper (pre-whitened), per round: median {med(ri):.2f} "
+          f"(min {min(ri):.2f}, max {max(ri):.2f})")
+    verdict = []
+    for label, name in (("paper (pre-whitened)", "paper, pre-whitened"), ("inverse", "inverse (default)")):
+        x = args.seconds / med(runs[name])
+        w = med([c / b for c, b in zip(runs[name], welch)])
+        verdict.append(f"{label} {x:,.0f}x {'meets' if x >= GOAL_RTF else 'MISSES'}, "
+                       f"{w:.2f}x welch {'meets' if w <= GOAL_WELCH else 'MISSES'}")
+    print(f"derive goals: >= {GOAL_RTF:.0f}x real time for 4 ch x 10 kHz on one core and <= {GOAL_WELCH}x welch CPU: "
+          + "; ".join(verdict))
     for name, cfg in (("paper", DerivationConfig(mode="paper")), ("inverse", DerivationConfig(mode="inverse"))):
         _, _, peak_short = run(10.0, fs, n_ch, args.speed, cfg, trace=True)
         _, _, peak_long = run(60.0, fs, n_ch, args.speed, cfg, trace=True)

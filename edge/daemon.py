@@ -371,7 +371,9 @@ class Daemon:
         self.adc = AdcInput(cfg, self.timescale, bus=self._adc_bus)
         self.gps = GpsInput(cfg, self.timescale) if cfg.gps.enabled else None
         self.raw = RawStore(st, self.run_id, self._raw_metadata(self.adc.adc_config), on_closed=self._closed_file)
-        self._pipeline_for(self.adc.adc_config)  # ready for the first fix; rebuilt if the ADC says otherwise
+        # the pipeline (its derivation imports scipy.signal, about 1 s) is built by the
+        # pipeline thread before its first block: the sources receive and queue meanwhile,
+        # so READY is not delayed by it (docs/performance.md, start-up)
         # 6. threads
         for name, target in (("adc", self._adc_loop), ("pipeline", self._pipeline_loop),
                              ("storage", self._storage_loop)):
@@ -503,6 +505,11 @@ class Daemon:
                            f"dropped so far; the sections they fall in are flagged queue-overflow")
 
     def _pipeline_loop(self) -> None:
+        if self.adc is not None:
+            try:  # ready for the first fix; rebuilt if the ADC says otherwise
+                self._pipeline_for(self.adc.adc_config)
+            except Exception as exc:  # noqa: BLE001 - the raw data is still recorded
+                self.error(f"pipeline: {type(exc).__name__}: {exc}")
         next_dog = 0.0
         next_status = time.monotonic() + STATUS_EVERY_S
         dog_every = self.notifier.watchdog_interval_s or 5.0

@@ -33,13 +33,15 @@ import numpy as np
 
 from edge.bands import (EXTENSIONS, BandGrid, band_edges, exact_centres_cpm, iso3095_limit_db,
                         level_db, nominal_wavelengths_m)
-from scipy import fft as sfft
+from edge.core.lazy import lazy_module
 
 from edge.inverse import StreamingPrewhitener, cell_means, design_prewhitening, identity_prewhitening
 from edge.receptance import transfer
 from edge.params import ParameterError, VehicleTrack
 from edge.segmenter import DISCARD_REASONS, segment_kinematics
 from edge.spectra import SegmentSpectra
+
+sfft = lazy_module("scipy.fft")  # imported at first use: DerivationConfig alone stays cheap (docs/performance.md)
 
 SCHEMA_VERSION = 1
 MODES = ("paper", "inverse")

@@ -29,16 +29,23 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy import fft as sfft
-from scipy import signal
 
+from edge.core.lazy import lazy_module
 from edge.params import VehicleTrack
 from edge.receptance import transfer
 
-try:  # the compiled kernel behind scipy.signal.sosfilt (in place on (signals, n), zi (signals, sections, 2))
-    from scipy.signal._sosfilt import _sosfilt as _sosfilt_kernel
-except ImportError:  # pragma: no cover
-    _sosfilt_kernel = None
+# imported at first use: importing this module (DerivationConfig's) stays cheap at start-up
+sfft = lazy_module("scipy.fft")
+signal = lazy_module("scipy.signal")
+
+
+def _load_sosfilt_kernel():
+    """The compiled kernel behind scipy.signal.sosfilt (in place on (signals, n), zi (signals, sections, 2)), or None."""
+    try:
+        from scipy.signal._sosfilt import _sosfilt
+    except ImportError:  # pragma: no cover - a scipy without the private kernel
+        return None
+    return _sosfilt
 
 _TABLE_POINTS = 1 << 17  # fine grid for |G_2 H|^2: fs / 2^17 spacing (0.076 Hz at 10 kHz)
 
@@ -264,6 +271,7 @@ class StreamingPrewhitener:
         self._block = self._nfft - (m - 1)
         self._taps_f = sfft.rfft(design.taps, self._nfft)[None, :]
         self._sos = np.ascontiguousarray(design.sos, dtype=float)
+        self._kernel = _load_sosfilt_kernel()
         self._zi = None
         # FIR input window (channel-first): the last M-1 IIR outputs, then up to `block` new ones
         self._buf = np.zeros((self.n_channels, self._nfft))
@@ -280,10 +288,10 @@ class StreamingPrewhitener:
             # scipy's kernel keeps its state as (signals, sections, 2)
             self._zi = np.zeros((self.n_channels, self.design.sos.shape[0], 2))
         u = at - self._a0  # a fresh C-contiguous (C, n) array, filtered in place
-        if _sosfilt_kernel is not None:
+        if self._kernel is not None:
             # the kernel scipy.signal.sosfilt runs, called directly on our own array: the
             # same arithmetic without the wrapper's copies of x and zi (about 10 % of G)
-            _sosfilt_kernel(self._sos, u, self._zi)
+            self._kernel(self._sos, u, self._zi)
         else:  # pragma: no cover - a scipy without the private kernel
             u, zi = signal.sosfilt(self._sos, u, axis=-1, zi=np.moveaxis(self._zi, 1, 0))
             self._zi = np.ascontiguousarray(np.moveaxis(zi, 0, 1))

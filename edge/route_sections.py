@@ -49,9 +49,11 @@ import math
 from dataclasses import dataclass, replace
 
 import numpy as np
-from scipy.signal import lfilter
 
+from edge.core.lazy import lazy_module
 from edge.derivation import DerivationConfig, Section, SectionDeriver
+
+signal = lazy_module("scipy.signal")  # imported at first use (start-up: docs/performance.md)
 
 __all__ = ["RouteSection", "RouteSectionDeriver"]
 
@@ -252,7 +254,7 @@ class RouteSectionDeriver:
             target = p[a:b] - sigma * s[a:b]
             if self._offset is None:
                 self._offset = float(target[0])
-            filtered, _ = lfilter([self._alpha], [1.0, self._alpha - 1.0], target,
+            filtered, _ = signal.lfilter([self._alpha], [1.0, self._alpha - 1.0], target,
                                   zi=[(1.0 - self._alpha) * self._offset])
             c[a:b] = sigma * s[a:b] + filtered
             self._offset = float(filtered[-1])

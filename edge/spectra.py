@@ -25,10 +25,13 @@ from __future__ import annotations
 from collections import OrderedDict
 
 import numpy as np
-from scipy import fft as sfft
-from scipy import signal
 
+from edge.core.lazy import lazy_module
 from edge.inverse import Prewhitening
+
+# imported at first use (start-up cost: docs/performance.md)
+sfft = lazy_module("scipy.fft")
+signal = lazy_module("scipy.signal")
 
 
 class SegmentSpectra:

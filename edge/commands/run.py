@@ -153,6 +153,29 @@ def load_simulated_run(scenario, cache_dir: Path):
     return run
 
 
+def place_truth_csv(cached: Path, dest: Path, write) -> None:
+    """Put the truth CSV at `dest`: written once per simulation cache entry (`write(path)`,
+    about 4 s for the line's 2 M rows), then hard-linked (or copied) into the data directory,
+    so that a run with a warm cache does not format it again (docs/performance.md, start-up)."""
+    if not cached.exists():
+        tmp = cached.with_name(cached.name + f".{os.getpid()}.tmp")
+        write(tmp)
+        os.replace(tmp, cached)
+    try:
+        if dest.exists() and os.path.samefile(cached, dest):
+            return
+    except OSError:
+        pass
+    tmp = dest.with_name(dest.name + f".{os.getpid()}.tmp")
+    try:
+        os.link(cached, tmp)
+    except OSError:  # another filesystem, or links refused: a plain copy
+        import shutil
+
+        shutil.copyfile(cached, tmp)
+    os.replace(tmp, dest)
+
+
 def _lap_gps_lines(scenario, lap: int, duration_s: float):
     """NMEA of lap `lap` (0 = the run itself): the tram drives on from where the last lap ended,
     along the same heading, its clock running on (same roughness again: a repeated track)."""
@@ -342,10 +365,12 @@ def run_simulated(scenario_name: str, data_dir: Path, speedup: float = DEFAULT_S
         return 2
     data_dir.mkdir(parents=True, exist_ok=True)
     # ROUGHLOG_SIM_CACHE: where simulated runs are kept (tests share one); default DATA_DIR/.simcache
-    run = load_simulated_run(scenario, Path(os.environ.get("ROUGHLOG_SIM_CACHE") or data_dir / ".simcache"))
+    cache_dir = Path(os.environ.get("ROUGHLOG_SIM_CACHE") or data_dir / ".simcache")
+    run = load_simulated_run(scenario, cache_dir)
     truth = data_dir / "truth" / f"{scenario.run.name}.csv"
     truth.parent.mkdir(exist_ok=True)
-    write_truth_csv(truth, run.truth_distance_m, run.truth_roughness_m)
+    place_truth_csv(cache_dir / f"{scenario.run.name}-{_scenario_key(scenario)}.truth.csv", truth,
+                    lambda path: write_truth_csv(path, run.truth_distance_m, run.truth_roughness_m))
 
     tram = SimulatedTram(run, speedup, loop=loop)
     try:
