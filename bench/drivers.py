@@ -46,21 +46,27 @@ from edge.timeline import Timeline  # noqa: E402
 CAPTURES = Path("/work/shared/data/nmea")
 
 
-def bench_decode(fd: bool, n_ch: int, n_frames: int, batch: int) -> float:
+def bench_decode(fd: bool, n_ch: int, n_frames: int, batch: int, repeat: int = 5) -> str:
+    """Frames decoded per CPU second (process time: a loaded machine's waiting is not
+    counted), median and spread over `repeat` runs after one warm-up run."""
     enc = AdcEncoder(AdcConfig(0, 10000.0, n_ch, 0.002), fd=fd)
     x = np.random.default_rng(0).integers(-3000, 3000, (enc.k * n_frames, n_ch)).astype(np.int16)
     msgs = [enc.config_message()] + enc.feed(x)
     rx = np.arange(len(msgs)) * 1e-4
-    best = math.inf
-    for _ in range(3):
+    rates = []
+    for i in range(repeat + 1):
         dec = AdcDecoder(0)
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         for a in range(0, len(msgs), batch):
             dec.decode_messages(msgs[a:a + batch], rx[a:a + batch])
         dec.flush()
-        best = min(best, time.perf_counter() - t0)
+        cpu = time.process_time() - t0
         assert dec.counters.frames_ok == n_frames
-    return n_frames / best
+        if i:  # the first run warms up (imports, allocator), reported apart from the figure
+            rates.append(n_frames / cpu)
+    rates.sort()
+    return (f"{rates[len(rates) // 2]:10.0f} frames/s per CPU second (median of {repeat}; "
+            f"{rates[0]:.0f}-{rates[-1]:.0f})")
 
 
 def bench_nmea() -> tuple[float, int, float]:
@@ -207,9 +213,11 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=10.0, help="real time of each reference-load run")
     ap.add_argument("--no-netns", action="store_true", help="skip the udp_multicast run")
     args = ap.parse_args()
-    print(f"decode classic 1 ch  : {bench_decode(False, 1, 60000, 64):10.0f} frames/s (batches of 64)")
-    print(f"decode CAN FD 4 ch   : {bench_decode(True, 4, 30000, 64):10.0f} frames/s (batches of 64)")
-    print(f"decode CAN FD 4 ch   : {bench_decode(True, 4, 30000, 8):10.0f} frames/s (batches of 8)")
+    load = os.getloadavg()
+    print(f"load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
+    print(f"decode classic 1 ch  : {bench_decode(False, 1, 60000, 64)} (batches of 64)")
+    print(f"decode CAN FD 4 ch   : {bench_decode(True, 4, 30000, 64)} (batches of 64)")
+    print(f"decode CAN FD 4 ch   : {bench_decode(True, 4, 30000, 8)} (batches of 8)")
     rate, n, base = bench_nmea()
     print(f"NMEA split+parse     : {rate:10.0f} sentences/s ({n} sentences of the real captures); "
           f"pynmea2.parse alone {base:.0f}/s, ratio {rate / base:.2f}")

@@ -338,7 +338,10 @@ class AccelBlock:
         from drivers.types import SampleBlock  # the drivers' type; imported here to keep this module light
 
         scale = self.scale_mps2_per_count
-        if not np.allclose(scale, scale[0], rtol=1e-6, atol=0.0):
+        # np.allclose(scale, scale[0], rtol=1e-6, atol=0) on a few floats, without its
+        # per-call overhead (about 10 % of a replay: docs/performance.md)
+        s0 = float(scale[0])
+        if not all(abs(x - s0) <= 1e-6 * abs(s0) for x in scale.tolist()):
             raise RawFormatError(f"channels have different scales {scale.tolist()}: no single SampleBlock scale")
         return SampleBlock(
             first_counter=self.first_counter,

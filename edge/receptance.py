@@ -36,14 +36,12 @@ def _beam_wavenumber(omega_rad_s, params: VehicleTrack) -> np.ndarray:
     k4 = (p.rail_mass_kg_per_m * w * w - p.foundation_stiffness_n_per_m2
           - 1j * w * p.foundation_damping_ns_per_m2) / p.bending_stiffness_nm2
     k4 = np.asarray(k4, dtype=complex)
-    r = np.abs(k4) ** 0.25
-    phi = np.angle(k4)  # (-pi, pi]
-    roots = np.stack([r * np.exp(1j * (phi + 2 * np.pi * n) / 4) for n in range(4)])
-    # pick the root in the fourth quadrant (Re > 0, Im <= 0); on the axes (k^4 > 0,
-    # undamped above cut-on) Im = 0 with Re > 0 is the propagating wave.
-    score = np.where((roots.real > 0) & (roots.imag <= 1e-12 * np.abs(roots)), 0, 1)
-    idx = np.argmin(score, axis=0)
-    return np.take_along_axis(roots, idx[None, ...], axis=0)[0]
+    # the principal root z0 = |k4|^(1/4) e^{i arg(k4)/4} has arg in (-pi/4, pi/4], so Re z0 > 0;
+    # the others are z0 i^n. The root in the fourth quadrant (Re > 0, Im <= 0; on the
+    # axis, k^4 > 0 undamped above cut-on, Im = 0 is the propagating wave) is z0 itself
+    # when Im z0 <= 0 (to rounding), else z0 (-i) (arg in (-pi/2, -pi/4]): one exp, not four
+    z0 = np.abs(k4) ** 0.25 * np.exp(0.25j * np.angle(k4))
+    return np.where(z0.imag <= 1e-12 * np.abs(z0), z0, -1j * z0)
 
 
 def rail_receptance(omega_rad_s, params: VehicleTrack = VehicleTrack()) -> np.ndarray:

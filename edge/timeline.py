@@ -195,8 +195,13 @@ class ClockFit:
         keep = np.ones(c.size, bool)
         for _ in range(3):
             xa, ta = x[keep], t[keep]
-            A = np.vstack((np.ones_like(xa), xa)).T
-            (a, b), *_ = np.linalg.lstsq(A, ta, rcond=None)
+            # the least-squares line in closed form (normal equations about the means;
+            # np.linalg.lstsq per refit was about 9 % of a replay: docs/performance.md)
+            xm, tm = xa.mean(), ta.mean()
+            dx = xa - xm
+            sxx = float(dx @ dx)
+            b = float(dx @ (ta - tm)) / sxx if sxx > 0 else 1.0 / self.nominal_rate_hz
+            a = tm - b * xm
             e = t - (a + b * x)
             med = np.median(e[keep])
             mad = 1.4826 * np.median(np.abs(e[keep] - med))
