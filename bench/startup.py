@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import resource
 import socket
 import statistics
 import subprocess
@@ -56,8 +57,20 @@ def _env() -> dict:
     return env
 
 
-def time_to_ready(workdir: Path, timeout_s: float = 60.0) -> float:
-    """Seconds from exec of the daemon to its READY=1 (the daemon is then stopped with SIGTERM)."""
+def _cpu_s(pid: int, tid: int | None = None) -> float:
+    """utime + stime of a process (or one of its threads) from /proc, s (clock-tick resolution)."""
+    path = f"/proc/{pid}/task/{tid}/stat" if tid is not None else f"/proc/{pid}/stat"
+    with open(path) as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def time_to_ready(workdir: Path, timeout_s: float = 60.0) -> tuple[float, float]:
+    """(wall s from exec of the daemon to its READY=1, CPU s of its main thread by then).
+
+    The main thread's CPU time is the start path's own work, which a loaded machine does
+    not inflate the way it inflates the wall time (the pipeline thread, building the
+    derivation meanwhile, is not counted). The daemon is then stopped with SIGTERM."""
     sock_path = workdir / "notify"
     if sock_path.exists():
         sock_path.unlink()
@@ -73,16 +86,21 @@ def time_to_ready(workdir: Path, timeout_s: float = 60.0) -> float:
             try:
                 while True:
                     if s.recv(4096).startswith(b"READY=1"):
-                        return time.perf_counter() - t0
+                        wall = time.perf_counter() - t0
+                        return wall, _cpu_s(proc.pid, proc.pid)
             finally:
                 proc.terminate()
                 proc.wait(30)
 
 
-def time_exec(code: str) -> float:
+def time_exec(code: str) -> tuple[float, float]:
+    """(wall s, CPU s) of `python -c code` (the CPU from the children's rusage)."""
+    r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     subprocess.run([sys.executable, "-c", code], check=True, env=_env())
-    return time.perf_counter() - t0
+    wall = time.perf_counter() - t0
+    r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return wall, (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
 
 
 def _fmt(xs: list[float]) -> str:
@@ -108,19 +126,25 @@ def main() -> int:
     with tempfile.TemporaryDirectory(prefix="roughlog-startup-") as d:
         work = Path(d)
         (work / "cfg.toml").write_text(CONFIG.format(dir=d, pid=os.getpid()))
-        warm = time_to_ready(work)  # first exec: cold page cache for .pyc files
-        ready, bare, libs = [], [], []
+        warm = time_to_ready(work)[0]  # first exec: cold page cache for .pyc files
+        ready, cpu, bare, libs, libs_cpu = [], [], [], [], []
         for _ in range(args.repeat):
-            bare.append(time_exec("pass"))
-            libs.append(time_exec("import numpy, can"))
-            ready.append(time_to_ready(work))
+            bare.append(time_exec("pass")[0])
+            w, c = time_exec("import numpy, can")
+            libs.append(w)
+            libs_cpu.append(c)
+            w, c = time_to_ready(work)
+            ready.append(w)
+            cpu.append(c)
         load = os.getloadavg()
         print(f"startup: load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}, first (warm-up) exec to READY "
               f"{warm:.3f} s, excluded")
         print(f"startup: exec to READY=1 (roughlog run, CAN virtual, GPS off): {_fmt(ready)}; goal <= {GOAL_S} s: "
               f"{'meets' if statistics.median(ready) <= GOAL_S else 'MISSES'}")
+        print(f"startup: CPU of the daemon's main thread at READY=1 (its own start path, load-independent): "
+              f"{_fmt(cpu)}")
         print(f"startup: baseline bare interpreter (python -c pass): {_fmt(bare)}")
-        print(f"startup: baseline interpreter + import numpy, can: {_fmt(libs)}")
+        print(f"startup: baseline interpreter + import numpy, can: {_fmt(libs)}; its CPU {_fmt(libs_cpu)}")
         print(f"startup: ours beyond numpy + python-can: {statistics.median(ready) - statistics.median(libs):.3f} s "
               f"(difference of medians)")
         print("startup: slowest top-level imports of the start path (python -X importtime, cumulative, one run):")

@@ -308,23 +308,23 @@ class CanSource:
             # wall clock: mapped onto the monotonic clock through their offset now,
             # and used only when plausible (a wall-clock step makes it not).
             wall_minus_mono = time.time() - time.monotonic()
-            mono_now = time.monotonic()
-            for i, (t_drain, m) in enumerate(got):
-                ts = m.timestamp
-                if ts:
-                    t_if = ts - wall_minus_mono
-                    if mono_now - 2.0 <= t_if <= t_drain + 1e-3:
-                        got[i] = (t_if, m)
+            oldest = time.monotonic() - 2.0
             good = []
-            for item in got:
-                m = item[1]
+            # one pass per frame (error frames out, the receive time chosen): at 1,400
+            # frames/s every microsecond here is 0.14 % of a core (docs/performance.md)
+            for t_drain, m in got:
                 if m.is_error_frame:
                     c.bus_errors += 1
                     if m.arbitration_id & CAN_ERR_BUSOFF:
                         c.bus_off += 1
                         self._fail("bus-off error frame")
                     continue
-                good.append(item)
+                ts = m.timestamp
+                if ts:
+                    t_if = ts - wall_minus_mono
+                    if oldest <= t_if <= t_drain + 1e-3:
+                        t_drain = t_if
+                good.append((t_drain, m))
             self.frames_received += len(good)
             if good:
                 with self._cond:
