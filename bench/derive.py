@@ -32,7 +32,7 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import numpy as np  # noqa: E402
 
-from edge.derivation import DerivationConfig, SectionDeriver  # noqa: E402
+from edge.core.derivation import DerivationConfig, SectionDeriver  # noqa: E402
 
 
 GOAL_RTF = 500.0  # issue 2 / issue 9: real-time factor for 4 channels at 10 kHz on one core

@@ -5,7 +5,7 @@ For each raw file given (default: the `line` scenario simulated once into --work
 
 * replay: `edge.commands.replay.replay_files` over the file (the code the command runs,
   without printing), every record consumed;
-* baseline, reading only: `edge.rawlog.RawReader` over the file, every item decoded
+* baseline, reading only: `edge.formats.rawlog.RawReader` over the file, every item decoded
   (`AccelBlock.to_sample_block()`), nothing derived;
 * baseline, derivation only: `SectionDeriver` fed the same samples with a position
   growing at 10 m/s (no NMEA, no timeline).
@@ -38,9 +38,9 @@ sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
 
-from edge import rawlog  # noqa: E402
+from edge.formats import rawlog  # noqa: E402
 from edge.commands.replay import replay_files  # noqa: E402
-from edge.derivation import SectionDeriver  # noqa: E402
+from edge.core.derivation import SectionDeriver  # noqa: E402
 
 GOAL_PER_CHANNEL = 200.0  # issue 21
 

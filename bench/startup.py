@@ -47,7 +47,7 @@ data_dir = "{dir}/data"
 socket = "{dir}/status.sock"
 """
 
-START_PATH = ("edge.cli", "edge.commands.run", "edge.config", "edge.daemon", "drivers.can_adc",
+START_PATH = ("edge.cli", "edge.commands.run", "edge.service.config", "edge.service.daemon", "drivers.can_adc",
               "drivers.can_source", "drivers.nmea", "can")
 
 

@@ -23,8 +23,8 @@ HEAVY = ("scipy.signal", "scipy.stats", "scipy.fft", "matplotlib", "duckdb", "pa
 START_PATH = """
 import json, sys
 import edge.cli, edge.commands.run
-from edge.config import config_from_mapping
-from edge.daemon import Daemon
+from edge.service.config import config_from_mapping
+from edge.service.daemon import Daemon
 import drivers.can_adc, drivers.can_source, drivers.nmea, drivers.serial_adc
 cfg = config_from_mapping({
     "vehicle": {"id": "tram-test"},
@@ -37,7 +37,7 @@ cfg = config_from_mapping({
 Daemon(cfg)
 print(json.dumps(sorted(sys.modules)))
 # then what the pipeline thread does first: the check below must see scipy.signal now
-from edge.derivation import SectionDeriver
+from edge.core.derivation import SectionDeriver
 SectionDeriver(10000.0, cfg.derivation, 4)
 print(json.dumps(sorted(sys.modules)))
 """
@@ -58,7 +58,7 @@ def _heavy(modules: set[str]) -> list[str]:
 
 def test_daemon_start_path_imports_nothing_heavy(tmp_path):
     at_start, after_deriver = _modules_after(START_PATH, str(tmp_path / "data"))
-    assert "edge.daemon" in at_start and "edge.derivation" in at_start  # the path was really walked
+    assert "edge.service.daemon" in at_start and "edge.core.derivation" in at_start  # the path was really walked
     assert _heavy(at_start) == []
     # the same check sees scipy.signal once a deriver is built (the pipeline thread's first
     # act, after READY): the lazy imports defer it, they do not lose it

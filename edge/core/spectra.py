@@ -26,8 +26,8 @@ from collections import OrderedDict
 
 import numpy as np
 
+from edge.core.inverse import Prewhitening
 from edge.core.lazy import lazy_module
-from edge.inverse import Prewhitening
 
 # imported at first use (start-up cost: docs/performance.md)
 sfft = lazy_module("scipy.fft")

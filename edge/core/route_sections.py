@@ -50,8 +50,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from edge.core.derivation import DerivationConfig, Section, SectionDeriver
 from edge.core.lazy import lazy_module
-from edge.derivation import DerivationConfig, Section, SectionDeriver
 
 signal = lazy_module("scipy.signal")  # imported at first use (start-up: docs/performance.md)
 

@@ -31,8 +31,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from edge.core.lazy import lazy_module
-from edge.params import VehicleTrack
-from edge.receptance import transfer
+from edge.core.params import VehicleTrack
+from edge.core.receptance import transfer
 
 # imported at first use: importing this module (DerivationConfig's) stays cheap at start-up
 sfft = lazy_module("scipy.fft")
