@@ -77,6 +77,32 @@ def load_simulated_run(scenario, cache_dir: Path):
     return run
 
 
+def place_truth_csv(scenario, run, cache_dir: Path, dest: Path) -> None:
+    """Put the run's truth CSV at `dest`: written once per simulation cache entry (about 4 s
+    for the line's 2 M rows), then hard-linked (or copied) into the data directory, so that
+    a run with a warm cache does not format it again (docs/performance.md, start-up)."""
+    from sim.run import write_truth_csv
+
+    cached = cache_dir / f"{scenario.run.name}-{_scenario_key(scenario)}.truth.csv"
+    if not cached.exists():
+        tmp = cached.with_name(cached.name + f".{os.getpid()}.tmp")
+        write_truth_csv(tmp, run.truth_distance_m, run.truth_roughness_m)
+        os.replace(tmp, cached)
+    try:
+        if dest.exists() and os.path.samefile(cached, dest):
+            return
+    except OSError:
+        pass
+    tmp = dest.with_name(dest.name + f".{os.getpid()}.tmp")
+    try:
+        os.link(cached, tmp)
+    except OSError:  # another filesystem, or links refused: a plain copy
+        import shutil
+
+        shutil.copyfile(cached, tmp)
+    os.replace(tmp, dest)
+
+
 def lap_gps_lines(scenario, lap: int, duration_s: float):
     """NMEA of lap `lap` (0 = the run itself): the tram drives on from where the last lap ended,
     along the same heading, its clock running on (same roughness again: a repeated track)."""

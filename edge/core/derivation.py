@@ -33,7 +33,7 @@ import numpy as np
 
 from edge.core.bands import (EXTENSIONS, BandGrid, band_edges, exact_centres_cpm, iso3095_limit_db,
                         level_db, nominal_wavelengths_m)
-from scipy import fft as sfft
+from edge.core.lazy import lazy_module
 
 from edge.core.inverse import StreamingPrewhitener, cell_means, design_prewhitening, identity_prewhitening
 from edge.core.params import ParameterError, VehicleTrack
@@ -41,6 +41,8 @@ from edge.core.receptance import transfer
 from edge.core.segmenter import DISCARD_REASONS, segment_kinematics
 from edge.core.spectra import SegmentSpectra
 from edge.core.wheel import harmonic_basis, harmonic_mean_squares, sync_harmonic_sums
+
+sfft = lazy_module("scipy.fft")  # imported at first use: DerivationConfig alone stays cheap (docs/performance.md)
 
 SCHEMA_VERSION = 1
 CALIBRATION_SCHEMA_VERSION = 2  # records carrying the `calibration` payload (docs/calibration.md)
