@@ -119,8 +119,9 @@ def run_simulated(scenario_name: str, data_dir: Path, speedup: float = DEFAULT_S
         return 2
     data_dir.mkdir(parents=True, exist_ok=True)
     # ROUGHLOG_SIM_CACHE: where simulated runs are kept (tests share one); default DATA_DIR/.simcache
-    run = load_simulated_run(scenario, Path(os.environ.get("ROUGHLOG_SIM_CACHE") or data_dir / ".simcache"))
-    return _play(scenario, run, data_dir, speedup, loop, config_path, out)
+    cache_dir = Path(os.environ.get("ROUGHLOG_SIM_CACHE") or data_dir / ".simcache")
+    run = load_simulated_run(scenario, cache_dir)
+    return _play(scenario, run, data_dir, speedup, loop, config_path, out, cache_dir)
 
 
 def run_simulated_day(name: str, data_dir: Path, speedup: float, config_path: str | None, out=sys.stdout,
@@ -147,21 +148,25 @@ def run_simulated_day(name: str, data_dir: Path, speedup: float, config_path: st
     worst = 0
     for plan in sim.plans:
         run = sim.pass_run(plan)
-        worst = max(worst, _play(run.scenario, run, data_dir, speedup, False, config_path, out))
+        worst = max(worst, _play(run.scenario, run, data_dir, speedup, False, config_path, out, None))
     return worst
 
 
-def _play(scenario, run, data_dir: Path, speedup: float, loop: bool, config_path: str | None, out) -> int:
-    """Play one simulated run through the daemon (see run_simulated)."""
+def _play(scenario, run, data_dir: Path, speedup: float, loop: bool, config_path: str | None, out,
+          cache_dir: Path | None) -> int:
+    """Play one simulated run through the daemon (see run_simulated); cache_dir None: not cached (a day's pass)."""
     from edge.service.config import ConfigError
     from edge.service.daemon import Daemon
     from edge.progress import Progress, stream_is_terminal
-    from hil.tram import SimulatedTram, simulated_config
+    from hil.tram import SimulatedTram, place_truth_csv, simulated_config
     from sim.run import write_truth_csv
 
     truth = data_dir / "truth" / f"{scenario.run.name}.csv"
     truth.parent.mkdir(exist_ok=True)
-    write_truth_csv(truth, run.truth_distance_m, run.truth_roughness_m)
+    if cache_dir is not None:
+        place_truth_csv(scenario, run, cache_dir, truth)  # not rewritten from a warm cache
+    else:
+        write_truth_csv(truth, run.truth_distance_m, run.truth_roughness_m)
 
     tram = SimulatedTram(run, speedup, loop=loop)
     try:
