@@ -25,8 +25,6 @@ from hil.ptypair import PtyPair
 from hil.rigs import SlcanRig
 from sim.gps import format_lat, format_lon, format_utc_time, nmea_sentence
 
-pytestmark = pytest.mark.load  # also run with four CPU hogs (README, Run the tests)
-
 RATE_HZ = 10000.0
 SCALE_MPS2_PER_COUNT = 0.01
 PLAY_S = 30.0  # more than the check needs (its start, 3 s of listening)
