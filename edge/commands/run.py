@@ -105,8 +105,7 @@ def run_simulated(scenario_name: str, data_dir: Path, speedup: float = DEFAULT_S
     from edge.service.config import ConfigError
     from edge.service.daemon import Daemon
     from edge.progress import Progress, stream_is_terminal
-    from hil.tram import SimulatedTram, load_simulated_run, simulated_config
-    from sim.run import write_truth_csv
+    from hil.tram import SimulatedTram, load_simulated_run, place_truth_csv, simulated_config
     from sim.scenario import ScenarioError, load_scenario
 
     if not (speedup > 0 and math.isfinite(speedup)):
@@ -119,10 +118,11 @@ def run_simulated(scenario_name: str, data_dir: Path, speedup: float = DEFAULT_S
         return 2
     data_dir.mkdir(parents=True, exist_ok=True)
     # ROUGHLOG_SIM_CACHE: where simulated runs are kept (tests share one); default DATA_DIR/.simcache
-    run = load_simulated_run(scenario, Path(os.environ.get("ROUGHLOG_SIM_CACHE") or data_dir / ".simcache"))
+    cache_dir = Path(os.environ.get("ROUGHLOG_SIM_CACHE") or data_dir / ".simcache")
+    run = load_simulated_run(scenario, cache_dir)
     truth = data_dir / "truth" / f"{scenario.run.name}.csv"
     truth.parent.mkdir(exist_ok=True)
-    write_truth_csv(truth, run.truth_distance_m, run.truth_roughness_m)
+    place_truth_csv(scenario, run, cache_dir, truth)  # not rewritten from a warm cache
 
     tram = SimulatedTram(run, speedup, loop=loop)
     try:
