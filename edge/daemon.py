@@ -398,6 +398,8 @@ class Daemon:
         return bool(self.adc and self.adc.is_open and (self.gps is None or self.gps.is_open))
 
     def _raw_metadata(self, adc_config) -> rawlog.RunMetadata:
+        from edge.core.provenance import vehicle_track_values
+
         cfg = self.config
         chans = {c.id: c for c in cfg.channels}
         n = int(adc_config.n_channels)
@@ -409,7 +411,9 @@ class Daemon:
             channels=tuple(rawlog.ChannelInfo(i, chans[i].axle_box if i in chans else None,
                                               chans[i].side if i in chans else None,
                                               chans[i].sensor_id if i in chans else None) for i in range(n)),
-            extra={"config": cfg.source, **self._metadata_extra})
+            # the vehicle-track it derives with, so that a replay uses the same (edge.core.provenance)
+            extra={"config": cfg.source, "vehicle_track": vehicle_track_values(cfg.derivation.vehicle_track),
+                   **self._metadata_extra})
 
     def _make_pipeline(self, sample_rate_hz: float, n_channels: int):
         from edge.pipeline import ChannelMeta, Pipeline, PipelineConfig, PipelineMeta

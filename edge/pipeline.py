@@ -34,6 +34,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from edge.core.provenance import vehicle_track_values
 from edge.derivation import DerivationConfig, SectionDeriver
 from edge.timeline import Timeline, TimelineConfig
 
@@ -154,6 +155,7 @@ class Pipeline:
         self._flags: set[str] = set()
         self._fed_end: int | None = None  # sample counter after the last block fed to the derivation
         self.counts = collections.Counter()
+        self._vehicle_track = vehicle_track_values(self.config.derivation.vehicle_track)
 
     # ------------------------------------------------------------------ input
     def push_block(self, block) -> list[dict]:
@@ -271,6 +273,7 @@ class Pipeline:
                            lat_deg=lat, lon_deg=lon)
             rec["chainage_start_m"] = start
             rec["chainage_end_m"] = end
+            rec["vehicle_track"] = dict(self._vehicle_track)  # the receptance's parameters (edge.core.provenance)
             if "below-min-rate" in self._flags and "below-min-rate" not in rec["quality"]:
                 rec["quality"] = list(rec["quality"]) + ["below-min-rate"]
             out.append(rec)

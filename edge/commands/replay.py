@@ -9,12 +9,20 @@ section per channel a line, docs/summary.schema.json).
 Files are taken in the order given; consecutive files of one run (same run_id,
 rate and channels: a rotated series) continue one pipeline, a new run starts a new one.
 
-Derivation parameters: `--set KEY=VALUE` (any `edge.derivation.DerivationConfig`
-key, TOML value, e.g. `--set prewhiten=false --set v_min_mps=3.0`), or
-`--config FILE` with a `[derivation]` table. `--section-origin-m X` lays the
-section grid from chainage X.
+Configuration: `--config FILE` is the daemon's own TOML (docs/config.md; its
+`[derivation]` and `[vehicle_track]` tables are used, the file is validated as the
+daemon validates it), `--set KEY=VALUE` overrides one key (a
+`edge.derivation.DerivationConfig` key, TOML value, e.g. `--set prewhiten=false`;
+`--set vehicle_track.wheel_mass_kg=900` for the vehicle-track). `--section-origin-m
+X` lays the section grid from chainage X.
 
-Exit status: 0 done, 1 a file could not be read at all or the output not written, 2 bad options.
+Vehicle-track: the recording's own (the run metadata states it,
+edge.core.provenance) unless the configuration sets `[vehicle_track]`; then that one,
+and a `vehicle-track-mismatch` warning names every parameter that differs from the
+recording's. The summary says which was used; every record carries it.
+
+Exit status: 0 done, 1 a file could not be read at all, the output not written or no record derived,
+2 bad options.
 """
 
 from __future__ import annotations
@@ -24,7 +32,8 @@ import json
 import os
 import sys
 import tomllib
-from dataclasses import dataclass
+import dataclasses
+from dataclasses import dataclass, field
 from typing import Iterable, Iterator
 
 
@@ -35,37 +44,55 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "  roughlog replay run1/raw.mcap --out run1\n"
         "  roughlog replay /var/lib/roughlog/raw/*.mcap --out /tmp/replayed --route line4.geojson\n"
         "  roughlog replay run1/raw.mcap --out run1 --set prewhiten=false --section-origin-m 5\n"
-        "exit status: 0 done, 1 a file could not be read or the output not written, 2 bad options")
+        "exit status: 0 done, 1 a file could not be read, the output not written or no record derived, "
+        "2 bad options")
     parser.add_argument("raw", nargs="+", metavar="RAW.mcap", help="raw recordings, in order")
     parser.add_argument("--out", required=True, metavar="DIR", help="output directory (DIR/summaries.jsonl)")
-    parser.add_argument("--config", metavar="FILE", help="TOML file whose [derivation] table sets the derivation")
+    parser.add_argument("--config", metavar="FILE",
+                        help="the daemon's TOML (docs/config.md): its [derivation] and [vehicle_track] are used")
     parser.add_argument("--set", metavar="KEY=VALUE", action="append", default=[],
-                        help="a derivation parameter (TOML value), repeatable")
+                        help="a derivation parameter (TOML value), or vehicle_track.NAME=VALUE; repeatable")
     parser.add_argument("--section-origin-m", type=float, default=0.0, metavar="X",
                         help="chainage where section 0 starts (default 0)")
     parser.add_argument("--route", metavar="FILE", help="route file (GeoJSON/CSV): chainage along it")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--json", action="store_true", help="print the report as one JSON object")
 
 
-def derivation_config(config_file: str | None, settings: Iterable[str]):
-    """DerivationConfig from an optional TOML [derivation] table plus KEY=VALUE overrides."""
-    from edge.derivation import DerivationConfig
-
-    values: dict = {}
+def replay_mapping(config_file: str | None, settings: Iterable[str]) -> dict:
+    """The daemon-format mapping: the TOML file (if any) with the KEY=VALUE overrides applied."""
+    mapping: dict = {}
     if config_file:
         with open(config_file, "rb") as f:
-            doc = tomllib.load(f)
-        values.update(doc.get("derivation", {}))
+            mapping = tomllib.load(f)
     for item in settings:
         if "=" not in item:
             raise ValueError(f"--set needs KEY=VALUE, got {item!r}")
         key, text = item.split("=", 1)
+        key = key.strip()
         try:
             value = tomllib.loads(f"v = {text}")["v"]
         except tomllib.TOMLDecodeError:
             value = text  # a bare word: take it as a string
-        values[key.strip()] = value
-    return DerivationConfig.from_mapping(values, "derivation")
+        if key.startswith("vehicle_track."):
+            mapping.setdefault("vehicle_track", {})[key.split(".", 1)[1]] = value
+        else:
+            mapping.setdefault("derivation", {})[key] = value
+    return mapping
+
+
+def derivation_config(config_file: str | None, settings: Iterable[str]):
+    """(DerivationConfig, configured VehicleTrack or None) from the daemon's TOML plus overrides.
+
+    Validated by `edge.config.config_from_mapping`, the daemon's own code: a file the
+    daemon refuses is refused here with the same problems (edge.config.ConfigError).
+    """
+    from edge.config import config_from_mapping
+
+    mapping = replay_mapping(config_file, settings)
+    cfg = config_from_mapping(mapping, source=config_file or "--set")
+    explicit = cfg.derivation.vehicle_track if "vehicle_track" in mapping else None
+    return cfg.derivation, explicit
 
 
 @dataclass
@@ -77,16 +104,26 @@ class ReplayReport:
     records: int = 0
     blocks: int = 0
     nmea_lines: int = 0
+    vehicle_track_sources: list = field(default_factory=list)  # per run: where its vehicle-track came from
+    warnings: list = field(default_factory=list)
+
+    def as_dict(self) -> dict:
+        return dataclasses.asdict(self)
 
 
 def replay_files(paths: Iterable[str], config=None, route=None, report: ReplayReport | None = None,
-                 progress=None) -> Iterator[dict]:
+                 progress=None, vehicle_track=None, vehicle_track_source: str = "the configuration") -> Iterator[dict]:
     """Summary records of raw recordings, in order (see the module docstring).
 
     `config` is an `edge.pipeline.PipelineConfig`; `progress(n_bytes)` is called per file.
+    `vehicle_track`: None, each run's own (its metadata's), else `config.derivation`'s;
+    an `edge.params.VehicleTrack`: that one, with a `vehicle-track-mismatch` warning in
+    `report.warnings` where it differs from the recording's.
     Raises RawFormatError for a file that is not a raw recording at all.
     """
     from edge import rawlog
+    from edge.core.provenance import choose_vehicle_track, recording_vehicle_track
+    from edge.params import ParameterError
     from edge.pipeline import Pipeline, PipelineConfig, PipelineMeta
 
     config = config or PipelineConfig()
@@ -102,8 +139,23 @@ def replay_files(paths: Iterable[str], config=None, route=None, report: ReplayRe
                 if pipeline is None or k != key:
                     if pipeline is not None:
                         yield from _counted(pipeline.flush(), report)
+                    try:
+                        recorded, where = recording_vehicle_track(item.extra)
+                    except ParameterError as exc:
+                        report.warnings.append(f"{path}: {exc}; not used")
+                        recorded, where = None, None
+                    if vehicle_track is None and recorded is None:
+                        chosen_vt, source, warning = config.derivation.vehicle_track, vehicle_track_source, None
+                    else:
+                        choice = choose_vehicle_track(recorded, where, vehicle_track, vehicle_track_source)
+                        chosen_vt, source, warning = choice.vehicle_track, choice.source, choice.warning
+                    report.vehicle_track_sources.append(source)
+                    if warning:
+                        report.warnings.append(f"{path}: {warning}")
+                    run_config = dataclasses.replace(
+                        config, derivation=dataclasses.replace(config.derivation, vehicle_track=chosen_vt))
                     pipeline = Pipeline(PipelineMeta.from_run_metadata(item), item.sample_rate_hz, item.n_channels,
-                                        config, route=route)
+                                        run_config, route=route)
                     key = k
                     report.runs += 1
             elif isinstance(item, rawlog.AccelBlock):
@@ -128,19 +180,23 @@ def _counted(records, report: ReplayReport):
 
 
 def run(args: argparse.Namespace) -> int:
+    from edge.config import ConfigError
     from edge.params import ParameterError
     from edge.pipeline import PipelineConfig
     from edge.progress import Progress
     from edge.rawlog import RawFormatError
 
     try:
-        deriv = derivation_config(args.config, args.set)
+        deriv, explicit_vt = derivation_config(args.config, args.set)
         config = PipelineConfig(derivation=deriv, section_origin_m=args.section_origin_m)
         route = None
         if args.route:
             from edge.route import Route
 
             route = Route.from_file(args.route)
+    except ConfigError as exc:
+        print(f"roughlog replay: {exc}", file=sys.stderr)
+        return 2
     except (ValueError, ParameterError, OSError, tomllib.TOMLDecodeError) as exc:
         print(f"roughlog replay: {exc}", file=sys.stderr)
         return 2
@@ -148,6 +204,7 @@ def run(args: argparse.Namespace) -> int:
         if not os.path.isfile(p):
             print(f"roughlog replay: {p}: no such file", file=sys.stderr)
             return 1
+    vt_where = (f"{args.config} [vehicle_track]" if args.config else "--set vehicle_track.*")
     out_path = os.path.join(args.out, "summaries.jsonl")
     report = ReplayReport()
     total = sum(os.path.getsize(p) for p in args.raw)
@@ -160,7 +217,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         with Progress(total=total, label="replay", unit="B", enabled=False if args.no_progress else None) as bar, \
                 open(tmp, "w", encoding="utf-8") as f:
-            for rec in replay_files(args.raw, config, route, report, progress=bar.update):
+            for rec in replay_files(args.raw, config, route, report, progress=bar.update,
+                                    vehicle_track=explicit_vt, vehicle_track_source=vt_where):
                 f.write(json.dumps(rec, separators=(",", ":"), allow_nan=False) + "\n")
     except RawFormatError as exc:
         print(f"roughlog replay: {exc}", file=sys.stderr)
@@ -171,7 +229,17 @@ def run(args: argparse.Namespace) -> int:
         os.unlink(tmp)
         return 2
     os.replace(tmp, out_path)
+    for w in report.warnings:
+        print(f"roughlog replay: warning: {w}", file=sys.stderr)
+    code = 0 if report.records else 1  # nothing produced is not success
+    if args.json:
+        print(json.dumps({**report.as_dict(), "output": out_path, "exit_status": code}))
+        return code
     torn = f", {report.torn_files} torn (read up to the cut)" if report.torn_files else ""
     print(f"{report.files} file(s){torn}, {report.runs} run(s), {report.blocks} accel blocks, "
           f"{report.nmea_lines} NMEA lines -> {report.records} records in {out_path}")
-    return 0
+    for src in dict.fromkeys(report.vehicle_track_sources):
+        print(f"vehicle-track: {src}")
+    if not report.records:
+        print("roughlog replay: no section was derived (too short, or every segment discarded)", file=sys.stderr)
+    return code
