@@ -75,6 +75,9 @@ class AdcConfig:
     adc_id: int = 0
     can: CanAdcConfig = field(default_factory=CanAdcConfig)
     serial: SerialAdcConfig = field(default_factory=SerialAdcConfig)
+    # the ADC's anti-alias filter ([sources.adc.anti_alias], edge.core.acquisition.AntiAliasFilter),
+    # compensated by the derivation; None: not known, not compensated
+    anti_alias: Any = None
 
 
 @dataclass(frozen=True)
@@ -336,14 +339,36 @@ def config_from_mapping(mapping: dict, source: str = "configuration") -> DaemonC
         options=dict(can_options),
     )
     can_t.finish()
+    if can.interface is not None and kind == "can":
+        # the daemon opens can.Bus(interface=...): a name python-can does not know fails
+        # there, so it is refused here, where `roughlog check` sees it too
+        from can.interfaces import VALID_INTERFACES
+
+        if can.interface not in VALID_INTERFACES:
+            checker.problem(f"sources.adc.can.interface = {can.interface!r}: not a python-can interface, "
+                            f"must be one of {', '.join(sorted(VALID_INTERFACES))}")
     ser_t = adc_t.table("serial")
     serial = SerialAdcConfig(
         port=ser_t.string("port", SerialAdcConfig.port),
         baud=ser_t.integer("baud", SerialAdcConfig.baud, lo=1200, hi=20_000_000, unit="baud"),
     )
     ser_t.finish()
+    aa_raw = adc_t.raw("anti_alias", None)
+    anti_alias = None
+    if aa_raw is not None:
+        from edge.core.acquisition import AntiAliasFilter
+        from edge.params import ParameterError
+
+        if not isinstance(aa_raw, dict):
+            checker.problem(f"sources.adc.anti_alias = {aa_raw!r}: must be a table")
+        else:
+            try:
+                anti_alias = AntiAliasFilter.from_mapping(aa_raw, "sources.adc.anti_alias")
+            except (ParameterError, TypeError, ValueError) as exc:
+                checker.problem(str(exc))
     adc_t.finish()
-    adc = AdcConfig(kind=kind, sample_rate_hz=sample_rate_hz, adc_id=adc_id, can=can, serial=serial)
+    adc = AdcConfig(kind=kind, sample_rate_hz=sample_rate_hz, adc_id=adc_id, can=can, serial=serial,
+                    anti_alias=anti_alias)
 
     gps_t = sources.table("gps")
     gps = GpsConfig(

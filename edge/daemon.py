@@ -413,6 +413,7 @@ class Daemon:
                                               chans[i].sensor_id if i in chans else None) for i in range(n)),
             # the vehicle-track it derives with, so that a replay uses the same (edge.core.provenance)
             extra={"config": cfg.source, "vehicle_track": vehicle_track_values(cfg.derivation.vehicle_track),
+                   **({"anti_alias": cfg.adc.anti_alias.to_mapping()} if cfg.adc.anti_alias is not None else {}),
                    **self._metadata_extra})
 
     def _make_pipeline(self, sample_rate_hz: float, n_channels: int):
@@ -424,7 +425,8 @@ class Daemon:
         meta = PipelineMeta(vehicle_id=cfg.vehicle_id, sensor_id=sensor, run_id=self.run_id,
                             channels=tuple(ChannelMeta(c.id, c.axle_box, c.side) for c in cfg.channels))
         pcfg = PipelineConfig(derivation=cfg.derivation,
-                              timeline=TimelineConfig(min_rate_hz=cfg.min_sample_rate_hz))
+                              timeline=TimelineConfig(min_rate_hz=cfg.min_sample_rate_hz),
+                              anti_alias=cfg.adc.anti_alias)
         return Pipeline(meta, sample_rate_hz, n_channels, pcfg, route=cfg.route)
 
     def _pipeline_for(self, block):

@@ -400,11 +400,22 @@ class SectionDeriver:
     and at most ceil(K / (hop/step)) open section accumulators.
     """
 
-    def __init__(self, sample_rate_hz: float, config: DerivationConfig | None = None, n_channels: int = 1):
+    def __init__(self, sample_rate_hz: float, config: DerivationConfig | None = None, n_channels: int = 1,
+                 anti_alias=None):
         cfg = config if config is not None else DerivationConfig()
         if not isinstance(cfg, DerivationConfig):
             raise ValueError("config must be a DerivationConfig")
         check_sample_rate(sample_rate_hz, cfg)
+        # the ADC's anti-alias filter (edge.core.acquisition.AntiAliasFilter): divided out of
+        # the response within its pass band, the lines above the pass band not valid
+        self.anti_alias = anti_alias
+        if anti_alias is not None:
+            from dataclasses import replace
+
+            from edge.core.acquisition import effective_max_frequency_hz
+
+            cfg = replace(cfg, max_frequency_hz=effective_max_frequency_hz(cfg.max_frequency_hz, anti_alias,
+                                                                           float(sample_rate_hz)))
         if isinstance(n_channels, bool) or not isinstance(n_channels, (int, np.integer)) or n_channels < 1:
             raise ValueError(f"n_channels must be an integer >= 1, got {n_channels!r}")
         self.config = cfg
@@ -429,6 +440,10 @@ class SectionDeriver:
                                                     fir_duration_s=cfg.prewhiten_fir_s)
         else:
             self.prewhitening = identity_prewhitening(self.fs, cfg.vehicle_track)
+        if anti_alias is not None:
+            from edge.core.acquisition import compensated
+
+            self.prewhitening = compensated(self.prewhitening, anti_alias)
         self._spectra = SegmentSpectra(self.fs, l, self._n_lines, self._first_line, self.prewhitening,
                                        cfg.max_frequency_hz)
         self._pw = StreamingPrewhitener(self.prewhitening, self.n_channels)

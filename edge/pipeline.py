@@ -34,6 +34,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from edge.core.acquisition import AntiAliasFilter
 from edge.core.provenance import vehicle_track_values
 from edge.derivation import DerivationConfig, SectionDeriver
 from edge.timeline import Timeline, TimelineConfig
@@ -114,6 +115,7 @@ class PipelineConfig:
     derivation: DerivationConfig = field(default_factory=DerivationConfig)
     timeline: TimelineConfig = field(default_factory=TimelineConfig)
     section_origin_m: float = 0.0
+    anti_alias: AntiAliasFilter | None = None  # the ADC's filter, compensated (edge.core.acquisition)
 
     def __post_init__(self) -> None:
         if not (isinstance(self.section_origin_m, (int, float)) and math.isfinite(self.section_origin_m)):
@@ -144,10 +146,12 @@ class Pipeline:
 
             self._chainage = RouteChainage(route)
             # route chainage: either direction, anchored to the integrated speed, off-route
-            self.deriver = RouteSectionDeriver(float(sample_rate_hz), self.config.derivation, self.n_channels)
+            self.deriver = RouteSectionDeriver(float(sample_rate_hz), self.config.derivation, self.n_channels,
+                                               anti_alias=self.config.anti_alias)
         else:
             # the deriver does its own sampling-rate check; the timeline's is the same rule
-            self.deriver = SectionDeriver(float(sample_rate_hz), self.config.derivation, self.n_channels)
+            self.deriver = SectionDeriver(float(sample_rate_hz), self.config.derivation, self.n_channels,
+                                          anti_alias=self.config.anti_alias)
         self.timeline = Timeline(self.config.timeline, float(sample_rate_hz), chainage_fn=self._chainage)
         self._parser = None
         self._pos_hist = FixedRing(_POS_HISTORY, 2)  # (position_m, utc_s)

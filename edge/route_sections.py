@@ -87,8 +87,9 @@ class RouteSectionDeriver:
     """
 
     def __init__(self, sample_rate_hz: float, config: DerivationConfig | None = None, n_channels: int = 1,
-                 direction_window_m: float = 6.0, anchor_time_constant_s: float = 10.0) -> None:
+                 direction_window_m: float = 6.0, anchor_time_constant_s: float = 10.0, anti_alias=None) -> None:
         self.config = config if config is not None else DerivationConfig()
+        self.anti_alias = anti_alias  # edge.core.acquisition.AntiAliasFilter or None
         if not (direction_window_m > 0 and math.isfinite(direction_window_m)):
             raise ValueError(f"direction_window_m must be > 0, got {direction_window_m!r}")
         if not (anchor_time_constant_s > 0 and math.isfinite(anchor_time_constant_s)):
@@ -96,7 +97,7 @@ class RouteSectionDeriver:
         self.fs = float(sample_rate_hz)
         self.n_channels = int(n_channels)
         # fail early (bad rate/config) rather than at the first decided direction
-        SectionDeriver(self.fs, self.config, self.n_channels)
+        SectionDeriver(self.fs, self.config, self.n_channels, anti_alias=self.anti_alias)
         self.direction_window_m = float(direction_window_m)
         self._alpha = 1.0 - math.exp(-1.0 / (anchor_time_constant_s * self.fs))
         self._hop = self.config.section_hop_m
@@ -213,7 +214,7 @@ class RouteSectionDeriver:
         if self.direction is not None:
             self.direction_changes += 1
         self.direction = direction
-        self._deriver = SectionDeriver(self.fs, self.config, self.n_channels)
+        self._deriver = SectionDeriver(self.fs, self.config, self.n_channels, anti_alias=self.anti_alias)
         self._offset = None
         self._last_u = math.nan
         self._off_since_u = None

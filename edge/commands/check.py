@@ -18,6 +18,7 @@ devices are opened here for ``--duration`` seconds.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 import time
@@ -33,51 +34,85 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", metavar="FILE", help="the daemon's TOML (default /etc/roughlog/roughlog.toml)")
     parser.add_argument("--config-only", action="store_true", help="only check the configuration")
     parser.add_argument("--socket", metavar="PATH", help="the running daemon's status socket (default: the config's)")
-    parser.add_argument("--data-dir", metavar="DIR", help="data directory to check (default: the config's)")
+    parser.add_argument("--data-dir", metavar="DIR", help="data directory to check (default: the running daemon's, "
+                                                          "else the config's)")
     parser.add_argument("--duration", type=float, default=5.0,
                         help="seconds to listen to the ADC and GPS when the daemon is not running (default 5)")
+    parser.add_argument("--json", action="store_true", help="print the checks as one JSON object")
 
 
 class Report:
-    def __init__(self, out=sys.stdout) -> None:
-        self.out = out
+    def __init__(self, out=None, quiet: bool = False) -> None:
+        self.out = out if out is not None else sys.stdout
+        self.quiet = quiet  # --json: lines are collected, printed once at the end
         self.failed = 0
+        self.checks: list[dict] = []
 
-    def line(self, ok: bool | None, name: str, text: str) -> None:
+    def line(self, ok: bool | None, name: str, text: str, details: list[str] | None = None) -> None:
         tag = {True: "PASS", False: "FAIL", None: "SKIP"}[ok]
         if ok is False:
             self.failed += 1
-        print(f"{tag} {name}: {text}", file=self.out, flush=True)
+        self.checks.append({"check": name, "result": tag, "text": text, "details": list(details or [])})
+        if not self.quiet:
+            print(f"{tag} {name}: {text}", file=self.out, flush=True)
+            for d in details or []:
+                print(f"     - {d}", file=self.out, flush=True)
+
+    def finish(self) -> int:
+        code = 1 if self.failed else 0
+        if self.quiet:
+            print(json.dumps({"checks": self.checks, "failed": self.failed, "exit_status": code}), file=self.out)
+        return code
 
 
-def run(args: argparse.Namespace) -> int:
-    from edge.config import ConfigError, config_from_mapping, load_config
-
-    rep = Report()
-    try:
-        cfg = load_config(args.config)
-        rep.line(True, "config", f"{cfg.source} is valid (vehicle {cfg.vehicle_id or '-'}, ADC {cfg.adc.kind} "
-                                 f"{cfg.adc.sample_rate_hz:g} Hz >= minimum {cfg.min_sample_rate_hz:.1f} Hz, "
-                                 f"{len(cfg.channels)} channel{'' if len(cfg.channels) == 1 else 's'})")
-    except ConfigError as exc:
-        rep.line(False, "config", f"{len(exc.problems)} problem(s)")
-        for p in exc.problems:
-            print(f"     - {p}", flush=True)
-        cfg = None
-    if args.config_only:
-        return 1 if rep.failed else 0
-    if cfg is None:
-        cfg = config_from_mapping({})  # the remaining checks on the defaults
-    data_dir = Path(args.data_dir) if args.data_dir else cfg.storage.data_dir
-    check_disk(rep, data_dir, cfg.storage.reserve_bytes)
-    live = None
-    socket = Path(args.socket) if args.socket else cfg.status.socket
+def _query(socket: Path) -> dict | None:
     try:
         from edge.status import query_status
 
-        live = query_status(socket, timeout_s=2.0)
+        return query_status(socket, timeout_s=2.0)
     except (OSError, ValueError):
-        live = None
+        return None
+
+
+def run(args: argparse.Namespace) -> int:
+    from edge.config import DEFAULT_CONFIG_PATH, DEFAULT_SOCKET_PATH, ConfigError, config_from_mapping, load_config
+
+    rep = Report(quiet=args.json)
+    live = None
+    config_path = args.config
+    if config_path is None and not args.config_only:
+        # no file named: the running daemon's own configuration is the one to check
+        live = _query(Path(args.socket) if args.socket else DEFAULT_SOCKET_PATH)
+        src = (live or {}).get("config")
+        if isinstance(src, str) and os.path.isfile(src):
+            config_path = src
+    # the daemon's own loader: `check` passes exactly what `roughlog run` would start with
+    cfg = None
+    try:
+        if config_path is None and live is not None:
+            rep.line(True, "config", f"the running daemon's ({live.get('config')}), validated when it started")
+        elif config_path is None and not DEFAULT_CONFIG_PATH.exists():
+            raise ConfigError([f"no configuration file at {DEFAULT_CONFIG_PATH} (give --config FILE): the daemon "
+                               f"would start on the built-in defaults, with no vehicle id"], "defaults")
+        else:
+            cfg = load_config(config_path)
+            n = len(cfg.channels)
+            rep.line(True, "config", f"{cfg.source} is valid (vehicle {cfg.vehicle_id or '-'}, ADC {cfg.adc.kind} "
+                                     f"{cfg.adc.sample_rate_hz:g} Hz >= minimum {cfg.min_sample_rate_hz:.1f} Hz, "
+                                     f"{n} channel{'' if n == 1 else 's'} configured)")
+    except ConfigError as exc:
+        rep.line(False, "config", f"{len(exc.problems)} problem(s) in {exc.source}", exc.problems)
+    if args.config_only:
+        return rep.finish()
+    if cfg is None:
+        cfg = config_from_mapping({})  # the remaining checks on the defaults
+    if live is None:
+        live = _query(Path(args.socket) if args.socket else cfg.status.socket)
+    # the directory the running daemon writes to, not the configuration's guess
+    live_dir = ((live or {}).get("disk") or {}).get("data_dir")
+    data_dir = Path(args.data_dir) if args.data_dir else Path(live_dir) if live_dir else cfg.storage.data_dir
+    check_disk(rep, data_dir, cfg.storage.reserve_bytes, "the running daemon's" if live_dir and not args.data_dir
+               else None)
     if live is not None:
         gps_utc = check_sources_live(rep, live, cfg)
     else:
@@ -86,15 +121,31 @@ def run(args: argparse.Namespace) -> int:
         check_clock(rep, gps_utc)
     else:
         check_clock(rep, None)
-    return 1 if rep.failed else 0
+    return rep.finish()
 
 
-def check_disk(rep: Report, data_dir: Path, reserve_bytes: int) -> None:
+def check_disk(rep: Report, data_dir: Path, reserve_bytes: int, whose: str | None = None) -> None:
+    """Write, fsync and remove a probe file in `data_dir`; never creates a directory.
+
+    A data directory that does not exist yet is checked where the daemon would create
+    it (the nearest existing parent must be writable), and said so.
+    """
     import shutil
 
+    label = f"{whose} {data_dir}" if whose else str(data_dir)
+    if not data_dir.is_dir():
+        if data_dir.exists():
+            rep.line(False, "disk", f"{label} is not a directory")
+            return
+        parent = data_dir.parent
+        while not parent.exists() and parent != parent.parent:
+            parent = parent.parent
+        ok = os.access(parent, os.W_OK | os.X_OK)
+        rep.line(ok, "disk", f"{label} does not exist; the daemon would create it under {parent}, which is "
+                             f"{'writable' if ok else 'NOT writable'}")
+        return
     probe = data_dir / f".roughlog-check-{os.getpid()}"
     try:
-        data_dir.mkdir(parents=True, exist_ok=True)
         with open(probe, "wb") as f:
             f.write(b"roughlog check\n" * 64)
             f.flush()
@@ -102,10 +153,10 @@ def check_disk(rep: Report, data_dir: Path, reserve_bytes: int) -> None:
         probe.unlink()
         free = shutil.disk_usage(data_dir).free
     except OSError as exc:
-        rep.line(False, "disk", f"{data_dir} is not writable: {exc.strerror or exc}")
+        rep.line(False, "disk", f"{label} is not writable: {exc.strerror or exc}")
         return
     ok = free > reserve_bytes
-    rep.line(ok, "disk", f"{data_dir} writable, {free / 2**20:.0f} MiB free "
+    rep.line(ok, "disk", f"{label} writable, {free / 2**20:.0f} MiB free "
                          f"({'above' if ok else 'BELOW'} the reserve of {reserve_bytes / 2**20:.0f} MiB)")
 
 
@@ -147,8 +198,11 @@ def check_sources_live(rep: Report, live: dict, cfg) -> float | None:
             ok, text = _rate_verdict(rate, src.get("nominal_rate_hz") or cfg.adc.sample_rate_hz,
                                      src.get("min_rate_hz") or cfg.min_sample_rate_hz)
             ok = ok and src.get("state") == "open"
+            n = src.get("channels")
             rep.line(ok, "adc", f"{src.get('device')} {src.get('state')} (from the running daemon, pid "
-                                f"{live.get('pid')}): {text}, frames lost {src.get('frames_lost')}")
+                                f"{live.get('pid')}, configuration {live.get('config')}): {text}, "
+                                f"{n if n is not None else '-'} channel{'' if n == 1 else 's'}, "
+                                f"frames lost {src.get('frames_lost')}")
     gps = live.get("gps") or {}
     if not gps.get("enabled", True):
         rep.line(None, "gps", "disabled in the configuration")

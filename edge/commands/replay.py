@@ -82,7 +82,8 @@ def replay_mapping(config_file: str | None, settings: Iterable[str]) -> dict:
 
 
 def derivation_config(config_file: str | None, settings: Iterable[str]):
-    """(DerivationConfig, configured VehicleTrack or None) from the daemon's TOML plus overrides.
+    """(DerivationConfig, configured VehicleTrack or None, configured AntiAliasFilter or None)
+    from the daemon's TOML plus overrides.
 
     Validated by `edge.config.config_from_mapping`, the daemon's own code: a file the
     daemon refuses is refused here with the same problems (edge.config.ConfigError).
@@ -92,7 +93,7 @@ def derivation_config(config_file: str | None, settings: Iterable[str]):
     mapping = replay_mapping(config_file, settings)
     cfg = config_from_mapping(mapping, source=config_file or "--set")
     explicit = cfg.derivation.vehicle_track if "vehicle_track" in mapping else None
-    return cfg.derivation, explicit
+    return cfg.derivation, explicit, cfg.adc.anti_alias
 
 
 @dataclass
@@ -105,6 +106,7 @@ class ReplayReport:
     blocks: int = 0
     nmea_lines: int = 0
     vehicle_track_sources: list = field(default_factory=list)  # per run: where its vehicle-track came from
+    anti_alias_sources: list = field(default_factory=list)  # per run: the ADC filter compensated, where from
     warnings: list = field(default_factory=list)
 
     def as_dict(self) -> dict:
@@ -122,6 +124,7 @@ def replay_files(paths: Iterable[str], config=None, route=None, report: ReplayRe
     Raises RawFormatError for a file that is not a raw recording at all.
     """
     from edge import rawlog
+    from edge.core.acquisition import recording_anti_alias
     from edge.core.provenance import choose_vehicle_track, recording_vehicle_track
     from edge.params import ParameterError
     from edge.pipeline import Pipeline, PipelineConfig, PipelineMeta
@@ -152,8 +155,19 @@ def replay_files(paths: Iterable[str], config=None, route=None, report: ReplayRe
                     report.vehicle_track_sources.append(source)
                     if warning:
                         report.warnings.append(f"{path}: {warning}")
+                    aa = config.anti_alias
+                    if aa is None:  # the ADC's filter the recording states (edge.core.acquisition)
+                        try:
+                            aa, aa_where = recording_anti_alias(item.extra, item.sample_rate_hz)
+                        except ParameterError as exc:
+                            report.warnings.append(f"{path}: {exc}; not compensated")
+                            aa, aa_where = None, None
+                        report.anti_alias_sources.append(aa_where or "none known (not compensated)")
+                    else:
+                        report.anti_alias_sources.append("the configuration ([sources.adc.anti_alias])")
                     run_config = dataclasses.replace(
-                        config, derivation=dataclasses.replace(config.derivation, vehicle_track=chosen_vt))
+                        config, derivation=dataclasses.replace(config.derivation, vehicle_track=chosen_vt),
+                        anti_alias=aa)
                     pipeline = Pipeline(PipelineMeta.from_run_metadata(item), item.sample_rate_hz, item.n_channels,
                                         run_config, route=route)
                     key = k
@@ -187,8 +201,8 @@ def run(args: argparse.Namespace) -> int:
     from edge.rawlog import RawFormatError
 
     try:
-        deriv, explicit_vt = derivation_config(args.config, args.set)
-        config = PipelineConfig(derivation=deriv, section_origin_m=args.section_origin_m)
+        deriv, explicit_vt, anti_alias = derivation_config(args.config, args.set)
+        config = PipelineConfig(derivation=deriv, section_origin_m=args.section_origin_m, anti_alias=anti_alias)
         route = None
         if args.route:
             from edge.route import Route
@@ -240,6 +254,8 @@ def run(args: argparse.Namespace) -> int:
           f"{report.nmea_lines} NMEA lines -> {report.records} records in {out_path}")
     for src in dict.fromkeys(report.vehicle_track_sources):
         print(f"vehicle-track: {src}")
+    for src in dict.fromkeys(report.anti_alias_sources):
+        print(f"anti-alias filter: {src}")
     if not report.records:
         print("roughlog replay: no section was derived (too short, or every segment discarded)", file=sys.stderr)
     return code

@@ -282,6 +282,14 @@ class SimulatedTram:
             self.adc_pty.close()
 
 
+def _simulated_anti_alias(scenario, sample_rate_hz: float) -> dict:
+    """The simulated ADC's own anti-alias filter (sim/sensor.py) as [sources.adc.anti_alias]."""
+    from edge.core.acquisition import recording_anti_alias
+
+    aa, _ = recording_anti_alias({"scenario": scenario.to_mapping()}, sample_rate_hz)
+    return {"anti_alias": aa.to_mapping()} if aa is not None else {}
+
+
 def simulated_config(scenario, run, data_dir: Path, tram: SimulatedTram, config_path: str | None):
     """The daemon's configuration for the simulated tram (sources: the emulators)."""
     from edge.config import config_from_mapping
@@ -312,7 +320,8 @@ def simulated_mapping(scenario, run, data_dir: Path, tram: SimulatedTram, config
     mapping = {
         **base,
         "vehicle": {"id": scenario.run.vehicle_id},
-        "sources": {"adc": {**adc, "sample_rate_hz": float(run.sample_rate_hz), "adc_id": 0},
+        "sources": {"adc": {**adc, "sample_rate_hz": float(run.sample_rate_hz), "adc_id": 0,
+                            **_simulated_anti_alias(scenario, float(run.sample_rate_hz))},
                     "gps": {"port": tram.pty.slave_path, "baud": int(scenario.gps.baud)}},
         "channels": [{"id": i, "axle_box": c.axle_box, "side": c.rail, "sensor_id": scenario.run.sensor_id}
                      for i, c in enumerate(scenario.acquisition.channels)],
@@ -341,6 +350,8 @@ def run_simulated(scenario_name: str, data_dir: Path, speedup: float = DEFAULT_S
         print(f"roughlog run: scenario {scenario_name!r}: {exc}", file=sys.stderr)
         return 2
     data_dir.mkdir(parents=True, exist_ok=True)
+    # said at once: simulating (or reading the cache) takes seconds to a minute
+    print(f"roughlog: preparing the simulated tram, scenario {scenario.run.name!r} ...", file=out, flush=True)
     # ROUGHLOG_SIM_CACHE: where simulated runs are kept (tests share one); default DATA_DIR/.simcache
     run = load_simulated_run(scenario, Path(os.environ.get("ROUGHLOG_SIM_CACHE") or data_dir / ".simcache"))
     truth = data_dir / "truth" / f"{scenario.run.name}.csv"
@@ -376,12 +387,16 @@ def run_simulated(scenario_name: str, data_dir: Path, speedup: float = DEFAULT_S
     print(f"roughlog: simulated tram, scenario {scenario.run.name!r} ({scenario.run_length_m:.0f} m, "
           f"{tram.duration_s:.0f} s of run{', looping' if loop else ''}) at {speedup:g}x real time; "
           f"data in {data_dir}", file=out, flush=True)
+    print(f"roughlog: status socket {cfg.status.socket} (roughlog status finds it, or: roughlog status --socket "
+          f"{cfg.status.socket})", file=out, flush=True)
+    pointer = None
     try:
         try:
             daemon.start()
         except Exception:
             tram.stop()
             raise
+        pointer = publish_simulated_socket(cfg.status.socket)
         # the daemon's CAN bus and GPS port are open (READY): the tram sets off
         tram.start()
         total = None if loop else tram.duration_s
@@ -401,6 +416,8 @@ def run_simulated(scenario_name: str, data_dir: Path, speedup: float = DEFAULT_S
         ok = daemon.stop()
     finally:
         tram.stop()
+        if pointer is not None:
+            withdraw_simulated_socket(pointer, cfg.status.socket)
         for s, h in old.items():
             signal.signal(s, h)
     records = [r for r in _read_records(cfg.storage.summaries_dir, run_id)]
@@ -413,6 +430,41 @@ def run_simulated(scenario_name: str, data_dir: Path, speedup: float = DEFAULT_S
     if tram.errors():
         return 1
     return 0 if ok else 1
+
+
+def simulated_socket_pointer() -> Path:
+    """Where `roughlog run --simulate` leaves a symlink to its status socket for `roughlog status`.
+
+    ``$XDG_RUNTIME_DIR/roughlog-simulated.sock``, else ``/tmp/roughlog-<uid>-simulated.sock``.
+    """
+    runtime = os.environ.get("XDG_RUNTIME_DIR")
+    if runtime and os.path.isdir(runtime):
+        return Path(runtime) / "roughlog-simulated.sock"
+    return Path(f"/tmp/roughlog-{os.getuid()}-simulated.sock")
+
+
+def publish_simulated_socket(socket_path: Path) -> Path | None:
+    """Point the well-known name at this run's socket (the newest simulated run wins)."""
+    pointer = simulated_socket_pointer()
+    tmp = pointer.with_name(f"{pointer.name}.{os.getpid()}")
+    try:
+        if tmp.is_symlink():
+            tmp.unlink()
+        tmp.symlink_to(Path(socket_path).absolute())
+        os.replace(tmp, pointer)
+    except OSError as exc:
+        LOG.warning("cannot publish the status socket at %s: %s", pointer, exc)
+        return None
+    return pointer
+
+
+def withdraw_simulated_socket(pointer: Path, socket_path: Path) -> None:
+    """Remove the pointer if it still points at this run's socket."""
+    try:
+        if pointer.is_symlink() and Path(os.readlink(pointer)) == Path(socket_path).absolute():
+            pointer.unlink()
+    except OSError:
+        pass
 
 
 def _read_records(summaries_dir: Path, run_id: str) -> list[dict]:

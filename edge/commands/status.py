@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -36,8 +37,21 @@ def run(args: argparse.Namespace) -> int:
     try:
         status = query_status(path)
     except (OSError, ValueError) as exc:
-        print(f"roughlog status: no daemon answers on {path}: {exc}", file=sys.stderr)
-        return 1
+        status = None
+        tried = f"no daemon answers on {path}: {exc}"
+        if not args.socket and not args.config:
+            # no socket named: a simulated daemon (roughlog run --simulate) says where its socket is
+            from edge.commands.run import simulated_socket_pointer
+
+            pointer = simulated_socket_pointer()
+            if pointer.is_symlink():
+                try:
+                    status = query_status(pointer)
+                except (OSError, ValueError) as exc2:
+                    tried += f"; nor on the simulated daemon's {os.readlink(pointer)}: {exc2}"
+        if status is None:
+            print(f"roughlog status: {tried}", file=sys.stderr)
+            return 1
     if args.json:
         print(json.dumps(status, indent=1))
     else:
