@@ -35,6 +35,7 @@ from edge.bands import (EXTENSIONS, BandGrid, band_edges, exact_centres_cpm, iso
                         level_db, nominal_wavelengths_m)
 from scipy import fft as sfft
 
+from edge.core.quality import band_uncertainty_db, band_variance_factors, section_flags
 from edge.inverse import StreamingPrewhitener, cell_means, design_prewhitening, identity_prewhitening
 from edge.receptance import transfer
 from edge.params import ParameterError, VehicleTrack
@@ -45,7 +46,7 @@ SCHEMA_VERSION = 1
 MODES = ("paper", "inverse")
 _EPS_M = 1e-9          # positions within 1 nm of a segment boundary count as on it
 _CHUNK = 8192          # most input samples processed at a time (bounds the buffer)
-_F_MISSING, _F_GPS, _F_REVERSE = 1, 2, 4
+_F_MISSING, _F_GPS, _F_REVERSE, _F_SETTLE = 1, 2, 4, 8
 _STRETCHES = 32        # inverse mode: stretches of a segment with their own speed in the response
 _BATCH = 16            # inverse mode: most segments resampled and transformed together (bounds memory)
 
@@ -432,6 +433,7 @@ class SectionDeriver:
         self._n_lines = int(math.ceil(hi[-1] * l + 0.5)) + 1
         self._first_line = max(int(math.floor(lo[0] * l + 0.5)), 1)
         self._band_grid = BandGrid(self._n_lines, 1.0 / l, self._centres)
+        self._band_var = band_variance_factors(self._n_lines, 1.0 / l, self._centres)  # edge.core.quality
         self.limit_db = iso3095_limit_db(self.bands_m, cfg.iso3095_extension)
         if cfg.prewhiten:
             top = min(0.45 * self.fs, 2.0 * cfg.v_max_mps * hi[-1])
@@ -684,7 +686,7 @@ class SectionDeriver:
             if self._gap_run > self._gap_free:
                 anchor[n - 1] = g0 + n - 1
             anchor = np.maximum(np.maximum.accumulate(anchor), self._last_bad)
-            flags = np.where(gidx - anchor <= self._settle, _F_MISSING, 0).astype(np.uint8)
+            flags = np.where(gidx - anchor <= self._settle, _F_SETTLE, 0).astype(np.uint8)
         if not np.all(v):
             flags[~v] |= _F_MISSING
         if last_bad is not None:
@@ -841,6 +843,8 @@ class SectionDeriver:
     def _reason_from_flags(f: int) -> str | None:
         if f & _F_MISSING:
             return "missing-samples"
+        if f & _F_SETTLE:
+            return "settling"  # the pre-whitening's memory after a start or a gap
         if f & _F_GPS:
             return "gps-gap"
         if f & _F_REVERSE:
@@ -1236,6 +1240,10 @@ class SectionDeriver:
         sp = acc.speeds
         vmin = float(min(sp)) if sp else None
         vmax = float(max(sp)) if sp else None
+        quality.extend(section_flags(
+            acc.used, self._k, vmax, cfg.v_max_mps,
+            band_uncertainty_db(self._band_var, acc.used, cfg.segment_overlap) if acc.used else None,
+            self.bands_m, np.isfinite(levels[0])))
         vmean = float(np.mean(acc.v_avgs)) if acc.v_avgs else None
         start = acc.index * cfg.section_hop_m
         out = []

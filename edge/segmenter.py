@@ -13,7 +13,7 @@ import numpy as np
 
 # discard reasons of the shared record, in the order a segment is tested
 DISCARD_REASONS = ("missing-samples", "gps-gap", "reversing", "low-speed", "smearing",
-                   "off-route", "queue-overflow", "below-min-rate")
+                   "off-route", "queue-overflow", "below-min-rate", "settling")
 
 
 def exit_speed_mps(v1_mps, accel_mps2, length_m):

@@ -86,7 +86,7 @@ def test_anchoring_removes_gps_noise_from_the_chainage(rail):
     full = [s.section for s in anchored if s.index >= 3]
     assert len(full) >= 6
     for sec in full:  # every segment kept, each segment's speed right to a few per cent
-        assert sec.segments_used >= 9 and set(sec.segments_discarded) <= {"missing-samples"}, sec.segments_discarded
+        assert sec.segments_used >= 9 and set(sec.segments_discarded) <= {"missing-samples", "settling"}, sec.segments_discarded
         assert 9.5 < sec.speed_min_mps <= sec.speed_max_mps < 10.5
     # the same chainage without the speed to anchor it: segment speeds from the noisy
     # chainage alone are far off, and most segments are discarded for it (the paper

@@ -130,7 +130,9 @@ def test_missing_samples_with_prewhitening_discard_the_settling_after_a_long_gap
         secs = by_index(d.feed(noise(n), pos, valid=valid) + d.flush())
         settle_m = d.prewhitening.settle_samples / FS * 10 if long_gap else 0.0
         end_m = 101 + gap_s * 10
-        n_missing = sum(s.segments_discarded.get("missing-samples", 0) for s in secs.values() if s.index >= 4)
+        # the gap itself is "missing-samples", the settling after it "settling"
+        n_missing = sum(s.segments_discarded.get("missing-samples", 0) + s.segments_discarded.get("settling", 0)
+                        for s in secs.values() if s.index >= 4)
         expected = len([g for g in range(40, 100) if 2 * g < end_m + settle_m + 0.01 and 2 * g + 4 > 101])
         assert n_missing == expected, (gap_s, n_missing, expected)
 
@@ -373,7 +375,7 @@ def test_a_gap_in_the_stream_discards_the_settling_after_it(mode):
     after = [i for i, s in marked.items() if s.chainage_start_m >= settled_m and s.chainage_end_m <= 190.0]
     assert inside and after
     for i in inside:
-        assert marked[i].segments_used == 0 and marked[i].segments_discarded == {"missing-samples": 10}
+        assert marked[i].segments_used == 0 and marked[i].segments_discarded == {"settling": 10}
         assert unmarked[i].segments_used == 10  # what mark_gap prevents
     for i in after:
         assert marked[i].segments_used == 10
