@@ -425,6 +425,7 @@ def read_summaries(paths: Iterable[str | Path], warn: IO[str] | None = None) -> 
     warn = sys.stderr if warn is None else warn
     records: list[dict] = []
     for path in (Path(p) for p in paths):
+        bad: list[int] = []  # one warning per file, not one per line (a wrong file has thousands)
         try:
             with open(path, encoding="utf-8", errors="replace") as f:
                 for line_no, line in enumerate(f, start=1):
@@ -435,9 +436,14 @@ def read_summaries(paths: Iterable[str | Path], warn: IO[str] | None = None) -> 
                     except json.JSONDecodeError:
                         rec = None
                     if not isinstance(rec, dict):
-                        warn.write(f"roughlog: {path}: line {line_no}: not a JSON object, skipped\n")
+                        bad.append(line_no)
                         continue
                     records.append(rec)
         except OSError as exc:
             raise AggregateError(f"{path}: cannot read summaries: {exc.strerror or exc}") from None
+        if len(bad) == 1:
+            warn.write(f"roughlog: {path}: line {bad[0]}: not a JSON object, skipped\n")
+        elif bad:
+            first = ", ".join(str(n) for n in bad[:3]) + (", ..." if len(bad) > 3 else "")
+            warn.write(f"roughlog: {path}: {len(bad)} line(s) not JSON objects, skipped (lines {first})\n")
     return records

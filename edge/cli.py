@@ -40,6 +40,7 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
         prog="roughlog",
         description="Rail roughness spectra (EN 15610 one-third octaves, dB re 1 um) from axle-box vibration.",
     )
+    parser.add_argument("--version", action="version", version=f"roughlog {version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     for name, (module_name, help_text) in COMMANDS.items():
@@ -48,6 +49,16 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
         if only is None or only == name:
             importlib.import_module(module_name).configure(p)
     return parser
+
+
+def version() -> str:
+    """The installed distribution's version (pyproject.toml), or "unknown" when run from a bare tree."""
+    from importlib import metadata
+
+    try:
+        return metadata.version("roughlog")
+    except metadata.PackageNotFoundError:
+        return "unknown (not installed)"
 
 
 def _command_in(argv: list[str]) -> str | None:

@@ -57,6 +57,9 @@ class PlotResult:
     series: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)
 
 
+
+ISO3095_DEFINED_MAX_M = 0.4  # the longest wavelength ISO 3095:2013 gives a limit for
+
 def import_matplotlib():
     """Return (Figure, FigureCanvasAgg), or raise ImportError saying how to install matplotlib."""
     try:
@@ -189,8 +192,9 @@ def plot_spectrum(records: Sequence[dict], out: str | Path, section: int | None 
     chosen = select_section_records(records, section, chainage_m)
     many = len(chosen) > 1
     if psd and not all(isinstance(r.get("psd"), dict) for r in chosen):
-        raise PlotError(f"section {chosen[0].get('section')}: the records carry no narrow-band psd "
-                        "(the derivation writes it only when configured to)")
+        raise PlotError(f"section {chosen[0].get('section')}: the records carry no narrow-band psd; the "
+                        "derivation writes it with include_psd = true ([derivation] include_psd = true in "
+                        "the daemon's TOML, or roughlog replay --set include_psd=true)")
     fig, axes = _new_figure(2 if psd else 1, height_ratios=[3, 2] if psd else None)
     ax = axes[0]
     all_levels, invalid_bands = [], set()
@@ -206,8 +210,16 @@ def plot_spectrum(records: Sequence[dict], out: str | Path, section: int | None 
     limit = _arr(ref.get("limit_db"))
     bands = _arr(ref.get("bands_m"))
     if limit.size == bands.size and np.isfinite(limit).any():
-        ax.plot(bands, limit, color="black", linestyle="--", linewidth=1.5, marker="_", markersize=12,
-                label="ISO 3095 limit")
+        # ISO 3095:2013 defines the limit from 40 cm down (method.md section 7); above 40 cm the
+        # record's extension is a choice, drawn apart and labelled as such
+        defined = bands <= ISO3095_DEFINED_MAX_M * (1 + 1e-9)
+        ax.plot(bands, np.where(defined, limit, np.nan), color="black", linestyle="--", linewidth=1.5,
+                marker="_", markersize=12, label="ISO 3095 limit")
+        if np.any(~defined & np.isfinite(limit)):
+            ext = np.flatnonzero(~defined)
+            ext = np.r_[ext, ext[-1] + 1] if ext[-1] + 1 < bands.size else ext  # joined to the 40 cm point
+            ax.plot(bands[ext], limit[ext], color="0.55", linestyle=":", linewidth=1.2,
+                    label="extension above 40 cm (not ISO 3095)")
     finite = np.concatenate([lv[np.isfinite(lv)] for lv in all_levels] + [limit[np.isfinite(limit)]])
     lo = (np.floor(finite.min() / 5) * 5 - 5) if finite.size else -20.0
     hi = (np.ceil(finite.max() / 5) * 5 + 5) if finite.size else 30.0

@@ -101,3 +101,58 @@ def test_check_against_the_running_daemon_uses_its_directory_and_channels(simula
     assert "1 channel," in r.stdout, r.stdout
     assert not Path("/var/lib/roughlog").exists() or "/var/lib/roughlog" not in r.stdout
     assert "PASS config: the running daemon's" in r.stdout
+
+
+def test_version(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["--version"])
+    assert exc.value.code == 0
+    out = capsys.readouterr().out
+    assert out.startswith("roughlog ") and "unknown" not in out
+
+
+def _records(n=3):
+    import numpy as np
+
+    from edge.derivation import DerivationConfig, derive_sections
+
+    fs = 2000.0
+    m = int(80 / 10 * fs)
+    a = np.random.default_rng(2).standard_normal(m)
+    secs = derive_sections(a, fs, np.arange(m) * 10 / fs, DerivationConfig(prewhiten=False, mode="paper"))
+    return [s.record(time_start_utc="2026-01-01T10:00:00Z", time_end_utc="2026-01-01T10:00:02Z") for s in secs][:n]
+
+
+def test_aggregate_with_nothing_produced_exits_non_zero(tmp_path, capsys):
+    path = tmp_path / "s.jsonl"
+    path.write_text("".join(json.dumps(r) + "\n" for r in _records()))  # run chainage: left out by default
+    code = main(["aggregate", str(path), "--out", str(tmp_path / "agg.jsonl"), "--no-progress"])
+    assert code == 1 and "no record written" in capsys.readouterr().err
+
+
+def test_plot_one_warning_for_a_wrong_file_psd_names_its_setting_iso_limit_not_drawn_above_40_cm(tmp_path, capsys):
+    from edge import plots
+    from edge.aggregate import read_summaries
+
+    wrong = tmp_path / "wrong.txt"
+    wrong.write_text("not json\n" * 5000)
+    good = tmp_path / "s.jsonl"
+    good.write_text("".join(json.dumps(r) + "\n" for r in _records()))
+    recs = read_summaries([wrong, good])
+    err = capsys.readouterr().err
+    assert len(err.splitlines()) == 1 and "5000 line(s)" in err and len(recs) == 3
+    assert main(["plot", "spectrum", str(good), "--section", "0", "--psd", "--out", str(tmp_path / "p.png")]) == 2
+    assert "include_psd = true" in capsys.readouterr().err
+    res = plots.plot_spectrum(recs, tmp_path / "s.png", section=0)
+    import numpy as np
+
+    iso = res.series["ISO 3095 limit"]
+    assert max(iso["x"][np.isfinite(iso["y"])]) <= 0.4 + 1e-9  # ISO 3095 defines nothing above 40 cm
+    assert "extension above 40 cm (not ISO 3095)" in res.series
+
+
+def test_adc_report_shows_no_python_reprs(capsys):
+    code = main(["adc", "--bus", "virtual:truth-empty-bus", "--duration", "0.3", "--interval", "1"])
+    out = capsys.readouterr().out
+    assert code == 1 and "rate: measured - " in out
+    assert "None" not in out and "nan" not in out.lower().replace("nanos", "")

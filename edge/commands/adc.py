@@ -21,6 +21,14 @@ import sys
 import time
 
 
+
+def _shown(value, unit: str) -> str:
+    """A measured value with its unit for people: "-" when there is none (never "None Hz")."""
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+        return "-"
+    return f"{value}{unit}"
+
+
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
     parser.epilog = ("examples:\n"
@@ -195,8 +203,9 @@ def _report(out, args, decoder, counters, src, clock, totals, effective_hz, min_
                      f"{cfg.scale_mps2_per_count:.6g} m/s2/count (full scale {cfg.full_scale_mps2:.1f} m/s2)")
     verdict = ("no samples" if not math.isfinite(effective_hz) else
                ("BELOW MINIMUM" if effective_hz < min_rate else "ok"))
-    lines.append(f"rate: measured {rep['rate_hz']} Hz ({rep['rate_offset_ppm']} ppm), effective per channel "
-                 f"{rep['effective_rate_hz']} Hz vs minimum {min_rate:.1f} Hz: {verdict}")
+    lines.append(f"rate: measured {_shown(rep['rate_hz'], ' Hz')} ({_shown(rep['rate_offset_ppm'], ' ppm')}), "
+                 f"effective per channel {_shown(rep['effective_rate_hz'], ' Hz')} vs minimum {min_rate:.1f} Hz: "
+                 f"{verdict}")
     k = rep["counters"]
     lines.append("frames: " + ", ".join(f"{n} {k.get(n, 0)}" for n in (
         "frames_ok", "frames_lost", "frames_duplicated", "frames_reordered", "frames_late", "unknown_id",

@@ -12,7 +12,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "Output: JSON Lines, one 'section' record per (period, mode, rail[, direction], section)\n"
         "with the mean-square average band levels over the passes, their number and spread,\n"
         "then one 'rms' record per RMS section (docs/aggregate.md, docs/aggregate.schema.json).\n"
-        "Needs DuckDB: pip install 'roughlog[depot]'.")
+        "Needs DuckDB: pip install 'roughlog[depot]'.\n"
+        "exit status: 0 records written, 1 none (every summary left out), 2 bad input, 3 DuckDB missing")
     parser.add_argument("summaries", nargs="+", metavar="SUMMARIES",
                         help="summary JSON Lines files (.jsonl, optionally .gz)")
     parser.add_argument("--by", choices=("day", "week"), default="day",
@@ -60,4 +61,8 @@ def run(args: argparse.Namespace) -> int:
         n_sections = sum(1 for r in records if r["kind"] == "section")
         print(f"roughlog aggregate: wrote {n} records ({n_sections} section, {n - n_sections} rms) "
               f"to {args.out}", file=sys.stderr)
+    if not records:  # nothing produced is not success
+        print("roughlog aggregate: no record written: every summary was left out (see docs/aggregate.md)",
+              file=sys.stderr)
+        return 1
     return 0
