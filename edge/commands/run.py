@@ -66,9 +66,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def _setup_logging(quiet: bool) -> None:
-    # journald stamps time and unit: keep lines short; stderr is line buffered
-    logging.basicConfig(stream=sys.stderr, level=logging.WARNING if quiet else logging.INFO,
-                        format="%(levelname)s %(name)s: %(message)s", force=True)
+    # journald stamps time and unit: keep lines short; stderr is line buffered. Under
+    # systemd (JOURNAL_STREAM is our stderr) each line carries its <N> priority
+    from edge.service.journal import formatter_for
+
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(formatter_for(sys.stderr, "%(levelname)s %(name)s: %(message)s"))
+    logging.basicConfig(handlers=[handler], level=logging.WARNING if quiet else logging.INFO, force=True)
 
 
 def _config_error(exc) -> int:

@@ -1,0 +1,1 @@
+"""The vehicle service: the daemon, its configuration, storage, status and systemd glue (docs/architecture.md)."""
