@@ -28,9 +28,9 @@ import time
 _HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != _HERE]
 
-from edge.commands.compare import truth_levels_db  # noqa: E402
+from edge.depot.compare import truth_levels_db  # noqa: E402
 from edge.commands.replay import replay_files  # noqa: E402
-from edge.pipeline import PipelineConfig  # noqa: E402
+from edge.core.pipeline import PipelineConfig  # noqa: E402
 from sim.run import read_truth_csv, write_scenario  # noqa: E402
 from sim.scenario import Scenario  # noqa: E402
 
@@ -51,8 +51,8 @@ def section0(raw: str, origin: float, compensate: bool) -> dict:
 
 def _uncompensated(raw: str, cfg: PipelineConfig) -> list[dict]:
     # the replay's loop with no anti-alias filter known: the derivation as it was before
-    from edge import rawlog
-    from edge.pipeline import Pipeline, PipelineMeta
+    from edge.formats import rawlog
+    from edge.core.pipeline import Pipeline, PipelineMeta
 
     out: list[dict] = []
     pipe = None

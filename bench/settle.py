@@ -24,7 +24,7 @@ sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != _HERE]
 
 import numpy as np  # noqa: E402
 
-from edge.derivation import DerivationConfig, SectionDeriver  # noqa: E402
+from edge.core.derivation import DerivationConfig, SectionDeriver  # noqa: E402
 from sim.freqdomain import constant_speed_record, random_profile  # noqa: E402
 
 FS, V = 10000.0, 10.0

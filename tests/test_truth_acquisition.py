@@ -12,10 +12,10 @@ import pytest
 from scipy import signal
 
 from edge.commands.replay import replay_files
-from edge.config import ConfigError, config_from_mapping
+from edge.service.config import ConfigError, config_from_mapping
 from edge.core.acquisition import AntiAliasFilter, recording_anti_alias
-from edge.params import ParameterError
-from edge.pipeline import PipelineConfig
+from edge.core.params import ParameterError
+from edge.core.pipeline import PipelineConfig
 from sim.run import write_scenario
 from sim.scenario import Scenario
 
@@ -68,7 +68,7 @@ def _sim(tmp_path, order):
 def test_1340_hz_at_13_4_mps_every_reported_band_within_half_a_db(tmp_path):
     filtered, origin = _sim(tmp_path, 4)
     reference, _ = _sim(tmp_path, 0)
-    from edge import rawlog
+    from edge.formats import rawlog
 
     meta = rawlog.read_metadata(filtered)
     aa, where = recording_anti_alias(meta.extra, meta.sample_rate_hz)

@@ -37,15 +37,15 @@ def test_check_refuses_a_can_interface_the_daemon_cannot_open(tmp_path, capsys):
     assert main(["check", "--config", str(conf), "--config-only"]) == 1
     out = capsys.readouterr().out
     assert "FAIL config" in out and "sources.adc.can.interface = 'socketcann': not a python-can interface" in out
-    # the daemon refuses it the same way (one code path: edge.config)
+    # the daemon refuses it the same way (one code path: edge.service.config)
     assert main(["run", "--config", str(conf)]) == 2
     assert "not a python-can interface" in capsys.readouterr().err
 
 
 def test_check_without_a_configuration_file_fails(tmp_path, capsys, monkeypatch):
-    import edge.config
+    import edge.service.config
 
-    monkeypatch.setattr(edge.config, "DEFAULT_CONFIG_PATH", tmp_path / "etc" / "roughlog.toml")
+    monkeypatch.setattr(edge.service.config, "DEFAULT_CONFIG_PATH", tmp_path / "etc" / "roughlog.toml")
     assert main(["check", "--config-only"]) == 1
     assert "no configuration file at" in capsys.readouterr().out
 
@@ -114,7 +114,7 @@ def test_version(capsys):
 def _records(n=3):
     import numpy as np
 
-    from edge.derivation import DerivationConfig, derive_sections
+    from edge.core.derivation import DerivationConfig, derive_sections
 
     fs = 2000.0
     m = int(80 / 10 * fs)
@@ -132,7 +132,7 @@ def test_aggregate_with_nothing_produced_exits_non_zero(tmp_path, capsys):
 
 def test_plot_one_warning_for_a_wrong_file_psd_names_its_setting_iso_limit_not_drawn_above_40_cm(tmp_path, capsys):
     from edge import plots
-    from edge.aggregate import read_summaries
+    from edge.depot.aggregate import read_summaries
 
     wrong = tmp_path / "wrong.txt"
     wrong.write_text("not json\n" * 5000)

@@ -9,7 +9,7 @@ import json
 import pytest
 
 from edge.cli import main
-from edge.commands.compare import truth_levels_db
+from edge.depot.compare import truth_levels_db
 from sim.run import read_truth_csv, write_scenario
 from sim.scenario import Scenario
 

@@ -67,7 +67,7 @@ class Report:
 
 def _query(socket: Path) -> dict | None:
     try:
-        from edge.status import query_status
+        from edge.service.status import query_status
 
         return query_status(socket, timeout_s=2.0)
     except (OSError, ValueError):
@@ -75,7 +75,7 @@ def _query(socket: Path) -> dict | None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from edge.config import DEFAULT_CONFIG_PATH, DEFAULT_SOCKET_PATH, ConfigError, config_from_mapping, load_config
+    from edge.service.config import DEFAULT_CONFIG_PATH, DEFAULT_SOCKET_PATH, ConfigError, config_from_mapping, load_config
 
     rep = Report(quiet=args.json)
     live = None
@@ -222,7 +222,7 @@ def check_sources_live(rep: Report, live: dict, cfg) -> float | None:
 
 def check_sources_direct(rep: Report, cfg, duration_s: float) -> float | None:
     """Open the ADC and the GPS here (the daemon is not running) and listen for `duration_s`."""
-    from edge.daemon import AdcInput, GpsInput, TimeScale
+    from edge.service.daemon import AdcInput, GpsInput, TimeScale
 
     ts = TimeScale(1.0)
     adc = gps = None

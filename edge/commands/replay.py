@@ -2,7 +2,7 @@
 
 Reads raw MCAP recordings (docs/formats/raw-mcap.md; torn files up to where they
 were cut), feeds their accel blocks and raw NMEA lines in reception order through
-`edge.pipeline.Pipeline` (timeline -> derivation), so the position comes from the
+`edge.core.pipeline.Pipeline` (timeline -> derivation), so the position comes from the
 recorded GPS exactly as on the vehicle, and writes DIR/summaries.jsonl (one
 section per channel a line, docs/summary.schema.json).
 
@@ -12,7 +12,7 @@ rate and channels: a rotated series) continue one pipeline, a new run starts a n
 Configuration: `--config FILE` is the daemon's own TOML (docs/config.md; its
 `[derivation]` and `[vehicle_track]` tables are used, the file is validated as the
 daemon validates it), `--set KEY=VALUE` overrides one key (a
-`edge.derivation.DerivationConfig` key, TOML value, e.g. `--set prewhiten=false`;
+`edge.core.derivation.DerivationConfig` key, TOML value, e.g. `--set prewhiten=false`;
 `--set vehicle_track.wheel_mass_kg=900` for the vehicle-track). `--section-origin-m
 X` lays the section grid from chainage X.
 
@@ -85,10 +85,10 @@ def derivation_config(config_file: str | None, settings: Iterable[str]):
     """(DerivationConfig, configured VehicleTrack or None, configured AntiAliasFilter or None)
     from the daemon's TOML plus overrides.
 
-    Validated by `edge.config.config_from_mapping`, the daemon's own code: a file the
-    daemon refuses is refused here with the same problems (edge.config.ConfigError).
+    Validated by `edge.service.config.config_from_mapping`, the daemon's own code: a file the
+    daemon refuses is refused here with the same problems (edge.service.config.ConfigError).
     """
-    from edge.config import config_from_mapping
+    from edge.service.config import config_from_mapping
 
     mapping = replay_mapping(config_file, settings)
     cfg = config_from_mapping(mapping, source=config_file or "--set")
@@ -117,17 +117,17 @@ def replay_files(paths: Iterable[str], config=None, route=None, report: ReplayRe
                  progress=None, vehicle_track=None, vehicle_track_source: str = "the configuration") -> Iterator[dict]:
     """Summary records of raw recordings, in order (see the module docstring).
 
-    `config` is an `edge.pipeline.PipelineConfig`; `progress(n_bytes)` is called per file.
+    `config` is an `edge.core.pipeline.PipelineConfig`; `progress(n_bytes)` is called per file.
     `vehicle_track`: None, each run's own (its metadata's), else `config.derivation`'s;
-    an `edge.params.VehicleTrack`: that one, with a `vehicle-track-mismatch` warning in
+    an `edge.core.params.VehicleTrack`: that one, with a `vehicle-track-mismatch` warning in
     `report.warnings` where it differs from the recording's.
     Raises RawFormatError for a file that is not a raw recording at all.
     """
-    from edge import rawlog
+    from edge.formats import rawlog
     from edge.core.acquisition import recording_anti_alias
     from edge.core.provenance import choose_vehicle_track, recording_vehicle_track
-    from edge.params import ParameterError
-    from edge.pipeline import Pipeline, PipelineConfig, PipelineMeta
+    from edge.core.params import ParameterError
+    from edge.core.pipeline import Pipeline, PipelineConfig, PipelineMeta
 
     config = config or PipelineConfig()
     report = report if report is not None else ReplayReport()
@@ -194,18 +194,18 @@ def _counted(records, report: ReplayReport):
 
 
 def run(args: argparse.Namespace) -> int:
-    from edge.config import ConfigError
-    from edge.params import ParameterError
-    from edge.pipeline import PipelineConfig
+    from edge.service.config import ConfigError
+    from edge.core.params import ParameterError
+    from edge.core.pipeline import PipelineConfig
     from edge.progress import Progress
-    from edge.rawlog import RawFormatError
+    from edge.formats.rawlog import RawFormatError
 
     try:
         deriv, explicit_vt, anti_alias = derivation_config(args.config, args.set)
         config = PipelineConfig(derivation=deriv, section_origin_m=args.section_origin_m, anti_alias=anti_alias)
         route = None
         if args.route:
-            from edge.route import Route
+            from edge.core.route import Route
 
             route = Route.from_file(args.route)
     except ConfigError as exc:

@@ -19,7 +19,7 @@ the band range (at 1340 Hz and 13.4 m/s, the paper's design point, the 25 mm ban
   frequencies, interpolated linearly in dB; not defined beyond its last frequency.
 
 The derivation divides |A|^2 out of the response it compensates (`compensated`,
-which wraps an `edge.inverse.Prewhitening`: |G H|^2 -> |G H|^2 |A|^2, in both modes),
+which wraps an `edge.core.inverse.Prewhitening`: |G H|^2 -> |G H|^2 |A|^2, in both modes),
 but only inside the filter's pass band, which ends where the correction would exceed
 ``max_correction_db`` (`pass_band_edge_hz`): lines above it are not valid, so the
 bands beyond it are reported null (quality "bands-limited").
@@ -36,8 +36,8 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from edge.inverse import Prewhitening
-from edge.params import ParameterError
+from edge.core.inverse import Prewhitening
+from edge.core.params import ParameterError
 
 RESPONSES = ("analog", "digital")
 

@@ -1,6 +1,6 @@
 """Which vehicle-track parameters a derivation used, and where they came from (docs/derivation.md).
 
-The receptance H (edge.receptance) is only as right as the vehicle-track parameters
+The receptance H (edge.core.receptance) is only as right as the vehicle-track parameters
 it is computed from (a wrong track gives errors of 9-26 dB, docs/results.md). A raw
 recording states the parameters it was made with (the daemon writes its own into
 the run metadata's ``extra.vehicle_track``; a simulated run its scenario's
@@ -17,7 +17,7 @@ import math
 from dataclasses import dataclass
 from typing import Any, Mapping
 
-from edge.params import ParameterError, VehicleTrack
+from edge.core.params import ParameterError, VehicleTrack
 
 # relative difference under which two parameter values are the same (a TOML round trip)
 _SAME_REL = 1e-9

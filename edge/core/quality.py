@@ -4,7 +4,7 @@ a band's statistical uncertainty above the tolerance, a speed above v_max.
 The statistical uncertainty of a band level (method.md section 2: sigma/m = 1/sqrt(B_e T)
 for one line, about 1/sqrt(K) for K averaged segments) is computed for the band's own
 lines: a band mean square is sum_j W_j P_j over the lines j it covers (EN 15610 Annex C
-weights W_j, edge.bands.band_weights), each P_j the mean of K Hann-windowed periodograms
+weights W_j, edge.core.bands.band_weights), each P_j the mean of K Hann-windowed periodograms
 overlapped by a fraction o. For Gaussian data the relative variance of that sum is
 
     eps^2 = c_K / K * sum_jk W_j W_k |r_(j-k)|^2 / (sum_j W_j)^2,
@@ -27,7 +27,7 @@ import math
 import numpy as np
 from scipy import signal
 
-from edge.bands import band_weights
+from edge.core.bands import band_weights
 
 UNCERTAINTY_TOLERANCE_DB = 1.0  # a band whose level is uncertain by more than this is flagged
 
