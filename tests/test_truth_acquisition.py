@@ -58,11 +58,13 @@ def test_measured_table_and_bad_values_named():
 
 
 def _sim(tmp_path, order):
-    s = Scenario.from_mapping({"roughness": {"length_m": 30.5}, "speed": {"profile": "constant", "speed_mps": 13.4},
+    # the two runs are compared with each other, not with the truth: the tapered ends may
+    # lie inside the section; the lead-in covers the pre-whitening's settling (4.16 s)
+    s = Scenario.from_mapping({"roughness": {"length_m": 23.0}, "speed": {"profile": "constant", "speed_mps": 13.4},
                                "acquisition": {"sample_rate_hz": 1340.0, "anti_alias_order": order},
-                               "simulation": {"lead_in_s": 4.5}})
+                               "simulation": {"lead_in_s": 4.3}})
     rep = write_scenario(s, tmp_path / f"o{order}")
-    return str(tmp_path / f"o{order}" / "raw.mcap"), rep["lead_in_m"] + 5.0
+    return str(tmp_path / f"o{order}" / "raw.mcap"), rep["lead_in_m"] + 0.5
 
 
 def test_1340_hz_at_13_4_mps_every_reported_band_within_half_a_db(tmp_path):

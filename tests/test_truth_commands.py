@@ -5,13 +5,11 @@ running daemon's own data directory and channel count, never creates directories
 from __future__ import annotations
 
 import json
-import os
-from pathlib import Path
 
 import pytest
 
 from edge.cli import main
-from tests.daemon_helpers import env_with_cache, roughlog, start_roughlog, stop, wait_for
+from tests.daemon_helpers import env_with_cache, start_roughlog, stop, wait_for
 
 TINY = """
 [run]
@@ -82,25 +80,26 @@ def simulated_daemon(tmp_path_factory):
         stop(proc)
 
 
-def test_run_simulate_prints_its_socket_and_status_finds_it(simulated_daemon):
+def test_run_simulate_prints_its_socket_and_status_finds_it(simulated_daemon, monkeypatch, capsys):
     tmp, env, log = simulated_daemon
     text = log.read_text()
     sock = tmp / "data" / "status.sock"
     assert f"status socket {sock}" in text
     first = text.splitlines()[0]
     assert "preparing the simulated tram" in first  # said before the simulation, not 14 s later
-    r = roughlog("status", "--json", env=env, timeout=60)  # no --socket: found
-    assert r.returncode == 0, r.stderr
-    assert json.loads(r.stdout)["simulated"] is True
+    monkeypatch.setenv("XDG_RUNTIME_DIR", env["XDG_RUNTIME_DIR"])
+    assert main(["status", "--json"]) == 0  # no --socket: found
+    assert json.loads(capsys.readouterr().out)["simulated"] is True
 
 
-def test_check_against_the_running_daemon_uses_its_directory_and_channels(simulated_daemon):
+def test_check_against_the_running_daemon_uses_its_directory_and_channels(simulated_daemon, capsys):
     tmp, env, _ = simulated_daemon
-    r = roughlog("check", "--socket", str(tmp / "data" / "status.sock"), env=env, timeout=60)
-    assert f"PASS disk: the running daemon's {tmp / 'data'} writable" in r.stdout, r.stdout
-    assert "1 channel," in r.stdout, r.stdout
-    assert not Path("/var/lib/roughlog").exists() or "/var/lib/roughlog" not in r.stdout
-    assert "PASS config: the running daemon's" in r.stdout
+    main(["check", "--socket", str(tmp / "data" / "status.sock")])
+    out = capsys.readouterr().out
+    assert f"PASS disk: the running daemon's {tmp / 'data'} writable" in out, out
+    assert "1 channel," in out, out
+    assert "/var/lib/roughlog" not in out
+    assert "PASS config: the running daemon's" in out
 
 
 def test_version(capsys):
