@@ -405,7 +405,8 @@ def _write_stream(path, meta: rawlog.RunMetadata, scenario: Scenario, chunks: It
     li = 0
     mono0_ns = int(MONOTONIC_BASE_S * 1e9)
     to_ns = lambda t: int(round(t * 1e9))  # noqa: E731
-    with rawlog.RawWriter(path, meta, flush_interval_s=None) as w:
+    # every timestamp of a simulated file on the scenario's clock, the metadata's too
+    with rawlog.RawWriter(path, meta, flush_interval_s=None, start_time_ns=start_utc_ns) as w:
 
         def write_lines_until(t_s: float) -> None:
             nonlocal li

@@ -87,3 +87,18 @@ def test_set_vehicle_track_key(soft_run, tmp_path, capsys):
     out = capsys.readouterr()
     assert code == 0 and "warning" not in out.err  # the same values as the recording's: no mismatch
     assert "vehicle-track: --set vehicle_track.*" in out.out
+
+
+def test_simulated_file_timestamps_are_on_one_clock(soft_run):
+    """The metadata message of a simulated file is stamped on the scenario's clock, like its data
+    (it was the host's: a year apart)."""
+    from mcap.reader import make_reader
+
+    raw, _ = soft_run
+    times: dict[str, list[int]] = {}
+    with open(raw / "raw.mcap", "rb") as f:
+        for _schema, channel, message in make_reader(f).iter_messages():
+            times.setdefault(channel.topic, []).append(message.log_time)
+    meta_t = times["/roughlog/metadata"][0]
+    first_data = min(times["/roughlog/accel"][0], times["/roughlog/gps/nmea"][0])
+    assert 0 <= first_data - meta_t < 10 * 10**9  # the run's start, seconds before its first data

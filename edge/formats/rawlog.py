@@ -443,6 +443,8 @@ class RawWriter:
             (a file path is required for fsync).
         clock: monotonic clock [s] used for the intervals (injectable for tests).
         compression: "zstd" (default), "lz4" or "none".
+        start_time_ns: log time [UTC ns] of the metadata message; None = the host's now
+            (a simulated run gives its own start, so every timestamp is on one clock).
     """
 
     def __init__(
@@ -456,6 +458,7 @@ class RawWriter:
         clock: Callable[[], float] = time.monotonic,
         compression: str = "zstd",
         summary_schema: Mapping[str, Any] | None = None,
+        start_time_ns: int | None = None,
     ) -> None:
         comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
         if compression not in comp:
@@ -492,7 +495,8 @@ class RawWriter:
             TOPIC_SUMMARY, "roughlog.SectionSummary", js, _json_bytes(summary_schema or SUMMARY_SCHEMA_FALLBACK), "json"
         )
         self._ch_status = self._channel(TOPIC_STATUS, "roughlog.Status", js, _json_bytes(STATUS_SCHEMA), "json")
-        now_ns = time.time_ns()
+        # the metadata's log time: the host's now, or (a simulated run) the same clock its data use
+        now_ns = time.time_ns() if start_time_ns is None else int(start_time_ns)
         self._add(self._ch_meta, _json_bytes(metadata.to_json()), now_ns, now_ns)
         self._w.add_metadata("roughlog", {"format": FORMAT_NAME, "format_version": str(FORMAT_VERSION),
                                           "metadata_json": json.dumps(metadata.to_json())})
