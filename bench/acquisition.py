@@ -20,6 +20,7 @@ Run: python bench/acquisition.py [--rates 1340,2048] [--speeds 13.4]
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 import tempfile
@@ -28,11 +29,11 @@ import time
 _HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != _HERE]
 
-from edge.depot.compare import truth_levels_db  # noqa: E402
-from edge.commands.replay import replay_files  # noqa: E402
-from edge.core.pipeline import PipelineConfig  # noqa: E402
-from sim.run import read_truth_csv, write_scenario  # noqa: E402
-from sim.scenario import Scenario  # noqa: E402
+from edge.commands.replay import replay_files
+from edge.core.pipeline import PipelineConfig
+from edge.depot.compare import truth_levels_db
+from sim.run import read_truth_csv, write_scenario
+from sim.scenario import Scenario
 
 LEAD_IN_S = 4.5  # the pre-whitening settles in the silent lead-in
 
@@ -51,8 +52,8 @@ def section0(raw: str, origin: float, compensate: bool) -> dict:
 
 def _uncompensated(raw: str, cfg: PipelineConfig) -> list[dict]:
     # the replay's loop with no anti-alias filter known: the derivation as it was before
-    from edge.formats import rawlog
     from edge.core.pipeline import Pipeline, PipelineMeta
+    from edge.formats import rawlog
 
     out: list[dict] = []
     pipe = None
@@ -108,7 +109,7 @@ def main() -> int:
                 comp = section0(raw4, origin, compensate=True)
                 dist, z = read_truth_csv(truth_csv)
                 tl, _ = truth_levels_db(dist, z, comp["chainage_start_m"], comp["chainage_end_m"], comp["bands_m"])
-                truth = {"levels_db": [None if x != x else float(x) for x in tl]}
+                truth = {"levels_db": [float(x) if math.isfinite(x) else None for x in tl]}
                 ru, bu, _ = worst(unc, ref)
                 rc, bc, nc = worst(comp, ref)
                 rt, bt, _ = worst(comp, truth)

@@ -22,10 +22,10 @@ import sys
 _HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != _HERE]
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from edge.core.derivation import DerivationConfig, SectionDeriver  # noqa: E402
-from sim.freqdomain import constant_speed_record, random_profile  # noqa: E402
+from edge.core.derivation import DerivationConfig, SectionDeriver
+from sim.freqdomain import constant_speed_record, random_profile
 
 FS, V = 10000.0, 10.0
 

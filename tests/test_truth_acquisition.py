@@ -12,10 +12,10 @@ import pytest
 from scipy import signal
 
 from edge.commands.replay import replay_files
-from edge.service.config import ConfigError, config_from_mapping
 from edge.core.acquisition import AntiAliasFilter, recording_anti_alias
 from edge.core.params import ParameterError
 from edge.core.pipeline import PipelineConfig
+from edge.service.config import ConfigError, config_from_mapping
 from sim.run import write_scenario
 from sim.scenario import Scenario
 
@@ -73,7 +73,7 @@ def test_1340_hz_at_13_4_mps_every_reported_band_within_half_a_db(tmp_path):
     from edge.formats import rawlog
 
     meta = rawlog.read_metadata(filtered)
-    aa, where = recording_anti_alias(meta.extra, meta.sample_rate_hz)
+    aa, _ = recording_anti_alias(meta.extra, meta.sample_rate_hz)
     assert aa == AntiAliasFilter(corner_hz=536.0, order=4, response="digital")
     cfg = PipelineConfig(section_origin_m=origin)
     got = next(r for r in replay_files([filtered], cfg) if r["section"] == 0)  # the recording's filter

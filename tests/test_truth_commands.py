@@ -93,7 +93,7 @@ def test_run_simulate_prints_its_socket_and_status_finds_it(simulated_daemon, mo
 
 
 def test_check_against_the_running_daemon_uses_its_directory_and_channels(simulated_daemon, capsys):
-    tmp, env, _ = simulated_daemon
+    tmp, _, _ = simulated_daemon
     main(["check", "--socket", str(tmp / "data" / "status.sock")])
     out = capsys.readouterr().out
     assert f"PASS disk: the running daemon's {tmp / 'data'} writable" in out, out

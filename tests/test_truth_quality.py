@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from scipy import signal
 
-from edge.core.quality import band_uncertainty_db, band_variance_factors
 from edge.core.derivation import DerivationConfig, SectionDeriver, derive_sections
+from edge.core.quality import band_uncertainty_db, band_variance_factors
 
 FS = 2000.0
 NOPW = DerivationConfig(prewhiten=False, mode="paper")

@@ -28,8 +28,8 @@ def soft_run(tmp_path_factory):
 
 
 def _section0(path, truth_csv):
-    recs = [json.loads(line) for line in open(path)]
-    r = [x for x in recs if x["section"] == 0][0]
+    with open(path) as f:
+        r = next(x for x in map(json.loads, f) if x["section"] == 0)
     d, z = read_truth_csv(truth_csv)
     truth, _ = truth_levels_db(d, z, r["chainage_start_m"], r["chainage_end_m"], r["bands_m"])
     err = [lv - t for lv, t in zip(r["levels_db"], truth) if lv is not None]

@@ -31,8 +31,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 
@@ -88,7 +89,7 @@ class AntiAliasFilter:
             raise ParameterError(f"anti_alias.order must be an integer 1..12, got {self.order!r}")
 
     @classmethod
-    def from_mapping(cls, values: Mapping[str, Any], where: str = "anti_alias") -> "AntiAliasFilter":
+    def from_mapping(cls, values: Mapping[str, Any], where: str = "anti_alias") -> AntiAliasFilter:
         """From a TOML table; unknown keys are refused by name."""
         known = {f.name for f in dataclasses.fields(cls)}
         for key in values:

@@ -14,8 +14,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any
 
 from edge.core.params import ParameterError, VehicleTrack
 
@@ -89,5 +90,12 @@ def choose_vehicle_track(recorded: VehicleTrack | None, recorded_where: str | No
     return VehicleTrackChoice(VehicleTrack(), "Table 2 defaults (the recording states none)")
 
 
-__all__ = ["ParameterError", "VehicleTrackChoice", "MISMATCH_WARNING", "choose_vehicle_track",
-           "differing_fields", "recording_vehicle_track", "vehicle_track_values"]
+__all__ = [
+    "MISMATCH_WARNING",
+    "ParameterError",
+    "VehicleTrackChoice",
+    "choose_vehicle_track",
+    "differing_fields",
+    "recording_vehicle_track",
+    "vehicle_track_values",
+]

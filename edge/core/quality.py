@@ -39,7 +39,7 @@ def window_correlations(n: int = 4096, overlap: float = 0.5) -> tuple[np.ndarray
     s2 = float(np.sum(w2))
     r = np.fft.fft(w2) / s2  # r_m for every lag; Hann: 1, -2/3, 1/6, 0, ...
     r2 = np.abs(r[: n // 2]) ** 2
-    shift = int(round(overlap * n))
+    shift = round(overlap * n)
     rho = float(np.sum(w[shift:] * w[: n - shift]) / s2) if 0 < shift < n else 0.0
     return r2, rho
 
