@@ -65,31 +65,34 @@ class Report:
         return code
 
 
-def _query(socket: Path) -> dict | None:
-    try:
-        from edge.service.status import query_status
+def _probe(socket: Path) -> tuple[str, dict | str]:
+    """edge.service.status.probe_daemon, asked once more when a daemon may be there but busy."""
+    from edge.service.status import probe_daemon
 
-        return query_status(socket, timeout_s=2.0)
-    except (OSError, ValueError):
-        return None
+    presence, live = probe_daemon(socket, timeout_s=2.0)
+    if presence == "busy":
+        presence, live = probe_daemon(socket, timeout_s=5.0)  # loaded, not gone: ask once more
+    return presence, live
 
 
 def run(args: argparse.Namespace) -> int:
-    from edge.service.config import DEFAULT_CONFIG_PATH, DEFAULT_SOCKET_PATH, ConfigError, config_from_mapping, load_config
+    from edge.service.config import DEFAULT_CONFIG_PATH, DEFAULT_SOCKET_PATH, ConfigError, config_from_mapping, \
+        load_config
 
     rep = Report(quiet=args.json)
-    live = None
+    presence: str | None = None
+    live: dict | str | None = None
     config_path = args.config
     if config_path is None and not args.config_only:
         # no file named: the running daemon's own configuration is the one to check
-        live = _query(Path(args.socket) if args.socket else DEFAULT_SOCKET_PATH)
-        src = (live or {}).get("config")
+        presence, live = _probe(Path(args.socket) if args.socket else DEFAULT_SOCKET_PATH)
+        src = live.get("config") if isinstance(live, dict) else None
         if isinstance(src, str) and os.path.isfile(src):
             config_path = src
     # the daemon's own loader: `check` passes exactly what `roughlog run` would start with
     cfg = None
     try:
-        if config_path is None and live is not None:
+        if config_path is None and presence == "answering" and isinstance(live, dict):
             rep.line(True, "config", f"the running daemon's ({live.get('config')}), validated when it started")
         elif config_path is None and not DEFAULT_CONFIG_PATH.exists():
             raise ConfigError([f"no configuration file at {DEFAULT_CONFIG_PATH} (give --config FILE): the daemon "
@@ -102,19 +105,33 @@ def run(args: argparse.Namespace) -> int:
                                      f"{n} channel{'' if n == 1 else 's'} configured)")
     except ConfigError as exc:
         rep.line(False, "config", f"{len(exc.problems)} problem(s) in {exc.source}", exc.problems)
+    if cfg is not None and cfg.upload is not None:
+        # what `run` refuses at start (the token file's mode and content, the CA bundle)
+        from edge.upload import Uploader
+
+        try:
+            Uploader.preflight(cfg.upload, cfg.vehicle_id or "")
+        except Exception as exc:  # noqa: BLE001 - CredentialError, ParameterError: both refuse the start
+            rep.line(False, "upload", f"roughlog run would refuse to start: {exc}")
     if args.config_only:
         return rep.finish()
     if cfg is None:
         cfg = config_from_mapping({})  # the remaining checks on the defaults
-    if live is None:
-        live = _query(Path(args.socket) if args.socket else cfg.status.socket)
+    if presence is None:
+        # never open a device a running daemon holds: only a daemon that cannot be there
+        # (no socket, or nobody listening on it) lets us open the ADC and GPS ourselves
+        presence, live = _probe(Path(args.socket) if args.socket else cfg.status.socket)
     # the directory the running daemon writes to, not the configuration's guess
-    live_dir = ((live or {}).get("disk") or {}).get("data_dir")
+    live_dir = ((live.get("disk") or {}).get("data_dir")) if isinstance(live, dict) else None
     data_dir = Path(args.data_dir) if args.data_dir else Path(live_dir) if live_dir else cfg.storage.data_dir
     check_disk(rep, data_dir, cfg.storage.reserve_bytes, "the running daemon's" if live_dir and not args.data_dir
                else None)
-    if live is not None:
+    if presence == "answering" and isinstance(live, dict):
         gps_utc = check_sources_live(rep, live, cfg)
+    elif presence == "busy":
+        rep.line(False, "sources", f"not opening the ADC and GPS: {live}; they may be in use by it "
+                                   f"(stop the daemon, or retry)")
+        gps_utc = "skip"
     else:
         gps_utc = check_sources_direct(rep, cfg, args.duration)
     if gps_utc != "skip":
@@ -279,7 +296,11 @@ def check_sources_direct(rep: Report, cfg, duration_s: float) -> float | None:
         _gps_line(rep, fix.valid, fix.sats if fix.sats >= 0 else None,
                   fix.hdop if math.isfinite(fix.hdop) else None,
                   fix.speed_mps if math.isfinite(fix.speed_mps) else None, cfg.gps.port)
-        return fix.utc_s if fix.valid and math.isfinite(fix.utc_s) else None
+        if not (fix.valid and math.isfinite(fix.utc_s)):
+            return None
+        # the GPS's UTC carried forward to now by the host's monotonic clock: the fix was
+        # received up to the whole listening window (and, on a loaded host, more) ago
+        return fix.utc_s + max(0.0, time.monotonic() - fix.receive_monotonic_s)
     elif not cfg.gps.enabled:
         rep.line(None, "gps", "disabled in the configuration")
     return None
