@@ -60,9 +60,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def _setup_logging(quiet: bool) -> None:
-    # journald stamps time and unit: keep lines short; stderr is line buffered
-    logging.basicConfig(stream=sys.stderr, level=logging.WARNING if quiet else logging.INFO,
-                        format="%(levelname)s %(name)s: %(message)s", force=True)
+    # journald stamps time and unit: keep lines short; stderr is line buffered. Under
+    # systemd (JOURNAL_STREAM is our stderr) each line carries its <N> priority
+    from edge.service.journal import formatter_for
+
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(formatter_for(sys.stderr, "%(levelname)s %(name)s: %(message)s"))
+    logging.basicConfig(handlers=[handler], level=logging.WARNING if quiet else logging.INFO, force=True)
 
 
 def _config_error(exc) -> int:
@@ -118,6 +122,8 @@ def run_simulated(scenario_name: str, data_dir: Path, speedup: float = DEFAULT_S
         print(f"roughlog run: scenario {scenario_name!r}: {exc}", file=sys.stderr)
         return 2
     data_dir.mkdir(parents=True, exist_ok=True)
+    # said at once: simulating (or reading the cache) takes seconds to a minute
+    print(f"roughlog: preparing the simulated tram, scenario {scenario.run.name!r} ...", file=out, flush=True)
     # ROUGHLOG_SIM_CACHE: where simulated runs are kept (tests share one); default DATA_DIR/.simcache
     cache_dir = Path(os.environ.get("ROUGHLOG_SIM_CACHE") or data_dir / ".simcache")
     run = load_simulated_run(scenario, cache_dir)
@@ -197,12 +203,16 @@ def _play(scenario, run, data_dir: Path, speedup: float, loop: bool, config_path
     print(f"roughlog: simulated tram, scenario {scenario.run.name!r} ({scenario.run_length_m:.0f} m, "
           f"{tram.duration_s:.0f} s of run{', looping' if loop else ''}) at {speedup:g}x real time; "
           f"data in {data_dir}", file=out, flush=True)
+    print(f"roughlog: status socket {cfg.status.socket} (roughlog status finds it, or: roughlog status --socket "
+          f"{cfg.status.socket})", file=out, flush=True)
+    pointer = None
     try:
         try:
             daemon.start()
         except Exception:
             tram.stop()
             raise
+        pointer = publish_simulated_socket(cfg.status.socket)
         # the daemon's CAN bus and GPS port are open (READY): the tram sets off
         tram.start()
         total = None if loop else tram.duration_s
@@ -222,6 +232,8 @@ def _play(scenario, run, data_dir: Path, speedup: float, loop: bool, config_path
         ok = daemon.stop()
     finally:
         tram.stop()
+        if pointer is not None:
+            withdraw_simulated_socket(pointer, cfg.status.socket)
         for s, h in old.items():
             signal.signal(s, h)
     records = [r for r in _read_records(cfg.storage.summaries_dir, run_id)]
@@ -234,6 +246,41 @@ def _play(scenario, run, data_dir: Path, speedup: float, loop: bool, config_path
     if tram.errors():
         return 1
     return 0 if ok else 1
+
+
+def simulated_socket_pointer() -> Path:
+    """Where `roughlog run --simulate` leaves a symlink to its status socket for `roughlog status`.
+
+    ``$XDG_RUNTIME_DIR/roughlog-simulated.sock``, else ``/tmp/roughlog-<uid>-simulated.sock``.
+    """
+    runtime = os.environ.get("XDG_RUNTIME_DIR")
+    if runtime and os.path.isdir(runtime):
+        return Path(runtime) / "roughlog-simulated.sock"
+    return Path(f"/tmp/roughlog-{os.getuid()}-simulated.sock")
+
+
+def publish_simulated_socket(socket_path: Path) -> Path | None:
+    """Point the well-known name at this run's socket (the newest simulated run wins)."""
+    pointer = simulated_socket_pointer()
+    tmp = pointer.with_name(f"{pointer.name}.{os.getpid()}")
+    try:
+        if tmp.is_symlink():
+            tmp.unlink()
+        tmp.symlink_to(Path(socket_path).absolute())
+        os.replace(tmp, pointer)
+    except OSError as exc:
+        LOG.warning("cannot publish the status socket at %s: %s", pointer, exc)
+        return None
+    return pointer
+
+
+def withdraw_simulated_socket(pointer: Path, socket_path: Path) -> None:
+    """Remove the pointer if it still points at this run's socket."""
+    try:
+        if pointer.is_symlink() and Path(os.readlink(pointer)) == Path(socket_path).absolute():
+            pointer.unlink()
+    except OSError:
+        pass
 
 
 # The simulated tram (hil.tram) is imported when --simulate asks for it: the service does

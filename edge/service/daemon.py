@@ -397,6 +397,8 @@ class Daemon:
         return bool(self.adc and self.adc.is_open and (self.gps is None or self.gps.is_open))
 
     def _raw_metadata(self, adc_config) -> rawlog.RunMetadata:
+        from edge.core.provenance import vehicle_track_values
+
         cfg = self.config
         chans = {c.id: c for c in cfg.channels}
         n = int(adc_config.n_channels)
@@ -408,7 +410,10 @@ class Daemon:
             channels=tuple(rawlog.ChannelInfo(i, chans[i].axle_box if i in chans else None,
                                               chans[i].side if i in chans else None,
                                               chans[i].sensor_id if i in chans else None) for i in range(n)),
-            extra={"config": cfg.source, **self._metadata_extra})
+            # the vehicle-track it derives with, so that a replay uses the same (edge.core.provenance)
+            extra={"config": cfg.source, "vehicle_track": vehicle_track_values(cfg.derivation.vehicle_track),
+                   **({"anti_alias": cfg.adc.anti_alias.to_mapping()} if cfg.adc.anti_alias is not None else {}),
+                   **self._metadata_extra})
 
     def _make_pipeline(self, sample_rate_hz: float, n_channels: int):
         from edge.core.pipeline import ChannelMeta, Pipeline, PipelineConfig, PipelineMeta
@@ -419,7 +424,8 @@ class Daemon:
         meta = PipelineMeta(vehicle_id=cfg.vehicle_id, sensor_id=sensor, run_id=self.run_id,
                             channels=tuple(ChannelMeta(c.id, c.axle_box, c.side) for c in cfg.channels))
         pcfg = PipelineConfig(derivation=cfg.derivation,
-                              timeline=TimelineConfig(min_rate_hz=cfg.min_sample_rate_hz))
+                              timeline=TimelineConfig(min_rate_hz=cfg.min_sample_rate_hz),
+                              anti_alias=cfg.adc.anti_alias)
         return Pipeline(meta, sample_rate_hz, n_channels, pcfg, route=cfg.route)
 
     def _pipeline_for(self, block):
