@@ -89,8 +89,10 @@ def time_to_ready(workdir: Path, timeout_s: float = 60.0) -> tuple[float, float]
                         wall = time.perf_counter() - t0
                         return wall, _cpu_s(proc.pid, proc.pid)
             finally:
+                # SIGTERM right after READY: the daemon stops once its pipeline thread has
+                # built the derivation it was building (seconds at a high load)
                 proc.terminate()
-                proc.wait(30)
+                proc.wait(300)
 
 
 def time_exec(code: str) -> tuple[float, float]:

@@ -532,6 +532,26 @@ class Timeline:
             self._fx_arr = np.array(self._fx)
         fx = self._fx_arr
         ft, fs, fv, fc = fx[:, 0], fx[:, 1], fx[:, 2], fx[:, 3]
+        if self.chainage_fn is None and n:
+            # the common case, a block inside one bracket of fixes (a block is ~50 ms, the
+            # fixes 100 ms apart): the same arithmetic with the bracket's values as scalars,
+            # a third of the array operations (the largest cost of a replay, docs/performance.md)
+            t_lo, t_hi = float(t.min()), float(t.max())
+            j0 = int(np.searchsorted(ft, t_lo, side="right"))
+            if 1 <= j0 < ft.size and t_hi < ft[j0]:
+                a0, b0 = j0 - 1, j0
+                dt0 = ft[b0] - ft[a0]
+                if dt0 <= self.config.max_fix_gap_s:
+                    tau = t - ft[a0]
+                    va, vb = fv[a0], fv[b0]
+                    frac_lin = tau / dt0
+                    if math.isfinite(va) and math.isfinite(vb):
+                        pos = fs[a0] + va * tau + (vb - va) * tau ** 2 / (2 * dt0)
+                        spd = np.abs(va + (vb - va) * frac_lin)
+                    else:
+                        pos = fs[a0] + (fs[b0] - fs[a0]) * frac_lin
+                        spd = np.full(n, abs((fs[b0] - fs[a0]) / dt0))
+                    return pos, spd, off_route
         j = np.searchsorted(ft, t, side="right")   # ft[j-1] <= t < ft[j]
         a = j - 1
         ok = (a >= 0) & (j < ft.size)
