@@ -451,8 +451,11 @@ class EmulatedAdc(PacedThread):
     def _wait_due(self, run_time_s: float) -> bool:
         due = self.wall_of(run_time_s)
         now = time.monotonic()
-        if due - now > self.batch_s:
-            return self.sleep_until(due - self.batch_s / 2)
+        if due > now:
+            # never before it is due (an ADC cannot send a sample it has not taken: the
+            # daemon's clock fit rests on the least-delayed frames); waking batch_s after
+            # it, the frames due by then go together, none early, at most batch_s late
+            return self.sleep_until(due + self.batch_s)
         late = now - due
         if late > self.counters.late_s_max:
             self.counters.late_s_max = late

@@ -87,6 +87,13 @@ def test_clock_fit_finds_200ppm_under_jitter_and_stalls():
     err = t[late] - r["t_true"][late]
     # the fit sits on the least-delayed arrivals: 0.5 ms constant latency, no more than 1 ms off
     assert np.all(np.abs(err - 0.0005) < 1e-3)
+    # the samples' UTC (the positions' time base) never steps: between consecutive samples
+    # it moves as the ADC's clock does, give or take the slew (<= 1000 ppm) and the
+    # estimate's slope error
+    utc = np.concatenate([o.utc_s for o in r["out"]])
+    step = np.diff(utc) - np.diff(r["t_true"])
+    assert np.max(np.abs(step[np.diff(r["counters"]) == 1])) < 3e-3 / fs_true
+    assert tl.status()["clock_steps"] == 0
 
 
 @pytest.mark.parametrize("ppm", [-200.0, 0.0, 150.0])
@@ -106,8 +113,9 @@ def test_positions_follow_constant_acceleration():
     utc = np.concatenate([o.utc_s for o in r["out"]])
     ok = np.isfinite(pos)
     tau = r["tau"]
-    assert ok[(tau > 0.2) & (tau < 39.5)].all()   # positioned from the first fix to the last one
-    assert not ok[0]                  # the first sample precedes the first fix
+    # positioned from the first fix to the last one (the first sample is taken with the
+    # first fix, and placed 0.5 ms late: the ADC's latency)
+    assert ok[(tau > 0.001) & (tau < 39.5)].all()
     err = pos[ok] - r["s_true"](tau[ok])
     # the origin is the first fix, placed with that fix's own extra latency (exp, 20 ms
     # mean) at 4 m/s: a constant offset of a few cm; around it the fixes' least latency
