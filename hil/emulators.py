@@ -656,6 +656,7 @@ class GpsFaults:
 class GpsCounters:
     sentences: int = 0
     sentences_written: int = 0
+    late_s_max: float = 0.0      # the latest a sentence was written after its time, s (wall)
     sentences_void: int = 0
     sentences_silenced: int = 0
     bad_checksums: int = 0
@@ -722,6 +723,7 @@ class EmulatedGps(PacedThread):
             for t_s, line in epoch:
                 if not self.sleep_until(self.wall_of(t_s + self.latency_s)):
                     return
+                c.late_s_max = max(c.late_s_max, time.monotonic() - self.wall_of(t_s + self.latency_s))
                 c.sentences += 1
                 if in_outage:
                     if f.outage_mode == "silent":

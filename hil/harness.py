@@ -302,6 +302,12 @@ class HilReport:
     discarded_total: dict[str, int] = field(default_factory=dict)
     nmea_in_raw: int = 0
     work_dir: str = ""
+    #: the same samples and sentences offline, with the simulator's receive times
+    #: (`hil.offline`, clean runs): worst checked band error there, and the largest
+    #: difference of a checked band between the live run and that (docs/timing.md)
+    offline_worst_error_db: float | None = None
+    live_offline_diff_db: float | None = None
+    load_average: float | None = None
 
     def fail(self, why: str) -> None:
         self.failures.append(why)
@@ -345,6 +351,7 @@ class HilReport:
                 out.append("    band m   derived dB   true dB   error dB")
                 for lam, lv, tv, e in zip(s.bands_m, s.levels_db, s.truth_db, s.errors_db):
                     out.append(f"    {lam:6.3f}   {_f(lv):>9}   {_f(tv):>7}   {_f(e, '+.2f'):>8}")
+        out.append("  " + self.timing_line())
         for n in self.notes:
             out.append(f"  note: {n}")
         if self.passed:
@@ -357,6 +364,26 @@ class HilReport:
                 out.append("  daemon log (tail):")
                 out += ["    " + line for line in self.daemon_log_tail.splitlines()[-15:]]
         return "\n".join(out)
+
+    def timing_line(self) -> str:
+        """Live beside offline, the mapping's uncertainty, whether the emulators kept pace."""
+        checked = [s.worst_error_db for s in self.sections if s.checked and s.worst_error_db is not None]
+        live = max(checked, key=abs) if checked else None
+        tl = (self.daemon_status.get("pipeline") or {}).get("timeline") or {}
+        unc = tl.get("mapping_uncertainty_ms")
+        late_adc, late_gps = self.adc.get("late_s_max"), self.gps.get("late_s_max")
+        lates = [v for v in (late_adc, late_gps) if isinstance(v, (int, float))]
+        pace = "n/a" if not lates else ("yes" if max(lates) <= PACE_LATE_S else "no")
+        return (f"timing: worst checked band error live {_f(live, '+.2f')} dB, offline {_f(self.offline_worst_error_db, '+.2f')} dB "
+                f"(same samples and sentences, the simulator's receive times), largest live - offline band difference "
+                f"{_f(self.live_offline_diff_db)} dB; mapping uncertainty {_f(unc)} ms; emulators kept pace: {pace} "
+                f"(ADC {_f(None if late_adc is None else late_adc * 1e3, '.0f')} ms, GPS "
+                f"{_f(None if late_gps is None else late_gps * 1e3, '.0f')} ms late at most); load average {_f(self.load_average)}")
+
+
+#: an emulator later than this (wall s) did not keep pace: the daemon saw a stall of the
+#: emulated hardware, not of its own host
+PACE_LATE_S = 0.05
 
 
 def _f(v: Any, spec: str = ".2f") -> str:
@@ -377,7 +404,8 @@ def _status_digest(s: dict) -> dict:
     tl = (s.get("pipeline") or {}).get("timeline") or {}
     if tl:
         out["timeline"] = {k: (round(v, 2) if isinstance(v, float) else v) for k, v in tl.items()
-                           if k in ("rate_offset_ppm", "below_min_rate", "clock_residual_ms", "samples_unpositioned")}
+                           if k in ("rate_offset_ppm", "below_min_rate", "clock_residual_ms", "samples_unpositioned",
+                                    "mapping_uncertainty_ms", "clock_steps")}
     if s.get("last_errors"):
         out["last_errors"] = s["last_errors"][-3:]
     return out
@@ -788,6 +816,8 @@ def _check_outputs(run: Any, adc: EmulatedAdc, gps: EmulatedGps, data_dir: Path,
     if len(set(keys)) != len(keys):
         report.fail(f"{len(keys) - len(set(keys))} sections written more than once")
     report.sections, report.discarded_total = _compare(records, run, opts.tolerance_db)
+    if opts.faults.none:
+        _offline_beside(run, report)
     if killed:
         # after a restart the daemon's run chainage starts again from where it was
         # restarted: the truth is not at that chainage, so only completeness is checked
@@ -800,6 +830,28 @@ def _check_outputs(run: Any, adc: EmulatedAdc, gps: EmulatedGps, data_dir: Path,
         if s.checked and s.worst_error_db is not None and abs(s.worst_error_db) > opts.tolerance_db:
             report.fail(f"section {s.section} ch {s.channel}: a band is {s.worst_error_db:+.2f} dB off the truth "
                         f"(tolerance ±{opts.tolerance_db:g} dB)")
+
+
+def _offline_beside(run: Any, report: HilReport) -> None:
+    """The same samples and sentences through the pipeline offline (`hil.offline`), with
+    the simulator's receive times: its worst checked band error, and the largest
+    difference of a band checked in both from the live run's (docs/timing.md)."""
+    import os
+
+    from hil.offline import offline_records
+
+    try:
+        report.load_average = round(os.getloadavg()[0], 2)
+        off, _ = _compare(offline_records(run), run, 1.0)
+    except (ValueError, OSError) as exc:
+        report.notes.append(f"no offline comparison: {type(exc).__name__}: {exc}")
+        return
+    by_key = {(s.section, s.channel): s for s in off if s.checked}
+    worst = [s.worst_error_db for s in by_key.values() if s.worst_error_db is not None]
+    report.offline_worst_error_db = max(worst, key=abs) if worst else None
+    diffs = [abs(a - b) for s in report.sections if s.checked and (s.section, s.channel) in by_key
+             for a, b in zip(s.levels_db, by_key[(s.section, s.channel)].levels_db) if a is not None and b is not None]
+    report.live_offline_diff_db = round(max(diffs), 3) if diffs else None
 
 
 def _compare(records: list[dict], run: Any, tolerance_db: float, segment_length_m: float = 4.0,
