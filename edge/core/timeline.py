@@ -320,9 +320,9 @@ class LowerEnvelope:
         if not math.isfinite(x):
             return x
         b = self.slope
-        for _ in range(6):
+        for _ in range(3):
             d = float(y) - self.local_at(x)
-            if abs(d) < 1e-9:
+            if abs(d) < 1e-7:       # 0.1 us: far below any delay
                 break
             x += d / b
         return x
@@ -635,13 +635,17 @@ class Timeline:
         receiver latency (NaN before the first fix with a time)."""
         return self.gps_clock.local_inverse(t_s + self.config.gps_latency_s)
 
-    def _estimate(self, counter: int) -> tuple[float, float, float] | None:
+    def _estimate(self, counter: int, precise: bool = True) -> tuple[float, float, float] | None:
         """E(c) = G⁻¹(H(c) + latency) at c = `counter`, as (c, E(c), dE/dc), or None until
         both clocks have a point. The value from the envelopes' lower hulls at c (the
-        tightest bounds there), the slope from their windows' lines (the stable rates)."""
+        tightest bounds there), the slope from their windows' lines (the stable rates);
+        not `precise` (to decide what to wait for): the windows' lines alone, cheaper."""
         if self.clock is None or not self.clock.ready or not self.gps_clock.ready:
             return None
-        u = self._utc_of_host(self.clock.local_at(float(counter)))
+        if precise:
+            u = self._utc_of_host(self.clock.local_at(float(counter)))
+        else:
+            u = self.gps_clock.inverse(float(self.clock.at(float(counter))) + self.config.gps_latency_s)
         return float(counter), u, self.clock.slope / self.gps_clock.slope
 
     def _clock_break(self) -> None:
@@ -899,8 +903,9 @@ class Timeline:
         return pos, spd, off_route
 
     def _provisional(self, counters: np.ndarray) -> np.ndarray | None:
-        """Fix-time-base times the next commit would give `counters` (None without an estimate)."""
-        est = self._estimate(int(counters[0]))
+        """About the fix-time-base times the next commit would give `counters` (the windows'
+        lines for the estimate: to decide what to wait for; None without an estimate)."""
+        est = self._estimate(int(counters[0]), precise=False)
         if est is None:
             return None
         if self.mapping.ready and self._last_committed is not None and int(counters[0]) >= self._last_committed:
