@@ -1,24 +1,29 @@
-"""One timeline: ADC sample counter ↔ monotonic clock ↔ GPS fixes → position per sample.
+"""One timeline: ADC sample counter and GPS UTC, tied through the host's receive times → position per sample.
 
-Three estimates, all streaming with fixed memory:
+The timing model is docs/timing.md. Samples are placed by the ADC's own counter,
+positions are functions of the fixes' own UTC; the host's receive times (the kernel's
+timestamp of a CAN frame where the bus gives one, else `time.monotonic()` at reading)
+only tie the two clocks together. All streaming, in fixed memory:
 
-1. **ADC clock** (`ClockFit`). Each `SampleBlock` gives one point: the counter of
-   its last row and the `time.monotonic()` when the frame holding it arrived. The
-   receive time is the emission time plus a latency that is never negative and
-   jitters by milliseconds (bus, USB, scheduler). The fit keeps, per bin of
-   `bin_s` seconds, the point of least delay (the lower envelope of
-   ``t_rx - c / f_nominal``), and fits ``t = a + b (c - c_ref)`` by least squares to
-   the bins of the last `window_s` seconds, twice dropping bins more than
-   3 × 1.4826 × MAD above the line (bins whose every frame was delayed by a stall).
-   The ADC's true rate is ``1 / b`` (its crystal may be ±200 ppm off and drift);
-   sample ``c`` was taken at ``a + b (c - c_ref)`` on the monotonic clock.
+1. **ADC clock** (`ClockFit`, a `LowerEnvelope`). Each `SampleBlock` gives one point:
+   the counter of its last row and the receive time of the frame holding it, which is
+   the emission time plus a delay that is never negative (bus, USB, scheduler, a
+   stall). Per bin of `clock_bin_s` the least-delayed point is kept over
+   `clock_window_s`; the line is their lower envelope (`envelope_line`: the linear
+   programme min Σ (t_i − line) with every point on or above the line), not their
+   mean, its slope within ±`max_rate_offset_ppm` of nominal. The ADC's rate on the
+   host clock is its inverse slope.
 
-2. **GPS onto the same clock**. A fix's UTC is mapped to monotonic time by the
-   offset ``O = max over the last fixes of (utc - t_rx)``: the sentence that
-   arrived with the least delay fixes it (any remaining constant latency of the
-   receiver is a constant time shift, i.e. a constant position shift of at most
-   v × latency; it does not change spectra). Fixes without a date (receivers
-   that send GGA only) are placed at their receive time.
+2. **GPS clock** (a `LowerEnvelope` of (fix UTC, receive time of its first sentence)):
+   the same, nominal slope 1, within ±`max_host_drift_ppm`. Fixes are placed at their
+   own UTC (without a date: their time of day, unwrapped at midnight; without any time:
+   their receive time through this envelope), so a late sentence never moves its fix.
+   The one mapping sample counter → UTC (`SlewedMapping`) follows the estimate
+   G⁻¹(H(c) + gps_latency_s) without ever stepping: block by block only its slope
+   changes, by at most `max_slew_ppm`. The remaining constant latencies (the ADC's
+   frame to the kernel, the receiver's fix to its first byte and that sentence's time
+   on the line) are a constant time shift, i.e. a constant position shift of at most
+   v × latency; they do not change spectra, and no stream can show them.
 
 3. **Position along the track** (the run's signed distance, m). The fixes' speed
    gets the sign of the direction of travel: it turns negative when, after a stop,
@@ -47,7 +52,7 @@ Streaming API: `push_block`, `push_fix`, `pop` → `PositionedBlock`s in order, 
 soon as every sample of a block is decided (a fix after it has arrived, or so
 much time passed that any later fix would be beyond the gap limit). Memory is
 bounded: blocks wait at most `max_pending_s`, fixes are pruned behind the oldest
-pending sample, the clock fit holds `window_s / bin_s` points.
+pending sample, each envelope holds `clock_window_s / clock_bin_s` points.
 
 The effective sample rate (valid samples per second over the clock window) is
 measured all the time; below `min_rate_hz` (default ``2 v_max / λ_min`` =
