@@ -451,8 +451,11 @@ class EmulatedAdc(PacedThread):
     def _wait_due(self, run_time_s: float) -> bool:
         due = self.wall_of(run_time_s)
         now = time.monotonic()
-        if due - now > self.batch_s:
-            return self.sleep_until(due - self.batch_s / 2)
+        if due > now:
+            # never before it is due (an ADC cannot send a sample it has not taken: the
+            # daemon's clock fit rests on the least-delayed frames); waking batch_s after
+            # it, the frames due by then go together, none early, at most batch_s late
+            return self.sleep_until(due + self.batch_s)
         late = now - due
         if late > self.counters.late_s_max:
             self.counters.late_s_max = late
@@ -653,6 +656,7 @@ class GpsFaults:
 class GpsCounters:
     sentences: int = 0
     sentences_written: int = 0
+    late_s_max: float = 0.0      # the latest a sentence was written after its time, s (wall)
     sentences_void: int = 0
     sentences_silenced: int = 0
     bad_checksums: int = 0
@@ -719,6 +723,7 @@ class EmulatedGps(PacedThread):
             for t_s, line in epoch:
                 if not self.sleep_until(self.wall_of(t_s + self.latency_s)):
                     return
+                c.late_s_max = max(c.late_s_max, time.monotonic() - self.wall_of(t_s + self.latency_s))
                 c.sentences += 1
                 if in_outage:
                     if f.outage_mode == "silent":
