@@ -123,7 +123,8 @@ class AdcCounters:
     `frames_sent` counts every frame put on the bus (config and duplicates
     included); `sample_frames` the distinct sample frames the run produced;
     `frames_dropped` / `frames_bus_off` those deliberately not sent;
-    `send_errors` the sends the bus refused (counted, never fatal).
+    `send_errors` the sends the bus refused (counted, never fatal; the samples of a
+    refused sample frame are withheld: they never reached the daemon).
     `samples_withheld` lists (first_counter, n) of every sample run not sent.
     """
 
@@ -353,15 +354,18 @@ class EmulatedAdc(PacedThread):
         """Run time of the last sample, s (true time)."""
         return self.counts.shape[0] / self.true_rate_hz
 
-    def _send(self, msg: can.Message) -> None:
+    def _send(self, msg: can.Message) -> bool:
         try:
             self.bus.send(msg, timeout=self.send_timeout_s)
             self.counters.frames_sent += 1
             if self.on_frame is not None:
                 self.on_frame(msg)
+            return True
         except (can.CanError, OSError, ValueError):
-            # A refusing bus is the bus's problem; the ADC keeps sampling.
+            # A refusing bus (e.g. a SocketCAN interface set down) is the bus's problem;
+            # the ADC keeps sampling.
             self.counters.send_errors += 1
+            return False
 
     def _run(self) -> None:
         enc = self.encoder
@@ -426,7 +430,10 @@ class EmulatedAdc(PacedThread):
                     pending_swap = [msg]
                     c.frames_reordered += 1
                     continue
-                self._send(msg)
+                if not self._send(msg):
+                    # refused by the bus: these samples never reached the daemon
+                    self._withhold(self.first_counter + k * spf, spf)
+                    continue
                 c.samples_sent += spf
                 if u_dup[i] < f.duplicate_prob:
                     self._send(msg)

@@ -14,6 +14,8 @@
                       or nothing with :silent)
     badcs=P           NMEA sentences with a wrong checksum, probability P
     kill=AT[:AT...]   SIGKILL the daemon at run time AT s and restart it at once
+    linkdown=AT:FOR   (vcan only) ``ip link set vcan0 down`` at run time AT s, up again
+                      FOR s later, while the daemon runs
 
 Each matrix case pairs one fault with its expected outcome (`expect` in
 `hil.harness`), asserted on what the daemon reported.
@@ -34,6 +36,7 @@ class HilFaults:
     gps: GpsFaults = GpsFaults()
     kill_at_s: tuple[float, ...] = ()
     daemon_rate_hz: float | None = None
+    link_down: tuple[float, float] | None = None  # (at, for), run time s: the SocketCAN interface down
 
     @property
     def none(self) -> bool:
@@ -68,6 +71,8 @@ class HilFaults:
             parts.append("daemon SIGKILLed and restarted at t = " + ", ".join(f"{t:g}" for t in self.kill_at_s) + " s")
         if self.daemon_rate_hz is not None:
             parts.append(f"daemon configured at {self.daemon_rate_hz:g} Hz")
+        if self.link_down is not None:
+            parts.append(f"CAN interface set down {self.link_down[1]:g} s from t = {self.link_down[0]:g} s")
         return "; ".join(parts) if parts else "none"
 
     @classmethod
@@ -79,6 +84,7 @@ class HilFaults:
         adc, clock, gps = f.adc, f.clock, f.gps
         kill: tuple[float, ...] = ()
         daemon_rate = None
+        link_down = None
         for item in spec.split(","):
             item = item.strip()
             if not item:
@@ -113,16 +119,19 @@ class HilFaults:
                     gps = replace(gps, outage_at_s=at, outage_s=dur, outage_mode=mode)
                 elif key == "badcs":
                     gps = replace(gps, bad_checksum_prob=_prob(value))
+                elif key == "linkdown":
+                    link_down = _span(value)
                 elif key == "kill":
                     kill = tuple(sorted(float(x) for x in value.split(":")))
                 else:
                     raise ValueError(f"unknown key (keys: {', '.join(KEYS)})")
             except ValueError as exc:
                 raise ValueError(f"--faults item {item!r}: {exc}") from None
-        return cls(adc=adc, clock=clock, gps=gps, kill_at_s=kill, daemon_rate_hz=daemon_rate)
+        return cls(adc=adc, clock=clock, gps=gps, kill_at_s=kill, daemon_rate_hz=daemon_rate,
+                   link_down=link_down)
 
 
-KEYS = ("drop", "dup", "reorder", "busoff", "ppm", "jitter", "lowrate", "daemonrate", "outage", "badcs", "kill")
+KEYS = ("drop", "dup", "reorder", "busoff", "ppm", "jitter", "lowrate", "daemonrate", "outage", "badcs", "kill", "linkdown")
 
 
 def _prob(text: str) -> float:

@@ -492,6 +492,9 @@ def run_hil(opts: HilOptions, run: Any = None, log: Log = lambda s: None, cleanu
     work.mkdir(parents=True, exist_ok=True)
     report.work_dir = str(work)
     try:
+        if opts.faults.link_down is not None and bus != "vcan":
+            report.fail(f"the linkdown fault sets a SocketCAN interface down: it needs --bus vcan, not {bus}")
+            return report
         try:
             rig = open_rig(bus, fd=opts.fd)
         except RigUnavailable as exc:
@@ -553,6 +556,8 @@ def _play(opts: HilOptions, run: Any, rig, gps_pty: PtyPair, work: Path, report:
     t0 = time.monotonic() + 0.2
     gps.start(t0)
     adc.start(t0)
+    if faults.link_down is not None:
+        rig.flap_link(*faults.link_down, adc.wall_of)
     kills = list(faults.kill_at_s)
     down_intervals: list[tuple[float, float]] = []  # run-time spans with no daemon listening
     try:

@@ -164,15 +164,42 @@ class VcanRig(Rig):
     def __init__(self, fd: bool = True, channel: str = "vcan0") -> None:
         ok, why = vcan_status(channel)
         if not ok:
-            raise RigUnavailable(why)
+            raise RigUnavailable(f"{why} (`roughlog hil --bus vcan --vm` runs it in a qemu guest)")
         self.fd = fd
         self.channel = channel
+        self.link_changes: list[dict[str, Any]] = []
+        self._flap: Any = None
         self.adc_bus = can.Bus(interface="socketcan", channel=channel, fd=fd)
 
     def daemon_can_table(self) -> dict[str, Any]:
         return {"interface": "socketcan", "channel": self.channel, "fd": self.fd, "options": {}}
 
+    def flap_link(self, at_s: float, for_s: float, wall_of: Any) -> None:
+        """From run time `at_s` for `for_s` seconds, the interface down (``ip link set
+        CHANNEL down`` / ``up``: what a SocketCAN driver does when the controller is
+        restarted), in a thread; `wall_of(run_time_s)` maps run time to monotonic time."""
+        import threading
+
+        def flap() -> None:
+            for t_run, state in ((at_s, "down"), (at_s + for_s, "up")):
+                delay = wall_of(t_run) - time.monotonic()
+                if self._flap_stop.wait(max(0.0, delay)) and state == "down":
+                    return
+                p = subprocess.run(["ip", "link", "set", self.channel, state], capture_output=True, text=True)
+                self.link_changes.append({"state": state, "run_time_s": round(t_run, 3), "rc": p.returncode,
+                                          "error": p.stderr.strip()})
+
+        self._flap_stop = threading.Event()
+        self._flap = threading.Thread(target=flap, name="hil-link-flap", daemon=True)
+        self._flap.start()
+
+    def counters(self) -> dict[str, Any]:
+        return {"link_changes": list(self.link_changes)} if self.link_changes else {}
+
     def close(self) -> None:
+        if self._flap is not None:
+            self._flap_stop.set()  # an interface set down is always set up again
+            self._flap.join(10)
         self.adc_bus.shutdown()
 
 

@@ -39,3 +39,19 @@ def require_module(name: str) -> None:
 def require_root() -> None:
     if os.geteuid() != 0:
         missing("this test needs root (network namespaces / iptables)")
+
+
+@pytest.fixture(scope="session")
+def guest_image():
+    """The qemu guest with real SocketCAN (hil/guest.py), built once per session (the
+    first build of a clean checkout, as in CI, takes about a minute); missing tools
+    skip, or fail under CI=true."""
+    from hil.guest import GuestError, build_image, guest_status
+
+    ok, why = guest_status()
+    if not ok:
+        missing(f"the vcan guest cannot be built here: {why}")
+    try:
+        return build_image()
+    except GuestError as exc:
+        missing(f"the vcan guest could not be built: {exc}")

@@ -363,12 +363,23 @@ def test_slcan_on_a_pty_round_trip_and_reopen_after_the_adapter_vanishes():
         adapter.close()
 
 
-def test_vcan0_socketcan_round_trip():
+def test_vcan0_socketcan_round_trip(request):
+    """python-can's socketcan interface, CAN FD on a raw socket, through the drivers.
+    Where this kernel has no SocketCAN the same test runs in the qemu guest of
+    hil/guest.py (real vcan0 there), and passes or fails there."""
+    import os
+
     from hil.netns import vcan_status
     ok, reason = vcan_status("vcan0")
     if not ok:
-        pytest.skip(f"no vcan0 here: {reason} (this kernel has no SocketCAN; the slcan and virtual "
-                    f"tests cover the same path)")
+        if os.environ.get("ROUGHLOG_IN_GUEST"):
+            pytest.fail(f"no vcan0 in the guest: {reason}")
+        from hil.guest import run_in_guest
+        res = run_in_guest(["python3", "-m", "pytest", "-q", "-p", "no:cacheprovider",
+                            f"{Path(__file__).resolve()}::test_vcan0_socketcan_round_trip"],
+                           image=request.getfixturevalue("guest_image"), timeout_s=300)
+        assert res.returncode == 0 and "1 passed" in res.stdout, res.stdout + res.stderr
+        return
     cfg = BusConfig.parse("socketcan:vcan0,fd=true")
     with CanSource(cfg) as src:
         time.sleep(0.2)

@@ -55,13 +55,70 @@ def test_hil_paper_over_slcan_on_a_pty(paper_run):
     assert rep.rig["adapter"]["frames_to_host"] == rep.adc["frames_sent"]
 
 
-def test_hil_paper_over_vcan0(paper_run):
-    ok, why = vcan_status()
-    if not ok:
-        # a property of the kernel, not a missing install: skipped with the reason even under CI
-        pytest.skip(f"vcan0 unavailable: {why}")
-    rep = run_hil(HilOptions(scenario="paper", bus="vcan", speedup=2.0, tolerance_db=TOL_DB), run=paper_run)
+@pytest.fixture(scope="module")
+def paper_dir(paper_run, tmp_path_factory):
+    """The paper's run as `roughlog sim --out` writes it (what the guest plays)."""
+    from sim.run import write_scenario
+
+    d = tmp_path_factory.mktemp("paper-sim")
+    write_scenario(paper_run.scenario, d)
+    return d
+
+
+def _vcan_run(request, faults: str | None, speedup: float):
+    """A HIL run on vcan0: on this host where its kernel has SocketCAN, else in the
+    qemu guest (hil/vm.py: the daemon and the emulated ADC on the guest's vcan0)."""
+    from hil.vm import check_link_flap, run_hil_in_guest
+
+    opts = HilOptions(scenario="paper", bus="vcan", speedup=speedup, tolerance_db=TOL_DB,
+                      faults=HilFaults.parse(faults))
+    if vcan_status()[0]:
+        rep = run_hil(opts, run=request.getfixturevalue("paper_run"))
+        if faults and "linkdown=" in faults:
+            check_link_flap(rep)
+            rep.passed = not rep.failures
+        return rep
+    request.getfixturevalue("guest_image")  # built once per session; skip (fail under CI) if it cannot be
+    import dataclasses
+
+    opts = dataclasses.replace(opts, scenario=str(request.getfixturevalue("paper_dir")))
+    return run_hil_in_guest(opts, faults_spec=faults)
+
+
+def test_hil_paper_over_vcan0(request):
+    """The paper's scenario end to end over real SocketCAN vcan0 (in the guest where the
+    host kernel has none), at real-time pace."""
+    rep = _vcan_run(request, None, 1.0)
     _assert_end_to_end(rep)
+
+
+def test_hil_vcan0_set_down_and_up_while_the_daemon_runs(request):
+    """A fault only a SocketCAN interface shows: ``ip link set vcan0 down`` for 1 s of the
+    lead-in, then up. The ADC's sends are refused meanwhile; the daemon sees its
+    socket fail (ENETDOWN), reopens the bus, counts exactly those samples lost, keeps
+    every other sample and exits 0 (hil.vm.check_link_flap)."""
+    from hil.vm import LINK_FLAP
+
+    rep = _vcan_run(request, LINK_FLAP, 1.0)
+    text = rep.format_text()
+    assert rep.passed, text
+    assert rep.samples_withheld > 0 and rep.samples_lost_unexpected == 0 and rep.samples_wrong == 0, text
+    assert [c["state"] for c in rep.rig["link_changes"]] == ["down", "up"], text
+
+
+def test_a_link_flap_that_did_not_happen_fails_its_check():
+    """check_link_flap can fail: a constructed report (no daemon) of a clean run."""
+    from hil.harness import HilReport
+    from hil.vm import check_link_flap
+
+    rep = HilReport(scenario="paper", bus="vcan", speedup=1.0, faults="linkdown=2:1")
+    rep.daemon_status = {"sources": [{"name": "adc", "frames_lost": 0, "samples_lost": 0, "reopens": 0,
+                                      "bus_errors": 0}]}
+    rep.adc = {"send_errors": 0}
+    rep.samples_sent = rep.samples_in_raw = 1000
+    rep.daemon_exit_codes, rep.daemon_starts = [0], 1
+    check_link_flap(rep)
+    assert len(rep.failures) == 4, rep.failures
 
 
 def test_hil_paper_over_udp_multicast_in_a_namespace(paper_run):
@@ -125,7 +182,8 @@ def test_roughlog_hil_cli_refuses_bad_faults_and_buses():
 
 def test_fault_spec_parsing():
     f = HilFaults.parse("drop=0.01,dup=0.02,reorder=0.005,busoff=2:0.5,ppm=200,jitter=0.001,lowrate=8,"
-                        "outage=3:4:silent,badcs=0.05,kill=4:7,daemonrate=1000")
+                        "outage=3:4:silent,badcs=0.05,kill=4:7,daemonrate=1000,linkdown=2:1")
+    assert f.link_down == (2.0, 1.0) and "CAN interface set down 1 s" in f.describe()
     assert f.adc.drop_prob == 0.01 and f.adc.duplicate_prob == 0.02 and f.adc.reorder_prob == 0.005
     assert (f.adc.bus_off_at_s, f.adc.bus_off_s) == (2.0, 0.5) and f.adc.rate_divisor == 8
     assert f.clock.drift_ppm == 200 and f.clock.jitter_s == 0.001

@@ -43,6 +43,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
                              "removed when the run passes)")
     parser.add_argument("--keep", action="store_true", help="keep the temporary work directory")
     parser.add_argument("--json", action="store_true", help="print the report as one JSON object")
+    parser.add_argument("--vm", action="store_true",
+                        help="--bus vcan where this kernel has no SocketCAN: run the emulated ADC and the daemon "
+                             "on vcan0 inside a qemu guest without network (hil/guest.py; the first run builds "
+                             "its image, about a minute; see docs/hil.md)")
 
 
 #: FD frames per second each bus carries to the daemon with margin on a loaded 2-core
@@ -90,6 +94,16 @@ def run(args: argparse.Namespace) -> int:
         print(f"roughlog hil: {exc}", file=sys.stderr)
         return 2
     bus = best_bus() if args.bus == "auto" else args.bus
+    in_guest = False
+    if args.vm:
+        from hil.netns import vcan_status
+
+        if args.bus not in ("auto", "vcan") or matrix:
+            print("roughlog hil: --vm runs one scenario on vcan0 (no other --bus, no fault matrix)", file=sys.stderr)
+            return 2
+        bus, in_guest = "vcan", not vcan_status()[0]
+        if in_guest and args.speedup == "auto":
+            args.speedup = "1"  # software emulation: real time, not the native bus's budget
     if args.speedup == "auto":
         speedup = auto_speedup(bus, sc.acquisition.sample_rate_hz, sc.acquisition.n_channels, not args.classic)
     else:
@@ -111,7 +125,12 @@ def run(args: argparse.Namespace) -> int:
         else:
             print(format_matrix(rows))
         return 0 if rows and all(r.passed for r in rows) else 1
-    report = run_hil(opts, run=loaded, log=log)
+    if in_guest:
+        from hil.vm import run_hil_in_guest
+
+        report = run_hil_in_guest(opts, faults_spec=args.faults, log=log)
+    else:
+        report = run_hil(opts, run=loaded, log=log)
     if args.json:
         print(json.dumps(report.to_json(), default=str))
     else:
