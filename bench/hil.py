@@ -15,13 +15,21 @@ where SocketCAN exists):
    allows (`--stretch-s` seconds of a constant-speed run) at speedup 1; printed:
    seconds played, samples lost, sections and their worst band error.
 
-Usage: python bench/hil.py [--bus slcan,udp_multicast] [--trial-s 3] [--stretch-s 60] [--skip-stretch]
+With ``--quick``: one trial per bus at the reference loads (1 and 4 channels at
+10 kHz): frames/s and the CPU share of the daemon's receive path.
+
+vcan where this kernel has no SocketCAN: the bench itself runs inside the qemu guest
+of hil/guest.py (``--quick``, receive path and emulated ADC both in the guest, on its
+vcan0) and its lines are marked "emulated (qemu TCG)"; the host's are "native".
+
+Usage: python bench/hil.py [--bus slcan,udp_multicast] [--trial-s 3] [--stretch-s 60] [--skip-stretch] [--quick]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import time
@@ -125,6 +133,33 @@ def stretch(bus: str, seconds: float, log) -> str:
             f"{'PASS' if rep.get('passed') else 'FAIL'}")
 
 
+def in_guest(args, log) -> list[str]:
+    """This bench (``--bus vcan --quick``) inside the qemu guest; its result lines."""
+    from hil.guest import GuestError, guest_status, run_in_guest
+
+    ok, why = guest_status()
+    if not ok:
+        line = f"hil vcan: not available here, nor in a guest: {why}"
+        print(line, flush=True)
+        return [line]
+    t0 = time.monotonic()
+    try:
+        res = run_in_guest(["python3", "bench/hil.py", "--bus", "vcan", "--quick", "--quiet", "--trial-s",
+                            repr(args.trial_s)], timeout_s=1800, log=log)
+    except GuestError as exc:
+        line = f"hil vcan [emulated (qemu TCG guest)]: failed: {exc}"
+        print(line, flush=True)
+        return [line]
+    lines = list(dict.fromkeys(ln for ln in res.stdout.splitlines() if ln.startswith("hil vcan")))
+    lines.append(f"hil vcan [emulated (qemu TCG guest)]: guest {res.vcpus} vCPU, boot to power-off "
+                 f"{time.monotonic() - t0:.1f} s (exit {res.returncode})")
+    if res.returncode != 0:
+        lines.append(f"hil vcan [emulated]: stderr: {res.stderr.strip()[-400:]}")
+    for ln in lines:
+        print(ln, flush=True)
+    return lines
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--bus", default=None, help="comma-separated buses (default: every one available)")
@@ -132,16 +167,30 @@ def main() -> int:
     ap.add_argument("--stretch-s", type=float, default=60.0)
     ap.add_argument("--skip-stretch", action="store_true")
     ap.add_argument("--quiet", action="store_true", help="print only the result lines")
+    ap.add_argument("--quick", action="store_true", help="one trial per bus at 1 and 4 channels x 10 kHz")
     args = ap.parse_args()
     log = (lambda s: None) if args.quiet else (lambda s: print(s, flush=True))
     avail = bus_availability()
     buses = args.bus.split(",") if args.bus else [b for b in ("vcan", "udp_multicast", "slcan")]
     results = []
+    where = "emulated (qemu TCG guest)" if os.environ.get("ROUGHLOG_IN_GUEST") else "native"
     for bus in buses:
         ok, why = avail.get(bus, (False, "unknown bus"))
+        if not ok and bus == "vcan" and not os.environ.get("ROUGHLOG_IN_GUEST"):
+            results += in_guest(args, log)
+            continue
         if not ok:
             results.append(f"hil {bus}: not available here: {why}")
             print(results[-1], flush=True)
+            continue
+        if args.quick:
+            for ch in (1, 4):
+                r = trial(bus, 10000.0, ch, args.trial_s)
+                results.append(f"hil {bus} [{where}]: {ch} ch x 10000 Hz for {args.trial_s:g} s: "
+                               f"{'ok' if r['ok'] else 'LOSS'} (sent {r['sent']}, received {r['received']}, "
+                               f"lost {r['lost']}), {r['frames_per_s']} frames/s, daemon receive path "
+                               f"{r['receiver_cpu_pct']} % of a CPU; load {os.getloadavg()[0]:.1f}")
+                print(results[-1], flush=True)
             continue
         try:
             r1, _ = highest(bus, [5000, 10000, 20000, 40000, 65000], lambda v: (v, 1), args.trial_s, log)

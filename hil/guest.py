@@ -627,25 +627,27 @@ def _die_with_parent() -> None:  # runs in the child before exec
 def _run_script(argv: Sequence[str] | str, cwd: Path, shares: Sequence[Path], env: dict[str, str]) -> str:
     """/run/cmd.sh: mount the shares at their host paths, SocketCAN up, then the command
     with stdout/stderr/exit status on the three virtio consoles."""
-    lines = ["# written per boot by hil/guest.py"]
+    # the consoles are ttys: raw, or every \n arrives as \r\n (kept open, so the mode stays)
+    lines = ["# written per boot by hil/guest.py", "exec 3>/dev/hvc0 4>/dev/hvc1 5>/dev/hvc2",
+             "for t in hvc0 hvc1 hvc2; do /busybox/stty -F /dev/$t raw -echo; done"]
     for i, d in enumerate(shares):
         q = shlex.quote(str(d))
         lines.append(f"mkdir -p {q} && mount -t 9p -o trans=virtio,version=9p2000.L,msize=512000 share{i} {q} "
-                     f"|| echo 'guest: cannot mount {q}' >/dev/hvc1")
+                     f"|| echo 'guest: cannot mount {q}' >&4")
     lines += [
-        "/usr/sbin/modprobe -a can can-raw vcan >/dev/hvc1 2>&1",
+        "/usr/sbin/modprobe -a can can-raw vcan >&4 2>&4",
         "/usr/bin/ip link set lo up",
         "/usr/bin/ip link add dev vcan0 type vcan && /usr/bin/ip link set vcan0 mtu 72 && "
-        "/usr/bin/ip link set vcan0 up || echo 'guest: cannot create vcan0' >/dev/hvc1",
+        "/usr/bin/ip link set vcan0 up || echo 'guest: cannot create vcan0' >&4",
     ]
-    exports = {"PATH": "/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin", "HOME": "/root", "TMPDIR": "/tmp",
+    exports = {"PATH": "/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/busybox", "HOME": "/root", "TMPDIR": "/tmp",
                "LANG": "C.UTF-8", "PYTHONUNBUFFERED": "1",
                "PYTHONPATH": f"{PROJECT_DIR}:{GUEST_SITE}", "ROUGHLOG_IN_GUEST": "1", **env}
     cmd = argv if isinstance(argv, str) else shlex.join(list(argv))
     envs = " ".join(f"{k}={shlex.quote(v)}" for k, v in exports.items())
-    lines += [f"cd {shlex.quote(str(cwd))} || echo 'guest: no directory {cwd}' >/dev/hvc1",
-              f"/busybox/env -i {envs} /bin/sh -c {shlex.quote(cmd)} </dev/null >/dev/hvc0 2>/dev/hvc1",
-              "echo $? >/dev/hvc2", "sync"]
+    lines += [f"cd {shlex.quote(str(cwd))} || echo 'guest: no directory {cwd}' >&4",
+              f"/busybox/env -i {envs} /bin/sh -c {shlex.quote(cmd)} </dev/null >&3 2>&4 3>&- 4>&- 5>&-",
+              "echo $? >&5", "sync"]
     return "\n".join(lines) + "\n"
 
 

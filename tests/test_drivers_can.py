@@ -363,6 +363,7 @@ def test_slcan_on_a_pty_round_trip_and_reopen_after_the_adapter_vanishes():
         adapter.close()
 
 
+@pytest.mark.timeout(1500)  # in the guest: software emulation on a loaded host
 def test_vcan0_socketcan_round_trip(request):
     """python-can's socketcan interface, CAN FD on a raw socket, through the drivers.
     Where this kernel has no SocketCAN the same test runs in the qemu guest of
@@ -377,7 +378,7 @@ def test_vcan0_socketcan_round_trip(request):
         from hil.guest import run_in_guest
         res = run_in_guest(["python3", "-m", "pytest", "-q", "-p", "no:cacheprovider",
                             f"{Path(__file__).resolve()}::test_vcan0_socketcan_round_trip"],
-                           image=request.getfixturevalue("guest_image"), timeout_s=300)
+                           image=request.getfixturevalue("guest_image"), timeout_s=1200)
         assert res.returncode == 0 and "1 passed" in res.stdout, res.stdout + res.stderr
         return
     cfg = BusConfig.parse("socketcan:vcan0,fd=true")

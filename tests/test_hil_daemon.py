@@ -82,9 +82,10 @@ def _vcan_run(request, faults: str | None, speedup: float):
     import dataclasses
 
     opts = dataclasses.replace(opts, scenario=str(request.getfixturevalue("paper_dir")))
-    return run_hil_in_guest(opts, faults_spec=faults)
+    return run_hil_in_guest(opts, faults_spec=faults, timeout_s=1500)
 
 
+@pytest.mark.timeout(1800)  # in the guest: software emulation on a loaded host
 def test_hil_paper_over_vcan0(request):
     """The paper's scenario end to end over real SocketCAN vcan0 (in the guest where the
     host kernel has none), at real-time pace."""
@@ -92,6 +93,7 @@ def test_hil_paper_over_vcan0(request):
     _assert_end_to_end(rep)
 
 
+@pytest.mark.timeout(1800)
 def test_hil_vcan0_set_down_and_up_while_the_daemon_runs(request):
     """A fault only a SocketCAN interface shows: ``ip link set vcan0 down`` for 1 s of the
     lead-in, then up. The ADC's sends are refused meanwhile; the daemon sees its

@@ -29,10 +29,11 @@ def _qemu_pids() -> set[int]:
     return {int(x) for x in out.split()}
 
 
+@pytest.mark.timeout(1500)
 def test_a_command_in_the_guest_returns_its_output_and_status_and_leaves_nothing(guest_image, tmp_path):
     before_tmp = set(Path(tempfile.gettempdir()).glob("roughlog-guest-*"))
     before_qemu = _qemu_pids()
-    res = run_in_guest(GUEST_SCRIPT, shares=[tmp_path], image=guest_image, timeout_s=300,
+    res = run_in_guest(GUEST_SCRIPT, shares=[tmp_path], image=guest_image, timeout_s=1200,
                        env={"SHARE": str(tmp_path), "PROJECT": str(PROJECT_DIR)})
     assert res.returncode == 7, res
     assert res.stdout == "out-line\n" and res.stderr == "err-line\n", res
@@ -48,9 +49,9 @@ def test_a_command_in_the_guest_returns_its_output_and_status_and_leaves_nothing
 def test_a_command_that_outlives_its_timeout_is_killed_with_its_guest(guest_image):
     before_qemu = _qemu_pids()
     with pytest.raises(GuestTimeout) as err:
-        run_in_guest("echo started; sleep 600", image=guest_image, timeout_s=20)
+        run_in_guest("echo started; sleep 600", image=guest_image, timeout_s=10)
     assert _qemu_pids() == before_qemu
-    assert "within 20 s" in str(err.value)
+    assert "within 10 s" in str(err.value)
 
 
 def test_cpio_newc_archive_is_what_cpio_reads(tmp_path):
