@@ -49,9 +49,9 @@ import subprocess
 import sys
 import tempfile
 import time
-from dataclasses import dataclass, field
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Sequence
 
 Log = Callable[[str], None]
 
@@ -87,7 +87,7 @@ class GuestError(RuntimeError):
 class GuestTimeout(GuestError):
     """The command did not finish in time (qemu was killed); `result` holds the output so far."""
 
-    def __init__(self, message: str, result: "GuestResult") -> None:
+    def __init__(self, message: str, result: GuestResult) -> None:
         super().__init__(message)
         self.result = result
 
@@ -269,7 +269,15 @@ def build_image(root: Path | None = None, log: Log = lambda s: None, force: bool
         for old in root.glob("build-*"):  # left by a build that was killed
             _rmtree(old)
         tmp = Path(tempfile.mkdtemp(prefix="build-", dir=root))
+        pip = None
         try:
+            # the guest's Python packages download while debootstrap runs (both wait on the network)
+            py_guess = _RELEASE_PYTHON.get(_release())
+            site_tmp = tmp / "site-packages"
+            if py_guess is not None:
+                log(f"guest: pip --target {GUEST_SITE} (python {py_guess}): {' '.join(reqs)} ...")
+                pip = subprocess.Popen(_pip_argv(reqs, site_tmp, py_guess), stdout=subprocess.PIPE,
+                                       stderr=subprocess.STDOUT, text=True)
             log("guest: downloading the kernel package ...")
             version, deb = _download_kernel(tmp)
             log(f"guest: debootstrap {_release()} minbase ({', '.join(GUEST_PACKAGES)}) ...")
@@ -277,8 +285,19 @@ def build_image(root: Path | None = None, log: Log = lambda s: None, force: bool
             _debootstrap(stage, log)
             log(f"guest: kernel {version}: vmlinux and modules ...")
             _extract_kernel(deb, version, stage, root / "vmlinux.part")
-            log(f"guest: pip --target {GUEST_SITE}: {' '.join(reqs)} ...")
-            _pip_target(reqs, stage / GUEST_SITE.lstrip("/"), _guest_python_version(stage), log)
+            site = stage / GUEST_SITE.lstrip("/")
+            py = _guest_python_version(stage)
+            if pip is not None:
+                out, _ = pip.communicate()
+                if pip.returncode != 0:
+                    raise GuestError(f"pip install --target for the guest failed (exit {pip.returncode}): "
+                                     + " | ".join(out.strip().splitlines()[-8:]))
+            if pip is not None and py == py_guess:
+                site.parent.mkdir(parents=True, exist_ok=True)
+                shutil.move(str(site_tmp), str(site))
+            else:
+                log(f"guest: pip --target {GUEST_SITE} (python {py}): {' '.join(reqs)} ...")
+                _pip_target(reqs, site, py, log)
             _write_initrd_base(stage, version, root / "initrd.part")
             stage.rename(rootfs)
             (root / "vmlinux.part").rename(root / "vmlinux")
@@ -288,6 +307,9 @@ def build_image(root: Path | None = None, log: Log = lambda s: None, force: bool
                 "packages": list(GUEST_PACKAGES), "built_s": round(time.monotonic() - t0, 1),
                 "built_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}, indent=1) + "\n")
         finally:
+            if pip is not None and pip.poll() is None:
+                pip.kill()
+                pip.wait()
             _rmtree(tmp)
             for part in ("vmlinux.part", "initrd.part"):
                 (root / part).unlink(missing_ok=True)
@@ -308,7 +330,7 @@ def _unmount_under(path: Path) -> None:
     except OSError:
         return
     for mp in sorted((m for m in mounts if m.startswith(prefix)), key=len, reverse=True):
-        subprocess.run(["umount", "-l", mp], capture_output=True)
+        subprocess.run(["umount", "-l", mp], capture_output=True, check=False)
 
 
 def _rmtree(path: Path) -> None:
@@ -327,7 +349,7 @@ def _rmtree(path: Path) -> None:
 
 
 def _run(argv: Sequence[str], what: str, **kw) -> subprocess.CompletedProcess:
-    p = subprocess.run(list(argv), capture_output=True, text=True, **kw)
+    p = subprocess.run(list(argv), capture_output=True, text=True, check=False, **kw)
     if p.returncode != 0:
         tail = (p.stderr or p.stdout).strip().splitlines()[-8:]
         raise GuestError(f"{what} failed (exit {p.returncode}): {' | '.join(tail)}")
@@ -347,7 +369,7 @@ def _release() -> str:
         text = Path("/etc/os-release").read_text()
     except OSError:
         return "bookworm"
-    m = re.search(r"^VERSION_CODENAME=(\w+)", text, re.M)
+    m = re.search(r"^VERSION_CODENAME=(\w+)", text, re.MULTILINE)
     return m.group(1) if m else "bookworm"
 
 
@@ -362,8 +384,8 @@ def _mirror() -> str:
     rel = _release()
     for text in texts:
         for block in re.split(r"\n\s*\n", text):  # deb822 stanzas
-            uri = re.search(r"^URIs:\s*(\S+)", block, re.M)
-            suites = re.search(r"^Suites:\s*(.+)$", block, re.M)
+            uri = re.search(r"^URIs:\s*(\S+)", block, re.MULTILINE)
+            suites = re.search(r"^Suites:\s*(.+)$", block, re.MULTILINE)
             if uri and suites and rel in suites.group(1).split() and "security" not in uri.group(1):
                 return uri.group(1)
         for line in text.splitlines():  # one-line format
@@ -379,7 +401,7 @@ def _download_kernel(tmp: Path) -> tuple[str, Path]:
     """The versioned kernel package that ``linux-image-amd64`` depends on, downloaded
     into `tmp` (not installed): (kernel version, path of the .deb)."""
     p = _run(["apt-cache", "depends", "linux-image-amd64"], "apt-cache depends linux-image-amd64")
-    m = re.search(r"Depends:\s*(linux-image-(\d[\w.+-]*-amd64))\s*$", p.stdout, re.M)
+    m = re.search(r"Depends:\s*(linux-image-(\d[\w.+-]*-amd64))\s*$", p.stdout, re.MULTILINE)
     if not m:
         raise GuestError("apt-cache finds no linux-image-amd64 (run apt-get update first)")
     pkg, version = m.group(1), m.group(2)
@@ -419,7 +441,7 @@ def _extract_kernel(deb: Path, version: str, stage: Path, vmlinux_out: Path) -> 
         tar = subprocess.Popen(["dpkg-deb", "--fsys-tarfile", str(deb)], stdout=subprocess.PIPE)
         try:
             p = subprocess.run(["tar", "-x", "-C", str(xd), "--wildcards", "--no-wildcards-match-slash",
-                                *members, *mods], stdin=tar.stdout, capture_output=True, text=True)
+                                *members, *mods], stdin=tar.stdout, capture_output=True, text=True, check=False)
         finally:
             if tar.stdout is not None:
                 tar.stdout.close()
@@ -465,8 +487,7 @@ def _modules_dep(stage: Path, version: str) -> dict[str, list[str]]:
 def _mod_name(path: str) -> str:
     base = Path(path).name
     for suffix in (".ko.xz", ".ko.zst", ".ko.gz", ".ko"):
-        if base.endswith(suffix):
-            base = base[: -len(suffix)]
+        base = base.removesuffix(suffix)
     return base.replace("-", "_")
 
 
@@ -499,12 +520,19 @@ def _pip_target(reqs: Sequence[str], target: Path, py_version: str, log: Log) ->
     wheels only: the guest has no compiler and no network). pip byte-compiles them
     with the host's Python (the same minor version): compiling at import time under
     emulation would cost minutes."""
+    _run(_pip_argv(reqs, target, py_version), "pip install --target for the guest")
+
+
+#: The python3 of each Debian release (to start pip before debootstrap has finished).
+_RELEASE_PYTHON = {"bookworm": "3.11", "trixie": "3.13"}
+
+
+def _pip_argv(reqs: Sequence[str], target: Path, py_version: str) -> list[str]:
     target.mkdir(parents=True, exist_ok=True)
-    argv = [sys.executable, "-m", "pip", "install", "--quiet", "--disable-pip-version-check",
+    return [sys.executable, "-m", "pip", "install", "--quiet", "--disable-pip-version-check",
             "--target", str(target), "--only-binary=:all:", "--python-version", py_version,
             "--implementation", "cp", "--platform", "manylinux2014_x86_64", "--platform", "manylinux_2_17_x86_64",
             "--platform", "manylinux_2_28_x86_64", *reqs]
-    _run(argv, "pip install --target for the guest")
 
 
 def _modules_for_initrd(stage: Path, version: str) -> list[str]:
@@ -559,7 +587,7 @@ def _write_initrd_base(stage: Path, version: str, out: Path) -> None:
         entries.append((link, 0o120777, target.encode()))
     busybox = Path("/bin/busybox").read_bytes()
     entries.append(("busybox/busybox", 0o100755, busybox))
-    applets = subprocess.run(["/bin/busybox", "--list"], capture_output=True, text=True).stdout.split()
+    applets = subprocess.run(["/bin/busybox", "--list"], capture_output=True, text=True, check=False).stdout.split()
     for a in applets:
         if a != "busybox":
             entries.append((f"busybox/{a}", 0o120777, b"busybox"))
@@ -622,6 +650,17 @@ def _die_with_parent() -> None:  # runs in the child before exec
         ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
     except (OSError, AttributeError):
         pass
+    # the guest holds the system under test (the daemon) and the emulated hardware: on a
+    # shared machine it gets the CPU first, as the daemon does natively (hil.rigs.DAEMON_NICE);
+    # a nice test run (nice -n 10) would otherwise starve the emulated CPUs many times over
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, GUEST_NICE)
+    except OSError:
+        pass
+
+
+#: nice value of qemu where allowed (root); see `_die_with_parent`.
+GUEST_NICE = -5
 
 
 def _run_script(argv: Sequence[str] | str, cwd: Path, shares: Sequence[Path], env: dict[str, str]) -> str:
@@ -849,8 +888,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     return res.returncode
 
 
-__all__ = ["GuestError", "GuestTimeout", "GuestImage", "GuestResult", "build_image", "cached_image", "cache_dir",
-           "guest_status", "run_in_guest", "python_requirements", "accel_note", "PROJECT_DIR", "GUEST_SITE"]
+__all__ = [
+    "GUEST_SITE",
+    "PROJECT_DIR",
+    "GuestError",
+    "GuestImage",
+    "GuestResult",
+    "GuestTimeout",
+    "accel_note",
+    "build_image",
+    "cache_dir",
+    "cached_image",
+    "guest_status",
+    "python_requirements",
+    "run_in_guest",
+]
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -22,10 +22,18 @@ import json
 import shutil
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
-from hil.harness import HilOptions, HilReport, SectionReport, find_values, load_run_scenario, source_status
+from hil.harness import (
+    HilOptions,
+    HilReport,
+    SectionReport,
+    find_values,
+    load_run_scenario,
+    source_status,
+)
 
 Log = Callable[[str], None]
 
@@ -150,4 +158,4 @@ def guest_summary(report: HilReport) -> dict[str, Any]:
     return dict(report.rig.get("guest") or {})
 
 
-__all__ = ["run_hil_in_guest", "check_link_flap", "report_from_json", "LINK_FLAP"]
+__all__ = ["LINK_FLAP", "check_link_flap", "report_from_json", "run_hil_in_guest"]

@@ -11,7 +11,13 @@ from pathlib import Path
 
 import pytest
 
-from hil.guest import PROJECT_DIR, GuestTimeout, _cpio, _vmlinux_from_bzimage, run_in_guest
+from hil.guest import (
+    PROJECT_DIR,
+    GuestTimeout,
+    _cpio,
+    _vmlinux_from_bzimage,
+    run_in_guest,
+)
 
 GUEST_SCRIPT = r"""
 echo out-line; echo err-line >&2
@@ -25,7 +31,7 @@ exit 7
 
 
 def _qemu_pids() -> set[int]:
-    out = subprocess.run(["pgrep", "-x", "qemu-system-x86"], capture_output=True, text=True).stdout
+    out = subprocess.run(["pgrep", "-x", "qemu-system-x86"], check=False, capture_output=True, text=True).stdout
     return {int(x) for x in out.split()}
 
 
