@@ -338,7 +338,10 @@ class AccelBlock:
         from drivers.types import SampleBlock  # the drivers' type; imported here to keep this module light
 
         scale = self.scale_mps2_per_count
-        if not np.allclose(scale, scale[0], rtol=1e-6, atol=0.0):
+        # np.allclose(scale, scale[0], rtol=1e-6, atol=0) on a few floats, without its
+        # per-call overhead (about 10 % of a replay: docs/performance.md)
+        s0 = float(scale[0])
+        if not all(abs(x - s0) <= 1e-6 * abs(s0) for x in scale.tolist()):
             raise RawFormatError(f"channels have different scales {scale.tolist()}: no single SampleBlock scale")
         return SampleBlock(
             first_counter=self.first_counter,
@@ -526,9 +529,11 @@ class RawWriter:
         self._last_flush = self._clock()
         if fsync:
             try:
-                os.fsync(self._file.fileno())
+                fd = self._file.fileno()
             except (AttributeError, io.UnsupportedOperation, OSError):
-                pass  # a stream without a file descriptor (BytesIO) cannot be fsynced
+                fd = None  # a stream without a file descriptor (BytesIO) cannot be fsynced
+            if fd is not None:
+                os.fsync(fd)  # EIO/ENOSPC here is the caller's to handle (edge.storage), never hidden
             self._last_fsync = self._last_flush
         self._dirty = False
 
@@ -635,11 +640,13 @@ class RawWriter:
         self._w.finish()
         self._closed = True
         if self._fsync_interval_s is not None:
+            self._file.flush()  # ENOSPC/EIO: the file is not complete on disk; the caller must know
             try:
-                self._file.flush()
-                os.fsync(self._file.fileno())
+                fd = self._file.fileno()
             except (AttributeError, io.UnsupportedOperation, OSError):
-                pass
+                fd = None
+            if fd is not None:
+                os.fsync(fd)
         if self._owns:
             self._file.close()
 
