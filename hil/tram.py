@@ -77,6 +77,32 @@ def load_simulated_run(scenario, cache_dir: Path):
     return run
 
 
+def place_truth_csv(scenario, run, cache_dir: Path, dest: Path) -> None:
+    """Put the run's truth CSV at `dest`: written once per simulation cache entry (about 4 s
+    for the line's 2 M rows), then hard-linked (or copied) into the data directory, so that
+    a run with a warm cache does not format it again (docs/performance.md, start-up)."""
+    from sim.run import write_truth_csv
+
+    cached = cache_dir / f"{scenario.run.name}-{_scenario_key(scenario)}.truth.csv"
+    if not cached.exists():
+        tmp = cached.with_name(cached.name + f".{os.getpid()}.tmp")
+        write_truth_csv(tmp, run.truth_distance_m, run.truth_roughness_m)
+        os.replace(tmp, cached)
+    try:
+        if dest.exists() and os.path.samefile(cached, dest):
+            return
+    except OSError:
+        pass
+    tmp = dest.with_name(dest.name + f".{os.getpid()}.tmp")
+    try:
+        os.link(cached, tmp)
+    except OSError:  # another filesystem, or links refused: a plain copy
+        import shutil
+
+        shutil.copyfile(cached, tmp)
+    os.replace(tmp, dest)
+
+
 def lap_gps_lines(scenario, lap: int, duration_s: float):
     """NMEA of lap `lap` (0 = the run itself): the tram drives on from where the last lap ended,
     along the same heading, its clock running on (same roughness again: a repeated track)."""
@@ -208,6 +234,14 @@ def simulated_config(scenario, run, data_dir: Path, tram: SimulatedTram, config_
                                source=f"--simulate {scenario.run.name}")
 
 
+def _simulated_anti_alias(scenario, sample_rate_hz: float) -> dict:
+    """The simulated ADC's own anti-alias filter (sim/sensor.py) as [sources.adc.anti_alias]."""
+    from edge.core.acquisition import recording_anti_alias
+
+    aa, _ = recording_anti_alias({"scenario": scenario.to_mapping()}, sample_rate_hz)
+    return {"anti_alias": aa.to_mapping()} if aa is not None else {}
+
+
 def simulated_mapping(scenario, run, data_dir: Path, tram: SimulatedTram, config_path: str | None) -> dict:
     """The configuration mapping (the TOML's tables) of `simulated_config`: what a daemon
     in a process of its own reads from a file (the tram's ADC then on its serial pty)."""
@@ -230,7 +264,8 @@ def simulated_mapping(scenario, run, data_dir: Path, tram: SimulatedTram, config
     mapping = {
         **base,
         "vehicle": {"id": scenario.run.vehicle_id},
-        "sources": {"adc": {**adc, "sample_rate_hz": float(run.sample_rate_hz), "adc_id": 0},
+        "sources": {"adc": {**adc, "sample_rate_hz": float(run.sample_rate_hz), "adc_id": 0,
+                            **_simulated_anti_alias(scenario, float(run.sample_rate_hz))},
                     "gps": {"port": tram.pty.slave_path, "baud": int(scenario.gps.baud)}},
         "channels": [{"id": i, "axle_box": c.axle_box, "side": c.rail, "sensor_id": scenario.run.sensor_id}
                      for i, c in enumerate(scenario.acquisition.channels)],

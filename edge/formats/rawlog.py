@@ -338,7 +338,10 @@ class AccelBlock:
         from drivers.types import SampleBlock  # the drivers' type; imported here to keep this module light
 
         scale = self.scale_mps2_per_count
-        if not np.allclose(scale, scale[0], rtol=1e-6, atol=0.0):
+        # np.allclose(scale, scale[0], rtol=1e-6, atol=0) on a few floats, without its
+        # per-call overhead (about 10 % of a replay: docs/performance.md)
+        s0 = float(scale[0])
+        if not all(abs(x - s0) <= 1e-6 * abs(s0) for x in scale.tolist()):
             raise RawFormatError(f"channels have different scales {scale.tolist()}: no single SampleBlock scale")
         return SampleBlock(
             first_counter=self.first_counter,
@@ -443,6 +446,8 @@ class RawWriter:
             (a file path is required for fsync).
         clock: monotonic clock [s] used for the intervals (injectable for tests).
         compression: "zstd" (default), "lz4" or "none".
+        start_time_ns: log time [UTC ns] of the metadata message; None = the host's now
+            (a simulated run gives its own start, so every timestamp is on one clock).
     """
 
     def __init__(
@@ -456,6 +461,7 @@ class RawWriter:
         clock: Callable[[], float] = time.monotonic,
         compression: str = "zstd",
         summary_schema: Mapping[str, Any] | None = None,
+        start_time_ns: int | None = None,
     ) -> None:
         comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
         if compression not in comp:
@@ -492,7 +498,8 @@ class RawWriter:
             TOPIC_SUMMARY, "roughlog.SectionSummary", js, _json_bytes(summary_schema or SUMMARY_SCHEMA_FALLBACK), "json"
         )
         self._ch_status = self._channel(TOPIC_STATUS, "roughlog.Status", js, _json_bytes(STATUS_SCHEMA), "json")
-        now_ns = time.time_ns()
+        # the metadata's log time: the host's now, or (a simulated run) the same clock its data use
+        now_ns = time.time_ns() if start_time_ns is None else int(start_time_ns)
         self._add(self._ch_meta, _json_bytes(metadata.to_json()), now_ns, now_ns)
         self._w.add_metadata("roughlog", {"format": FORMAT_NAME, "format_version": str(FORMAT_VERSION),
                                           "metadata_json": json.dumps(metadata.to_json())})
@@ -526,9 +533,11 @@ class RawWriter:
         self._last_flush = self._clock()
         if fsync:
             try:
-                os.fsync(self._file.fileno())
+                fd = self._file.fileno()
             except (AttributeError, io.UnsupportedOperation, OSError):
-                pass  # a stream without a file descriptor (BytesIO) cannot be fsynced
+                fd = None  # a stream without a file descriptor (BytesIO) cannot be fsynced
+            if fd is not None:
+                os.fsync(fd)  # EIO/ENOSPC here is the caller's to handle (edge.storage), never hidden
             self._last_fsync = self._last_flush
         self._dirty = False
 
@@ -635,11 +644,13 @@ class RawWriter:
         self._w.finish()
         self._closed = True
         if self._fsync_interval_s is not None:
+            self._file.flush()  # ENOSPC/EIO: the file is not complete on disk; the caller must know
             try:
-                self._file.flush()
-                os.fsync(self._file.fileno())
+                fd = self._file.fileno()
             except (AttributeError, io.UnsupportedOperation, OSError):
-                pass
+                fd = None
+            if fd is not None:
+                os.fsync(fd)
         if self._owns:
             self._file.close()
 
