@@ -259,7 +259,10 @@ def main(argv: list[str] | None = None) -> int:
               f"dropped slow {status.dropped_slow}, errors {status.errors}")
         accounted = blocks_in_files + blocks_in_deleted + d.raw_skipped_full + n["blocks_queue_dropped"]
         ok = (c.consistent() and slots_sent == c.samples_ok + c.samples_lost and torn == 0
-              and blocks_in_files + blocks_in_deleted <= n["blocks"] <= accounted + d.raw.messages_lost
+              and blocks_in_files + blocks_in_deleted <= n["blocks"]
+              # raw_skipped_full counts blocks, a block split by gaps is several messages: at most
+              # one more per frame the fuzzer dropped or moved (an upper bound, not an equality)
+              <= accounted + d.raw.messages_lost + fuzz["dropped"] + fuzz["swapped"] + fuzz["overlapping"]
               and len(recs) == len(keys) and rec_i == len(keys) + len(d.records_pending) + d.records_lost
               and polls["failed"] == 0 and nmea.stats.consistent())
         print("soak: PASS" if ok else "soak: FAIL")
