@@ -133,7 +133,7 @@ def main(argv: list[str] | None = None) -> int:
         k = 0
         rec_i = 0
         full_now = False
-        epoch_tod = 0.0
+        epoch_ds = 0
         while (now := time.monotonic()) - t0 < run_s:
             el = now - t0
             want_full = any(a <= el < b for a, b in fills)
@@ -179,10 +179,10 @@ def main(argv: list[str] | None = None) -> int:
                     n["blocks_queue_dropped"] += 1
             # GPS at 10 Hz, hostile sentences between
             if k % 5 == 0:
-                epoch_tod = (epoch_tod + 0.1) % 86400
-                hh, rem = divmod(epoch_tod, 3600)
-                mm, ss = divmod(rem, 60)
-                tod = f"{int(hh):02d}{int(mm):02d}{ss:05.2f}"
+                epoch_ds = (epoch_ds + 1) % 864000  # tenths of a second: no float drift to "60.00"
+                hh, rem = divmod(epoch_ds, 36000)
+                mm, ds = divmod(rem, 600)
+                tod = f"{hh:02d}{mm:02d}{ds // 10:02d}.{ds % 10}0"
                 good = (_sentence(f"GPRMC,{tod},A,4807.038,N,01131.000,E,10.0,84.4,160126,,,A")
                         + _sentence(f"GPGGA,{tod},4807.038,N,01131.000,E,1,08,0.9,545.4,M,46.9,M,,"))
                 n["gps_epochs_sent"] += 1
