@@ -34,6 +34,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from edge.core.acquisition import AntiAliasFilter
+from edge.core.provenance import vehicle_track_values
 from edge.core.derivation import DerivationConfig, SectionDeriver
 from edge.core.timeline import Timeline, TimelineConfig
 
@@ -113,6 +115,7 @@ class PipelineConfig:
     derivation: DerivationConfig = field(default_factory=DerivationConfig)
     timeline: TimelineConfig = field(default_factory=TimelineConfig)
     section_origin_m: float = 0.0
+    anti_alias: AntiAliasFilter | None = None  # the ADC's filter, compensated (edge.core.acquisition)
 
     def __post_init__(self) -> None:
         if not (isinstance(self.section_origin_m, (int, float)) and math.isfinite(self.section_origin_m)):
@@ -143,10 +146,12 @@ class Pipeline:
 
             self._chainage = RouteChainage(route)
             # route chainage: either direction, anchored to the integrated speed, off-route
-            self.deriver = RouteSectionDeriver(float(sample_rate_hz), self.config.derivation, self.n_channels)
+            self.deriver = RouteSectionDeriver(float(sample_rate_hz), self.config.derivation, self.n_channels,
+                                               anti_alias=self.config.anti_alias)
         else:
             # the deriver does its own sampling-rate check; the timeline's is the same rule
-            self.deriver = SectionDeriver(float(sample_rate_hz), self.config.derivation, self.n_channels)
+            self.deriver = SectionDeriver(float(sample_rate_hz), self.config.derivation, self.n_channels,
+                                          anti_alias=self.config.anti_alias)
         self.timeline = Timeline(self.config.timeline, float(sample_rate_hz), chainage_fn=self._chainage)
         self._parser = None
         self._pos_hist = FixedRing(_POS_HISTORY, 2)  # (position_m, utc_s)
@@ -154,6 +159,7 @@ class Pipeline:
         self._flags: set[str] = set()
         self._fed_end: int | None = None  # sample counter after the last block fed to the derivation
         self.counts = collections.Counter()
+        self._vehicle_track = vehicle_track_values(self.config.derivation.vehicle_track)
 
     # ------------------------------------------------------------------ input
     def push_block(self, block) -> list[dict]:
@@ -271,6 +277,7 @@ class Pipeline:
                            lat_deg=lat, lon_deg=lon)
             rec["chainage_start_m"] = start
             rec["chainage_end_m"] = end
+            rec["vehicle_track"] = dict(self._vehicle_track)  # the receptance's parameters (edge.core.provenance)
             if "below-min-rate" in self._flags and "below-min-rate" not in rec["quality"]:
                 rec["quality"] = list(rec["quality"]) + ["below-min-rate"]
             out.append(rec)
