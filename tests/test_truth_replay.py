@@ -32,7 +32,11 @@ def _section0(path, truth_csv):
         r = next(x for x in map(json.loads, f) if x["section"] == 0)
     d, z = read_truth_csv(truth_csv)
     truth, _ = truth_levels_db(d, z, r["chainage_start_m"], r["chainage_end_m"], r["bands_m"])
-    err = [lv - t for lv, t in zip(r["levels_db"], truth) if lv is not None]
+    # the bands whose statistical uncertainty is within the tolerance (edge.core.quality):
+    # the 1 m and 0.8 m bands of a 22 m section hold about one line and are flagged
+    flag = next((q for q in r["quality"] if q.startswith("uncertain-bands:")), "uncertain-bands:")
+    uncertain = {float(b) for b in flag.split(":", 1)[1].split(",") if b}
+    err = [lv - t for b, lv, t in zip(r["bands_m"], r["levels_db"], truth) if lv is not None and b not in uncertain]
     return r, err
 
 
@@ -47,7 +51,7 @@ def test_replay_uses_the_recordings_vehicle_track_and_says_so(soft_run, tmp_path
     r, err = _section0(tmp_path / "summaries.jsonl", raw / "truth.csv")
     assert r["vehicle_track"]["wheel_mass_kg"] == 900.0
     assert r["vehicle_track"]["foundation_stiffness_n_per_m2"] == 30e6
-    assert len(err) >= 15 and max(abs(e) for e in err) <= 1.0
+    assert len(err) >= 13 and max(abs(e) for e in err) <= 1.0
 
 
 def test_daemon_config_vehicle_track_is_used_with_a_named_mismatch_warning(soft_run, tmp_path, capsys):
