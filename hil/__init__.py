@@ -13,5 +13,8 @@
 - `hil.faults`: ``--faults`` specs and the matrix cases;
 - `hil.timewarp`: the daemon's monotonic clock scaled for ``--speedup``;
 - `hil.receiver`: the daemon's CAN receive path alone (bench/hil.py);
-- `hil.ptypair`: the pseudo-terminal pair.
+- `hil.ptypair`: the pseudo-terminal pair;
+- `hil.guest`: a qemu guest with real SocketCAN (vcan0), no network device, for hosts
+  whose kernel has none: build and cache it, run a command in it;
+- `hil.vm`: ``roughlog hil --bus vcan --vm``, the HIL run inside that guest.
 """
