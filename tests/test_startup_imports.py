@@ -45,7 +45,7 @@ print(json.dumps(sorted(sys.modules)))
 
 def _modules_after(code: str, *args: str) -> tuple[set[str], set[str]]:
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    r = subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, env=env,
+    r = subprocess.run([sys.executable, "-c", code, *args], check=False, capture_output=True, text=True, env=env,
                        timeout=600, cwd=ROOT)  # generous: a loaded machine is slow, not wrong
     assert r.returncode == 0, r.stderr
     lines = r.stdout.splitlines()

@@ -21,7 +21,7 @@ _LOCK = threading.Lock()
 class LazyModule:
     """Stands for the module `name`; imports it at the first attribute access."""
 
-    __slots__ = ("_name", "_module")
+    __slots__ = ("_module", "_name")
 
     def __init__(self, name: str) -> None:
         self._name = name
