@@ -24,6 +24,8 @@ import subprocess
 import threading
 from typing import Any, Iterator, Sequence
 
+from edge.errors import RoughlogError
+
 CLONE_NEWNET = 0x40000000
 
 #: The IPv4 multicast group and port the HIL uses for python-can udp_multicast
@@ -32,7 +34,7 @@ MULTICAST_GROUP_V4 = "239.74.163.2"
 MULTICAST_PORT = 43113
 
 
-class NetnsError(RuntimeError):
+class NetnsError(RoughlogError, RuntimeError):
     """A namespace could not be created or used; the message says which command failed."""
 
 

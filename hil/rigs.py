@@ -29,13 +29,14 @@ from typing import Any, Sequence
 
 import can
 
+from edge.errors import RoughlogError
 from hil.netns import MULTICAST_GROUP_V4, MULTICAST_PORT, NetNamespace, netns_available, vcan_status
 from hil.slcan_adapter import SlcanAdapter
 
 BUS_NAMES = ("slcan", "udp_multicast", "vcan", "virtual")
 
 
-class RigUnavailable(RuntimeError):
+class RigUnavailable(RoughlogError, RuntimeError):
     """This machine cannot provide the transport; the message says why."""
 
 

@@ -21,8 +21,6 @@ import pytest
 from mcap.reader import make_reader
 
 
-pytest.importorskip("hil.rigs")
-
 
 def _utc(text: str) -> float:
     return _dt.datetime.fromisoformat(text.replace("Z", "+00:00")).timestamp()

@@ -51,7 +51,7 @@ def test_stale_socket_replaced_and_failing_snapshot_survived(tmp_path):
     srv = StatusServer(path, snap, log=log.append)
     srv.start()
     try:
-        with pytest.raises((ValueError, OSError)):
+        with pytest.raises(ValueError, match="without a status"):
             query_status(path)
         assert query_status(path) == {"ok": True}
         assert any("boom" in m for m in log)

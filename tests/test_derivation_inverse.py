@@ -12,13 +12,8 @@ from scipy import signal
 
 from edge.bands import band_mean_squares, exact_centres_cpm, level_db, nominal_wavelengths_m
 from edge.derivation import DerivationConfig, derive_sections
+from sim import model, roughness, scenario, sensor, speed
 from sim.freqdomain import profile_record
-
-model = pytest.importorskip("sim.model")
-roughness = pytest.importorskip("sim.roughness")
-sensor = pytest.importorskip("sim.sensor")
-speed = pytest.importorskip("sim.speed")
-scenario = pytest.importorskip("sim.scenario")
 
 FS = 5000.0
 NOISE = 1e-3  # m/s^2/sqrt(Hz), about 100 ug/sqrt(Hz): a good MEMS accelerometer

@@ -12,9 +12,8 @@ from scipy import signal
 
 from edge.bands import band_mean_squares, exact_centres_cpm, level_db, nominal_wavelengths_m
 from edge.derivation import DerivationConfig, derive_sections
+from sim import roughness
 from sim.freqdomain import profile_record
-
-roughness = pytest.importorskip("sim.roughness")
 
 FS = 10000.0
 

@@ -38,11 +38,11 @@ def test_no_file_left_at_an_old_path():
 def test_old_names_in_a_fresh_interpreter():
     # old name first (nothing imported yet), then the new one; `from edge import x` too
     code = (
-        "import edge.derivation, edge.core.derivation as d\n"
-        "assert edge.derivation is d\n"
-        "from edge import rawlog, daemon\n"
-        "import edge.formats.rawlog, edge.service.daemon\n"
-        "assert rawlog is edge.formats.rawlog and daemon is edge.service.daemon\n"
+        "import edge.params, edge.core.params as p\n"
+        "assert edge.params is p\n"
+        "from edge import rawlog, sdnotify\n"
+        "import edge.formats.rawlog, edge.service.sdnotify\n"
+        "assert rawlog is edge.formats.rawlog and sdnotify is edge.service.sdnotify\n"
     )
     subprocess.run([sys.executable, "-W", "error", "-c", code], check=True, cwd=ROOT)
 
@@ -66,3 +66,36 @@ def test_patching_through_an_old_name_patches_the_module_that_runs():
     with mock.patch("edge.daemon.Daemon", sentinel):
         assert daemon.Daemon is sentinel
     assert daemon.Daemon is not sentinel
+
+
+def test_one_exception_root_and_no_problems_attached_at_run_time():
+    from drivers.errors import DriverError, SourceStateError, UnknownSourceError
+    from edge.core.params import ParameterError, SampleRateError
+    from edge.core.route import RouteError
+    from edge.depot.aggregate import AggregateError
+    from edge.depot.plots import PlotError
+    from edge.errors import RoughlogError
+    from edge.formats.rawlog import RawFormatError
+    from edge.service.config import ConfigError
+    from edge.upload import CredentialError, FileRejected, HashMismatch, OutboxLocked, TransportError, UploadError
+    from hil.netns import NetnsError
+    from hil.rigs import RigUnavailable
+    from sim.scenario import ScenarioError
+
+    classes = [DriverError, SourceStateError, UnknownSourceError, ParameterError, SampleRateError, RouteError,
+               AggregateError, PlotError, RawFormatError, ConfigError, CredentialError, FileRejected, HashMismatch,
+               OutboxLocked, TransportError, UploadError, NetnsError, RigUnavailable, ScenarioError]
+    for cls in classes:
+        assert issubclass(cls, RoughlogError), cls
+        assert cls.__name__ in edge.errors.__doc__, f"{cls.__name__} is not in edge.errors' table"
+    # the problems of a refused [upload] table are a declared field, one line each
+    from edge.upload import UploadConfig
+
+    try:
+        UploadConfig.from_mapping({"base_url": "https://depot.example", "bogus": 1, "backoff_factor": 0.5})
+    except ParameterError as exc:
+        assert exc.problems and all(isinstance(p, str) for p in exc.problems)
+        assert any("bogus" in p for p in exc.problems)
+    else:
+        raise AssertionError("an unknown key was accepted")
+    assert ParameterError("one").problems == ["one"]

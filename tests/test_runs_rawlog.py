@@ -11,6 +11,7 @@ import time
 
 import numpy as np
 import pytest
+from mcap.exceptions import McapError
 from mcap.reader import make_reader
 
 from drivers.types import SampleBlock
@@ -112,7 +113,7 @@ def test_truncated_file_reads_up_to_the_torn_end(tmp_path):
     data = path.read_bytes()
     torn = tmp_path / "torn.mcap"
     torn.write_bytes(data[: len(data) * 2 // 3])
-    with open(torn, "rb") as f, pytest.raises(Exception):
+    with open(torn, "rb") as f, pytest.raises(McapError):
         make_reader(f).get_summary().statistics  # the standard seeking reader refuses it
     reader = RawReader(torn)
     blocks = [x for x in reader if isinstance(x, AccelBlock)]

@@ -302,8 +302,6 @@ def test_command_uploads_a_directory(tmp_path, nginx, capsys):
 
 
 def test_command_with_daemon_config(tmp_path, nginx, capsys):
-    pytest.importorskip("edge.config")
-    pytest.importorskip("edge.derivation", reason="edge.config composes edge.derivation (engineer D)")
     data = tmp_path / "var"
     files = make_files(data)
     cfg = tmp_path / "roughlog.toml"

@@ -40,9 +40,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def _iso(utc_s: float) -> str | None:
-    if not math.isfinite(utc_s):
-        return None
-    return datetime.fromtimestamp(utc_s, timezone.utc).strftime("%Y-%m-%dT%H:%M:%S.%f")[:-3] + "Z"
+    from edge.core.utc import utc_iso
+
+    return utc_iso(utc_s, 3)
 
 
 def _num(x: float, nd: int):

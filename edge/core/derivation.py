@@ -37,9 +37,10 @@ from scipy import fft as sfft
 
 from edge.core.inverse import StreamingPrewhitener, cell_means, design_prewhitening, identity_prewhitening
 from edge.core.receptance import transfer
-from edge.core.params import ParameterError, VehicleTrack
+from edge.core.params import ParameterError, SampleRateError, VehicleTrack, min_sample_rate_hz
 from edge.core.segmenter import DISCARD_REASONS, segment_kinematics
-from edge.core.spectra import SegmentSpectra
+from edge.core.spectra import SegmentSpectra, one_sided_density_scale
+from edge.core.utc import utc_iso
 
 SCHEMA_VERSION = 1
 MODES = ("paper", "inverse")
@@ -48,10 +49,6 @@ _CHUNK = 8192          # most input samples processed at a time (bounds the buff
 _F_MISSING, _F_GPS, _F_REVERSE = 1, 2, 4
 _STRETCHES = 32        # inverse mode: stretches of a segment with their own speed in the response
 _BATCH = 16            # inverse mode: most segments resampled and transformed together (bounds memory)
-
-
-class SampleRateError(ParameterError):
-    """The sample rate is below the method's minimum 2 v_max / lambda_min."""
 
 
 @dataclass(frozen=True)
@@ -207,8 +204,8 @@ class DerivationConfig:
 
     @property
     def min_sample_rate_hz(self) -> float:
-        """2 v_max / lambda_min [Hz] (1333.3 Hz for 20 m/s and 30 mm)."""
-        return 2.0 * self.v_max_mps / self.lambda_min_m
+        """2 v_max / lambda_min [Hz] (1333.3 Hz for 20 m/s and 30 mm; `edge.core.params.min_sample_rate_hz`)."""
+        return min_sample_rate_hz(self.v_max_mps, self.lambda_min_m)
 
     @classmethod
     def from_mapping(cls, values: dict, where: str = "derivation") -> "DerivationConfig":
@@ -235,9 +232,7 @@ def check_sample_rate(sample_rate_hz: float, config: DerivationConfig) -> None:
 
 
 def _iso_utc(t: float | None) -> str | None:
-    if t is None or not math.isfinite(t):
-        return None
-    return datetime.fromtimestamp(t, tz=timezone.utc).strftime("%Y-%m-%dT%H:%M:%S.%f")[:-3] + "Z"
+    return utc_iso(t, 3)
 
 
 def _nan_to_none(a) -> list:
@@ -453,7 +448,7 @@ class SectionDeriver:
             self._nw_psd = np.zeros((self.n_channels, self._nw // 2 + 1))
             from scipy import signal as _sg
             self._nw_win = _sg.get_window("hann", self._nw)
-            self._nw_scale = 2.0 / (self.fs * float(np.sum(self._nw_win ** 2)))
+            self._nw_scale = one_sided_density_scale(self._nw, self.fs, float(np.sum(self._nw_win ** 2)))
             jj = np.arange(self._nw // 2 + 1)
             self._nw_smooth = (np.clip(np.minimum(np.floor(jj / 1.06), jj - 1), 1, None).astype(np.intp),
                                np.clip(np.maximum(np.ceil(jj * 1.06), jj + 1), None, self._nw // 2).astype(np.intp))
@@ -465,8 +460,7 @@ class SectionDeriver:
             self._cell_window = _signal.get_window("hann", nc)
             s2 = float(np.sum(self._cell_window ** 2))
             k_top = min(self._n_lines, nc // 2 + 1)
-            self._cell_scale = np.full(self._n_lines, 2.0 * self._dx / s2)
-            self._cell_scale[0] = self._dx / s2
+            self._cell_scale = one_sided_density_scale(nc, 1.0 / self._dx, s2, self._n_lines)
             self._cell_lines = k_top
             kap = np.arange(self._n_lines) / l
             self._kappa = kap

@@ -8,9 +8,35 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, fields
 
+from edge.errors import RoughlogError
 
-class ParameterError(ValueError):
-    """A parameter is outside its physical range; the message names it."""
+
+class ParameterError(RoughlogError, ValueError):
+    """A parameter is outside its physical range; the message names it.
+
+    `problems` lists every problem found, one line each (the message alone when
+    there is one), so that a configuration reports them all at once."""
+
+    def __init__(self, message: str, problems: list[str] | None = None) -> None:
+        super().__init__(message)
+        self.problems: list[str] = list(problems) if problems else [str(message)]
+
+
+class SampleRateError(ParameterError):
+    """A sample rate below the method's minimum 2 v_max / lambda_min (the message gives the numbers)."""
+
+
+def min_sample_rate_hz(v_max_mps: float = 20.0, lambda_min_m: float = 0.03) -> float:
+    """The sampling rule: the smallest sample rate that resolves lambda_min at v_max, Hz.
+
+    f_s >= 2 v_max / lambda_min (Nyquist on f_max = v_max / lambda_min;
+    docs/derivation.md, Carrigan, Fidler & Talbot 2019). 1333.3 Hz for 20 m/s and 30 mm.
+    The one rule: `DerivationConfig.min_sample_rate_hz`, the daemon's configuration
+    and the timeline all ask this function.
+    """
+    if not (v_max_mps > 0 and lambda_min_m > 0):
+        raise ParameterError(f"v_max_mps and lambda_min_m must be > 0, got {v_max_mps}, {lambda_min_m}")
+    return 2.0 * v_max_mps / lambda_min_m
 
 
 @dataclass(frozen=True)

@@ -34,6 +34,8 @@ from pathlib import Path
 
 import numpy as np
 
+from edge.errors import RoughlogError
+
 __all__ = [
     "Route",
     "RouteError",
@@ -58,7 +60,7 @@ _MAX_PAIRS = 500_000
 DEFAULT_OFF_ROUTE_M = 20.0
 
 
-class RouteError(ValueError):
+class RouteError(RoughlogError, ValueError):
     """A route file or route geometry that cannot be used (the message says why)."""
 
 

@@ -31,6 +31,50 @@ from scipy import signal
 from edge.core.inverse import Prewhitening
 
 
+def one_sided_density_scale(n_samples: int, sample_rate_hz: float, window_sq_sum: float,
+                            n_lines: int | None = None) -> np.ndarray:
+    """The factors c_k / (f_s S_2) that make a windowed segment's |DFT|^2 a one-sided density.
+
+    P(f_k) = c_k |sum_n y[n] w[n] e^{-2 pi i k n / N}|^2 / (f_s S_2),  S_2 = sum w^2,
+    c_k = 2 for 0 < k < N/2, c_0 = 1, and c_{N/2} = 1 when N is even (eq. 5-7 of the
+    method, docs/derivation.md); scipy.signal.periodogram(..., scaling="density",
+    return_onesided=True) is the same estimate (a test checks it against that).
+
+    Parameters
+    ----------
+    n_samples : int
+        N, the segment's length in samples.
+    sample_rate_hz : float
+        f_s [Hz]; for a profile in distance give samples per metre (1 / dx) and the
+        density is per cycle/m.
+    window_sq_sum : float
+        S_2 = sum of the squared window (N for no window).
+    n_lines : int or None
+        Lines k = 0 .. n_lines - 1 (default N // 2 + 1, every line rfft gives);
+        lines above N / 2 do not exist and get 0.
+
+    Returns
+    -------
+    ndarray (n_lines,)
+        Units 1 / (Hz x y-units^0): P = scale x |Y_k|^2 is in y^2 / Hz.
+    """
+    n = int(n_samples)
+    k_nyq = n // 2
+    lines = k_nyq + 1 if n_lines is None else int(n_lines)
+    if n < 1 or not (sample_rate_hz > 0 and window_sq_sum > 0) or lines < 0:
+        raise ValueError(f"need n_samples >= 1, sample_rate_hz > 0, window_sq_sum > 0, n_lines >= 0; got "
+                         f"{n_samples!r}, {sample_rate_hz!r}, {window_sq_sum!r}, {n_lines!r}")
+    base = 1.0 / (float(sample_rate_hz) * float(window_sq_sum))
+    scale = np.zeros(lines)
+    top = min(lines, k_nyq + 1)
+    scale[:top] = 2.0 * base
+    if lines:
+        scale[0] = base
+    if n % 2 == 0 and k_nyq < lines:
+        scale[k_nyq] = base
+    return scale
+
+
 class SegmentSpectra:
     """Periodograms on the kappa grid for one sample rate and segment length, with small caches.
 
@@ -68,10 +112,7 @@ class SegmentSpectra:
         w = signal.get_window("hann", n)
         s2 = float(np.sum(w * w))
         k_max = min(self.n_lines, n // 2 + 1)  # Nyquist line k = N/2 is valid
-        scale = np.full(k_max, 2.0 / (self.fs * s2))
-        scale[0] = 1.0 / (self.fs * s2)
-        if n % 2 == 0 and k_max == n // 2 + 1:
-            scale[-1] = 1.0 / (self.fs * s2)
+        scale = one_sided_density_scale(n, self.fs, s2, k_max)
         f = np.arange(k_max) * self.fs / n
         v = self.l * self.fs / n
         valid = np.zeros(self.n_lines, dtype=bool)

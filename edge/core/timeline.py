@@ -66,6 +66,7 @@ from typing import Callable
 import numpy as np
 
 from drivers.types import SampleBlock
+from edge.core.params import SampleRateError, min_sample_rate_hz
 
 EARTH_MEAN_RADIUS_M = 6371008.8   # IUGG mean radius R1 of WGS84
 
@@ -73,19 +74,7 @@ __all__ = ["min_sample_rate_hz", "check_sample_rate", "haversine_m", "ClockFit",
            "PositionedBlock", "Timeline", "SampleRateError"]
 
 
-class SampleRateError(ValueError):
-    """A configured sample rate below the method's minimum."""
-
-
-def min_sample_rate_hz(v_max_mps: float = 20.0, lambda_min_m: float = 0.03) -> float:
-    """Smallest sample rate that resolves λ_min at v_max, Hz.
-
-    f_s ≥ 2 v_max / λ_min (Nyquist on f_max = v_max / λ_min; method.md). 1333.3 Hz
-    for 20 m/s and 30 mm.
-    """
-    if not (v_max_mps > 0 and lambda_min_m > 0):
-        raise ValueError(f"v_max_mps and lambda_min_m must be > 0, got {v_max_mps}, {lambda_min_m}")
-    return 2.0 * v_max_mps / lambda_min_m
+# the one sampling rule and its error live with the parameters (edge.core.params)
 
 
 def check_sample_rate(rate_hz: float, min_rate_hz: float | None = None) -> None:

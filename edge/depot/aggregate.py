@@ -36,6 +36,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
+from edge.core.utc import utc_iso
+from edge.errors import RoughlogError
 from edge.progress import Progress
 
 __all__ = [
@@ -54,7 +56,7 @@ __all__ = [
 SCHEMA_VERSION = 1
 
 
-class AggregateError(ValueError):
+class AggregateError(RoughlogError, ValueError):
     """Input that cannot be aggregated (the message names the file and the problem)."""
 
 
@@ -317,7 +319,7 @@ def _jsonable(value: Any) -> Any:
     import datetime as dt  # noqa: PLC0415
 
     if isinstance(value, dt.datetime):
-        return value.strftime("%Y-%m-%dT%H:%M:%S.%f")[:-3] + "Z"
+        return utc_iso(value, 3)
     if isinstance(value, dt.date):
         return value.isoformat()
     if isinstance(value, float):

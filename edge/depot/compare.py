@@ -26,6 +26,7 @@ import numpy as np
 from scipy import signal
 
 from edge.core.bands import band_mean_squares, exact_centres_cpm, level_db
+from edge.core.spectra import one_sided_density_scale
 
 
 def truth_levels_db(distance_m: np.ndarray, roughness_m: np.ndarray, start_m: float, end_m: float,
@@ -51,7 +52,7 @@ def truth_levels_db(distance_m: np.ndarray, roughness_m: np.ndarray, start_m: fl
     n = int(round(segment_length_m / dx))
     step = segment_length_m * (1.0 - overlap)
     w = signal.get_window("hann", n)
-    s2 = float(np.sum(w * w))
+    scale = one_sided_density_scale(n, 1.0 / dx, float(np.sum(w * w)))
     psd_sum = None
     used = 0
     k_max = int(math.floor((end_m - start_m - segment_length_m) / step + 1e-9))
@@ -62,10 +63,7 @@ def truth_levels_db(distance_m: np.ndarray, roughness_m: np.ndarray, start_m: fl
             continue
         y = r[i0:i0 + n]
         y = y - y.mean()
-        p = np.abs(np.fft.rfft(y * w)) ** 2 / ((1.0 / dx) * s2)
-        p[1:] *= 2.0
-        if n % 2 == 0:
-            p[-1] /= 2.0
+        p = np.abs(np.fft.rfft(y * w)) ** 2 * scale
         psd_sum = p if psd_sum is None else psd_sum + p
         used += 1
     centres = exact_centres_cpm(np.asarray(bands_m, float))

@@ -22,6 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
+from edge.errors import RoughlogError
+
 __all__ = [
     "PlotError",
     "PlotResult",
@@ -38,7 +40,7 @@ _FIGSIZE_IN = (10.0, 6.0)
 _DPI = 110
 
 
-class PlotError(ValueError):
+class PlotError(RoughlogError, ValueError):
     """Records that cannot be plotted as asked (the message says why)."""
 
 

@@ -41,6 +41,8 @@ from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader
 from mcap.writer import CompressionType, Writer
 
+from edge.errors import RoughlogError
+
 FORMAT_NAME = "roughlog-raw"
 FORMAT_VERSION = 1
 PROFILE = ""  # no ROS profile: our own channels plus a Foxglove well-known schema
@@ -159,7 +161,7 @@ STATUS_SCHEMA: dict[str, Any] = {
 }
 
 
-class RawFormatError(ValueError):
+class RawFormatError(RoughlogError, ValueError):
     """A raw recording, or a value written to one, is malformed; the message says what."""
 
 

@@ -27,6 +27,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
+from edge.errors import RoughlogError
+
 DEFAULT_CONFIG_PATH = Path("/etc/roughlog/roughlog.toml")
 DEFAULT_DATA_DIR = Path("/var/lib/roughlog")
 DEFAULT_SOCKET_PATH = Path("/run/roughlog/status.sock")
@@ -35,7 +37,7 @@ MiB = 1024 * 1024
 GiB = 1024 * MiB
 
 
-class ConfigError(ValueError):
+class ConfigError(RoughlogError, ValueError):
     """The configuration has one or more problems; `.problems` lists them, one line each."""
 
     def __init__(self, problems: list[str], source: str = "configuration") -> None:
@@ -151,8 +153,11 @@ class DaemonConfig:
 
 
 def min_sample_rate_hz(derivation: Any) -> float:
-    """The method's sampling rule f_s >= 2 v_max / lambda_min (method.md §3), in Hz."""
-    return 2.0 * float(derivation.v_max_mps) / float(derivation.lambda_min_m)
+    """The method's sampling rule f_s >= 2 v_max / lambda_min for `derivation`'s
+    v_max and lambda_min, in Hz (`edge.core.params.min_sample_rate_hz`)."""
+    from edge.core.params import min_sample_rate_hz as rule
+
+    return rule(float(derivation.v_max_mps), float(derivation.lambda_min_m))
 
 
 # ---------------------------------------------------------------------------

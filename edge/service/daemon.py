@@ -41,6 +41,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from edge.core.utc import utc_iso
 from edge.formats import rawlog
 from edge.service.config import DaemonConfig
 from edge.service import memory
@@ -118,9 +119,7 @@ class BoundedQueue:
 
 
 def _utc_iso(t_s: float | None) -> str | None:
-    if t_s is None or not np.isfinite(t_s):
-        return None
-    return _dt.datetime.fromtimestamp(t_s, _dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%S.%fZ")[:-4] + "Z"
+    return utc_iso(t_s, 3)
 
 
 def default_run_id(vehicle_id: str | None) -> str:

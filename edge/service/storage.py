@@ -51,6 +51,8 @@ from typing import Any, Callable, Iterable
 import numpy as np
 
 from edge.formats import rawlog
+from edge.core.utc import utc_now_iso
+from edge.formats.durable import fsync_dir, replace_durably
 from edge.service.config import StorageConfig
 
 RAW_SUFFIX = ".mcap"
@@ -60,20 +62,6 @@ RECOVERING = ".recovering"
 DEDUP_WINDOW = 4096  # record keys remembered for the no-duplicates rule (hours of sections at 4 channels)
 
 _NAME_RE = re.compile(r"^(?P<run>.+)-(?P<index>\d{5})$")
-
-
-def fsync_dir(path: Path) -> None:
-    """fsync a directory so a rename or a new file in it survives a power cut."""
-    try:
-        fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
 
 
 def record_key(record: dict) -> int:
@@ -129,7 +117,7 @@ def recover_raw_file(partial: Path, compression: str = "zstd", chunk_size_bytes:
         return RecoveryReport(str(partial), "raw", "empty", detail=f"{size} bytes, no complete chunk ({exc})")
     meta = reader.metadata if reader.metadata is not None else first
     meta = dataclasses.replace(meta, extra={**dict(meta.extra), "recovered": {
-        "from": partial.name, "recovered_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}})
+        "from": partial.name, "recovered_utc": utc_now_iso()}})
     n = 0
     writer = rawlog.RawWriter(tmp, meta, chunk_size_bytes=chunk_size_bytes, flush_interval_s=None,
                               fsync_interval_s=None, compression=compression)
@@ -139,10 +127,7 @@ def recover_raw_file(partial: Path, compression: str = "zstd", chunk_size_bytes:
             n += 1
     finally:
         writer.close()
-    with open(tmp, "rb") as f:
-        os.fsync(f.fileno())
-    os.replace(tmp, final)
-    fsync_dir(final.parent)
+    replace_durably(tmp, final)
     partial.unlink()
     fsync_dir(partial.parent)
     return RecoveryReport(str(partial), "raw", "recovered", messages=n, torn=reader.torn, detail=reader.error or "",
@@ -384,7 +369,7 @@ class RawStore:
             name = f"{self.run_id}-{self._index:05d}{RAW_SUFFIX}{PARTIAL}"
             self._path = self.directory / name
             meta = dataclasses.replace(self.metadata, file_index=self._index,
-                                       start_utc=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
+                                       start_utc=utc_now_iso())
             self._writer = rawlog.RawWriter(self._path, meta, chunk_size_bytes=self.config.chunk_size_bytes,
                                             flush_interval_s=self.config.fsync_interval_s,
                                             fsync_interval_s=self.config.fsync_interval_s,

@@ -59,6 +59,9 @@ from pathlib import Path
 from typing import Any, Callable, Iterable
 
 from edge.core.params import ParameterError
+from edge.core.utc import utc_iso
+from edge.errors import RoughlogError
+from edge.formats.durable import atomic_write_json, fsync_dir
 
 LOG = logging.getLogger("roughlog.upload")
 
@@ -80,7 +83,7 @@ _VEHICLE_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
 _DATE_IN_NAME_RE = re.compile(r"(?<!\d)(20\d{2})-?(\d{2})-?(\d{2})(?!\d)")
 
 
-class UploadError(Exception):
+class UploadError(RoughlogError):
     """An upload attempt failed (the message is safe to log: no credentials)."""
 
 
@@ -100,7 +103,7 @@ class CredentialError(ParameterError):
     """The token file is missing, empty, malformed or readable by others."""
 
 
-class OutboxLocked(RuntimeError):
+class OutboxLocked(RoughlogError, RuntimeError):
     """Another process holds the outbox (the daemon, or a `roughlog upload`)."""
 
 
@@ -161,9 +164,7 @@ class UploadConfig:
     def __post_init__(self) -> None:
         problems = _config_problems(self)
         if problems:
-            err = ParameterError("; ".join(problems))
-            err.problems = problems  # edge.config reports each line
-            raise err
+            raise ParameterError("; ".join(problems), problems)  # edge.config reports each line
 
     @classmethod
     def from_mapping(cls, values: dict, where: str = "upload") -> "UploadConfig":
@@ -174,16 +175,12 @@ class UploadConfig:
         unknown = sorted(k for k in values if k not in known)
         if unknown:
             problems = [f"unknown key {where}.{k} (known: {', '.join(sorted(known))})" for k in unknown]
-            err = ParameterError("; ".join(problems))
-            err.problems = problems
-            raise err
+            raise ParameterError("; ".join(problems), problems)
         try:
             return cls(**values)
         except ParameterError as exc:
-            problems = [f"{where}.{p}" for p in getattr(exc, "problems", [str(exc)])]
-            err = ParameterError("; ".join(problems))
-            err.problems = problems
-            raise err from None
+            problems = [f"{where}.{p}" for p in exc.problems]
+            raise ParameterError("; ".join(problems), problems) from None
 
     @property
     def depot(self) -> str:
@@ -326,36 +323,13 @@ def backoff_delay_s(failures: int, config: UploadConfig, rng: random.Random) -> 
 # Durable small files
 
 
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def atomic_write_json(path: Path, obj: Any) -> None:
-    """Write ``obj`` as JSON to ``path`` so that a power cut leaves the old or the new file.
-
-    Temporary file in the same directory, fsync, rename over, fsync the directory.
-    """
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
-    data = (json.dumps(obj, sort_keys=True, indent=1) + "\n").encode()
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-    try:
-        os.write(fd, data)
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-    os.replace(tmp, path)
-    _fsync_dir(path.parent)
+# the one durable-write helper (edge.formats.durable): temporary file, fsync, rename
+# over, fsync of the directory; errors raise
+_fsync_dir = fsync_dir
 
 
 def _utc_iso(t: float | None) -> str | None:
-    if t is None:
-        return None
-    return _dt.datetime.fromtimestamp(t, _dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
+    return utc_iso(t, 0)
 
 
 def _sha256_stream(readinto: Callable[[bytearray], int | None], chunk_bytes: int,
@@ -717,7 +691,7 @@ def order_pending(entries: Iterable[Entry], send_raw: bool, raw_order: str) -> l
 # HTTP
 
 
-class _Stopped(Exception):
+class _Stopped(RoughlogError):
     pass
 
 
