@@ -73,6 +73,7 @@ def test_one_exception_root_and_no_problems_attached_at_run_time():
     from edge.core.params import ParameterError, SampleRateError
     from edge.core.route import RouteError
     from edge.depot.aggregate import AggregateError
+    from edge.depot.calibration import CalibrationError
     from edge.depot.plots import PlotError
     from edge.errors import RoughlogError
     from edge.formats.rawlog import RawFormatError
@@ -83,7 +84,7 @@ def test_one_exception_root_and_no_problems_attached_at_run_time():
     from sim.scenario import ScenarioError
 
     classes = [DriverError, SourceStateError, UnknownSourceError, ParameterError, SampleRateError, RouteError,
-               AggregateError, PlotError, RawFormatError, ConfigError, CredentialError, FileRejected, HashMismatch,
+               AggregateError, CalibrationError, PlotError, RawFormatError, ConfigError, CredentialError, FileRejected, HashMismatch,
                OutboxLocked, TransportError, UploadError, NetnsError, RigUnavailable, ScenarioError]
     for cls in classes:
         assert issubclass(cls, RoughlogError), cls

@@ -25,10 +25,13 @@ from __future__ import annotations
 from collections import OrderedDict
 
 import numpy as np
-from scipy import fft as sfft
-from scipy import signal
 
 from edge.core.inverse import Prewhitening
+from edge.core.lazy import lazy_module
+
+# imported at first use (start-up cost: docs/performance.md)
+sfft = lazy_module("scipy.fft")
+signal = lazy_module("scipy.signal")
 
 
 def one_sided_density_scale(n_samples: int, sample_rate_hz: float, window_sq_sum: float,
