@@ -19,18 +19,16 @@ generalised in three ways (docs/simulator.md sections 6-7):
   (the measured one at r = 0), each a mass m_w on its own linear contact spring,
   loading the rail through the Hermite shape functions at r_j.
 
-Fast pass (``simulate_pass``): where the whole mesh lies inside one stretch the
-scheme is linear and (at a frozen speed) time-invariant, so the measured wheel's
-contact force is sum_j h_{0j,v} * delta_j, with h the discrete scheme's own impulse
-responses on a speed grid; at varying speed the outputs of the two neighbouring grid
-speeds are blended linearly in v(t). The impulse responses are computed in the
-frequency domain: the Newmark average-acceleration scheme is the trapezoidal rule,
-i.e. exactly the bilinear transform of the semi-discrete model, so the discrete
-scheme's transfer at z = e^{i omega dt} is the semi-discrete one at
-omega~ = (2/dt) tan(omega dt / 2), computed for all lines at once by a batched banded
-solve. Where the mesh overlaps a transition, the Newmark stepper integrates in time
-(from a warm-up before to a settling time after, cross-faded with the convolution
-where both are valid).
+Fast pass (``PassModel``): where the whole mesh lies inside one stretch the scheme is
+linear and, up to the moving frame's convective terms (< the finite elements' own
+discretisation at tram speeds, docs/simulator.md section 7), time-invariant, so the
+measured wheel's contact force is sum_j h_0j * delta_j with h the impulse responses
+of the closed-form transfer (``edge.core.receptance.coupled_transfer``) at the
+trapezoidal rule's warped frequency omega~ = (2/dt) tan(omega dt / 2): one FFT
+convolution of the roughness samples, whatever the speed profile. Where the mesh
+overlaps a transition, the finite-element stepper (``RouteStepper``, compiled inner
+loop in ``sim._kernel``) integrates in time, from a warm-up before to a settling
+time after, cross-faded with the convolution where both are valid.
 """
 
 from __future__ import annotations
