@@ -48,7 +48,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
                              "its derivation/vehicle_track/storage/upload tables are used)")
     parser.add_argument("--simulate", nargs="?", const=DEFAULT_SCENARIO, metavar="SCENARIO",
                         help=f"run on the built-in simulated tram: a built-in scenario name or a scenario "
-                             f"TOML file (default {DEFAULT_SCENARIO!r})")
+                             f"TOML file (default {DEFAULT_SCENARIO!r}); a service day (e.g. service-day) "
+                             "plays its passes one after the other")
     parser.add_argument("--data-dir", metavar="DIR",
                         help="data directory (default: the configuration's; ./roughlog-data with --simulate)")
     parser.add_argument("--speedup", type=float, default=DEFAULT_SPEEDUP,
@@ -56,6 +57,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
                              f"(default {DEFAULT_SPEEDUP:g})")
     parser.add_argument("--loop", action="store_true",
                         help="with --simulate: keep driving (one run after the other) until stopped")
+    parser.add_argument("--passes", type=int, default=None, metavar="K",
+                        help="with --simulate of a service day: play only its first K passes")
     parser.add_argument("--quiet", action="store_true", help="only warnings and errors in the log")
 
 
@@ -73,13 +76,13 @@ def _config_error(exc) -> int:
 def run(args: argparse.Namespace) -> int:
     _setup_logging(args.quiet)
     if args.simulate is None:
-        for opt in ("loop",):
+        for opt in ("loop", "passes"):
             if getattr(args, opt):
                 print(f"roughlog run: --{opt} needs --simulate", file=sys.stderr)
                 return 2
         return _run_service(args)
     return run_simulated(args.simulate, data_dir=Path(args.data_dir or "roughlog-data"), speedup=args.speedup,
-                         loop=args.loop, config_path=args.config)
+                         loop=args.loop, config_path=args.config, passes=args.passes)
 
 
 def _run_service(args: argparse.Namespace) -> int:
@@ -101,7 +104,7 @@ def _run_service(args: argparse.Namespace) -> int:
 
 
 def run_simulated(scenario_name: str, data_dir: Path, speedup: float = DEFAULT_SPEEDUP, loop: bool = False,
-                  config_path: str | None = None, out=sys.stdout) -> int:
+                  config_path: str | None = None, out=sys.stdout, passes: int | None = None) -> int:
     from hil.tram import load_simulated_run
     from sim.scenario import ScenarioError, load_scenario
 
@@ -111,7 +114,16 @@ def run_simulated(scenario_name: str, data_dir: Path, speedup: float = DEFAULT_S
     from sim.day import is_day_file
 
     if is_day_file(scenario_name):
-        return run_simulated_day(scenario_name, data_dir, speedup, config_path, out)
+        if loop:
+            print("roughlog run: --loop is for a single-run scenario (a service day plays its passes)", file=sys.stderr)
+            return 2
+        if passes is not None and passes < 1:
+            print(f"roughlog run: --passes must be >= 1, got {passes}", file=sys.stderr)
+            return 2
+        return run_simulated_day(scenario_name, data_dir, speedup, config_path, out, passes)
+    if passes is not None:
+        print("roughlog run: --passes is for a service-day scenario", file=sys.stderr)
+        return 2
     try:
         scenario = load_scenario(scenario_name)
     except (ScenarioError, OSError) as exc:
