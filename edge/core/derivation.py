@@ -37,11 +37,12 @@ from edge.core.lazy import lazy_module
 
 from edge.core.quality import band_uncertainty_db, band_variance_factors, section_flags
 from edge.core.inverse import StreamingPrewhitener, cell_means, design_prewhitening, identity_prewhitening
-from edge.core.params import ParameterError, VehicleTrack
+from edge.core.params import ParameterError, SampleRateError, VehicleTrack, min_sample_rate_hz
 from edge.core.receptance import transfer
 from edge.core.segmenter import DISCARD_REASONS, segment_kinematics
-from edge.core.spectra import SegmentSpectra
-from edge.core.wheel import harmonic_basis, harmonic_mean_squares, sync_harmonic_sums
+from edge.core.spectra import SegmentSpectra, one_sided_density_scale
+from edge.core.utc import utc_iso
+from edge.core.wheel import decimation_response, harmonic_basis, harmonic_mean_squares, sync_harmonic_sums
 
 sfft = lazy_module("scipy.fft")  # imported at first use: DerivationConfig alone stays cheap (docs/performance.md)
 
@@ -53,10 +54,6 @@ _CHUNK = 8192          # most input samples processed at a time (bounds the buff
 _F_MISSING, _F_GPS, _F_REVERSE, _F_SETTLE = 1, 2, 4, 8
 _STRETCHES = 32        # inverse mode: stretches of a segment with their own speed in the response
 _BATCH = 16            # inverse mode: most segments resampled and transformed together (bounds memory)
-
-
-class SampleRateError(ParameterError):
-    """The sample rate is below the method's minimum 2 v_max / lambda_min."""
 
 
 @dataclass(frozen=True)
@@ -230,8 +227,8 @@ class DerivationConfig:
 
     @property
     def min_sample_rate_hz(self) -> float:
-        """2 v_max / lambda_min [Hz] (1333.3 Hz for 20 m/s and 30 mm)."""
-        return 2.0 * self.v_max_mps / self.lambda_min_m
+        """2 v_max / lambda_min [Hz] (1333.3 Hz for 20 m/s and 30 mm; `edge.core.params.min_sample_rate_hz`)."""
+        return min_sample_rate_hz(self.v_max_mps, self.lambda_min_m)
 
     @classmethod
     def from_mapping(cls, values: dict, where: str = "derivation") -> "DerivationConfig":
@@ -258,9 +255,7 @@ def check_sample_rate(sample_rate_hz: float, config: DerivationConfig) -> None:
 
 
 def _iso_utc(t: float | None) -> str | None:
-    if t is None or not math.isfinite(t):
-        return None
-    return datetime.fromtimestamp(t, tz=timezone.utc).strftime("%Y-%m-%dT%H:%M:%S.%f")[:-3] + "Z"
+    return utc_iso(t, 3)
 
 
 def _nan_to_none(a) -> list:
@@ -533,7 +528,7 @@ class SectionDeriver:
             self._nw_psd = np.zeros((self.n_channels, self._nw // 2 + 1))
             from scipy import signal as _sg
             self._nw_win = _sg.get_window("hann", self._nw)
-            self._nw_scale = 2.0 / (self.fs * float(np.sum(self._nw_win ** 2)))
+            self._nw_scale = one_sided_density_scale(self._nw, self.fs, float(np.sum(self._nw_win ** 2)))
             jj = np.arange(self._nw // 2 + 1)
             self._nw_smooth = (np.clip(np.minimum(np.floor(jj / 1.06), jj - 1), 1, None).astype(np.intp),
                                np.clip(np.maximum(np.ceil(jj * 1.06), jj + 1), None, self._nw // 2).astype(np.intp))
@@ -546,15 +541,17 @@ class SectionDeriver:
                 k_hi = 1.0 / (cfg.band_lambda_min_m * 10 ** -0.05)
                 self._wheel_harmonics = int(math.floor(cfg.wheel_circumference_m * k_hi))
                 self._wheel_step_cells = int(round(self._step / self._dx))
-                self._wheel_basis = harmonic_basis(self._wheel_step_cells, self._dx, cfg.wheel_circumference_m,
+                # cells averaged in fours first (Nyquist 64 cycles/m > 56.2): a quarter of the work
+                self._wheel_dec = 4 if self._wheel_step_cells % 4 == 0 else 1
+                self._wheel_basis = harmonic_basis(self._wheel_step_cells // self._wheel_dec,
+                                                   self._dx * self._wheel_dec, cfg.wheel_circumference_m,
                                                    self._wheel_harmonics)
                 self._wheel_bins = self._wheel_harmonics
             from scipy import signal as _signal
             self._cell_window = _signal.get_window("hann", nc)
             s2 = float(np.sum(self._cell_window ** 2))
             k_top = min(self._n_lines, nc // 2 + 1)
-            self._cell_scale = np.full(self._n_lines, 2.0 * self._dx / s2)
-            self._cell_scale[0] = self._dx / s2
+            self._cell_scale = one_sided_density_scale(nc, 1.0 / self._dx, s2, self._n_lines)
             self._cell_lines = k_top
             kap = np.arange(self._n_lines) / l
             self._kappa = kap
@@ -1207,8 +1204,9 @@ class SectionDeriver:
         sync = None
         if self._wheel_bins:
             # the first step of each segment: the kept segments' cells without overlap
-            n_step = self._wheel_step_cells
-            sync = [sync_harmonic_sums(x[j, :, :n_step], pending[j][0] * self._step, dx,
+            n_step, q = self._wheel_step_cells, self._wheel_dec
+            sync = [sync_harmonic_sums(x[j, :, :n_step].reshape(n_ch, n_step // q, q).mean(axis=2),
+                                       pending[j][0] * self._step, dx * q,
                                        self.config.wheel_circumference_m, self._wheel_basis,
                                        taper_m=self.config.section_hop_m) for j in range(n_b)]
         x *= self._cell_window
@@ -1350,8 +1348,9 @@ class SectionDeriver:
             resp = (acc.sync_resp if acc.sync_resp is not None else np.ones(self._n_lines)) / acc.used
             k_h = np.arange(1, self._wheel_harmonics + 1) / cfg.wheel_circumference_m
             hm = hm / np.interp(k_h, np.arange(self._n_lines) / self._l, resp)[None, :]
+            hm = hm / decimation_response(k_h, self._dx, self._wheel_dec)[None, :]
             wheel = [{"circumference_m": float(cfg.wheel_circumference_m),
-                      "effective_length_m": float(acc.sync_u1 ** 2 / max(acc.sync_u2, 1e-300) * self._dx),
+                      "effective_length_m": float(acc.sync_u1 ** 2 / max(acc.sync_u2, 1e-300) * self._dx * self._wheel_dec),
                       "harmonic_ms_m2": [float(f"{v:.4g}") for v in hm[ch]]} for ch in range(c)]
         out = []
         for ch in range(c):

@@ -46,6 +46,7 @@ from scipy.optimize import least_squares
 
 from edge.core.bands import BandGrid, exact_centres_cpm
 from edge.core.params import VehicleTrack
+from edge.errors import RoughlogError
 from edge.core.receptance import transfer, transfer_magnitude_sq
 
 __all__ = [
@@ -75,7 +76,7 @@ _TABLE_F = np.geomspace(0.2, 20000.0, 6000)   # Hz: the grid ln|H|^2 is interpol
 _LOG_TABLE_F = np.log(_TABLE_F)
 
 
-class CalibrationError(ValueError):
+class CalibrationError(RoughlogError, ValueError):
     """Input that cannot be calibrated; the message names what is wrong."""
 
 
