@@ -676,6 +676,9 @@ def _run_script(argv: Sequence[str] | str, cwd: Path, shares: Sequence[Path], en
     lines += [
         "/usr/sbin/modprobe -a can can-raw vcan >&4 2>&4",
         "/usr/bin/ip link set lo up",
+        # sockets' default receive buffer 8 MB (python-can has no SO_RCVBUF option): a
+        # daemon stalled by the emulation finds its frames queued, not dropped
+        "echo 8388608 >/proc/sys/net/core/rmem_default; echo 8388608 >/proc/sys/net/core/rmem_max",
         "/usr/bin/ip link add dev vcan0 type vcan && /usr/bin/ip link set vcan0 mtu 72 && "
         "/usr/bin/ip link set vcan0 up || echo 'guest: cannot create vcan0' >&4",
     ]

@@ -78,9 +78,10 @@ def run_hil_in_guest(opts: HilOptions, faults_spec: str | None = None, log: Log 
             write_scenario(sc, sim_dir)
         log("building or checking the guest image ...")
         img = build_image(log=log)
-        guest_work = work / "guest"
+        # the guest's work directory stays in its own /tmp (RAM): the daemon's status and
+        # notify sockets are Unix sockets, which a 9p share does not carry
         argv = ["python3", "-m", "edge.cli", "hil", str(sim_dir), "--bus", "vcan", "--speedup", repr(opts.speedup),
-                "--tolerance-db", repr(opts.tolerance_db), "--work-dir", str(guest_work), "--json"]
+                "--tolerance-db", repr(opts.tolerance_db), "--json"]
         if faults_spec:
             argv += ["--faults", faults_spec]
         if not opts.fd:
