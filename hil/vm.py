@@ -89,11 +89,15 @@ def run_hil_in_guest(opts: HilOptions, faults_spec: str | None = None, log: Log 
         log(f"running the HIL in the guest (TCG, {vcpus} vCPU): {' '.join(argv[2:])}")
         res = run_in_guest(argv, shares=[work, sim_dir], image=img, timeout_s=timeout_s, vcpus=vcpus,
                            verbose=verbose, log=log)
-    except GuestTimeout as exc:
-        report.fail(f"the guest did not finish within {timeout_s:g} s: {exc.result.stderr.strip()[-500:]}")
-        return _done(report, tmp, opts, t0)
-    except (GuestError, OSError, ValueError) as exc:
-        report.fail(f"the guest could not run the HIL: {exc}")
+    except BaseException as exc:  # interrupted (SIGTERM, Ctrl-C) or failed: see below
+        if not isinstance(exc, (GuestError, OSError, ValueError)):
+            if tmp is not None:
+                shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        if isinstance(exc, GuestTimeout):
+            report.fail(f"the guest did not finish within {timeout_s:g} s: {exc.result.stderr.strip()[-500:]}")
+        else:
+            report.fail(f"the guest could not run the HIL: {exc}")
         return _done(report, tmp, opts, t0)
     lines = [ln for ln in res.stdout.splitlines() if ln.startswith("{")]
     if not lines:
