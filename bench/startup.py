@@ -68,9 +68,9 @@ def _cpu_s(pid: int, tid: int | None = None) -> float:
 def time_to_ready(workdir: Path, timeout_s: float = 60.0) -> tuple[float, float]:
     """(wall s from exec of the daemon to its READY=1, CPU s of its main thread by then).
 
-    The main thread's CPU time is the start path's own work, which a loaded machine does
-    not inflate the way it inflates the wall time (the pipeline thread, building the
-    derivation meanwhile, is not counted). The daemon is then stopped with SIGTERM."""
+    The main thread's CPU time is the start path's own work (the derivation's filter design
+    included), which a loaded machine inflates less than the wall time. The daemon is then
+    stopped with SIGTERM."""
     sock_path = workdir / "notify"
     if sock_path.exists():
         sock_path.unlink()
@@ -89,8 +89,7 @@ def time_to_ready(workdir: Path, timeout_s: float = 60.0) -> tuple[float, float]
                         wall = time.perf_counter() - t0
                         return wall, _cpu_s(proc.pid, proc.pid)
             finally:
-                # SIGTERM right after READY: the daemon stops once its pipeline thread has
-                # built the derivation it was building (seconds at a high load)
+                # SIGTERM right after READY (a loaded machine may take its time to stop)
                 proc.terminate()
                 proc.wait(300)
 

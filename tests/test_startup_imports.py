@@ -1,9 +1,11 @@
-"""The daemon's start path imports nothing heavy (issue 21; docs/performance.md, start-up).
+"""The daemon's start path imports nothing heavy before it needs it (issue 21; docs/performance.md, start-up).
 
 Checked through `sys.modules` in a fresh interpreter, not by a wall-clock threshold: what
-the start path imports is the same on a loaded machine as on a quiet one. scipy.signal
-(about 1 s), scipy.stats, scipy.fft, matplotlib and duckdb must wait until a filter is
-designed or a plot drawn; the pipeline thread imports them after READY.
+the start path imports is the same on a loaded machine as on a quiet one. Up to the
+constructed `Daemon` (configuration with a derivation table, the daemon, the drivers)
+nothing of scipy.signal (about 1 s), scipy.stats, scipy.fft, matplotlib, duckdb or pandas
+is imported: they wait until a filter is designed (`Daemon.start()` builds the pipeline)
+or a plot drawn.
 """
 
 from __future__ import annotations
@@ -36,7 +38,7 @@ cfg = config_from_mapping({
 })
 Daemon(cfg)
 print(json.dumps(sorted(sys.modules)))
-# then what the pipeline thread does first: the check below must see scipy.signal now
+# then what Daemon.start() does first: the check below must see scipy.signal now
 from edge.core.derivation import SectionDeriver
 SectionDeriver(10000.0, cfg.derivation, 4)
 print(json.dumps(sorted(sys.modules)))
@@ -60,6 +62,6 @@ def test_daemon_start_path_imports_nothing_heavy(tmp_path):
     at_start, after_deriver = _modules_after(START_PATH, str(tmp_path / "data"))
     assert "edge.service.daemon" in at_start and "edge.core.derivation" in at_start  # the path was really walked
     assert _heavy(at_start) == []
-    # the same check sees scipy.signal once a deriver is built (the pipeline thread's first
-    # act, after READY): the lazy imports defer it, they do not lose it
+    # the same check sees scipy.signal once a deriver is built (what Daemon.start() does):
+    # the lazy imports defer it, they do not lose it
     assert "scipy.signal" in after_deriver and "scipy.fft" in after_deriver

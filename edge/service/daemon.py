@@ -368,9 +368,12 @@ class Daemon:
         self.adc = AdcInput(cfg, self.timescale, bus=self._adc_bus)
         self.gps = GpsInput(cfg, self.timescale) if cfg.gps.enabled else None
         self.raw = RawStore(st, self.run_id, self._raw_metadata(self.adc.adc_config), on_closed=self._closed_file)
-        # the pipeline (its derivation imports scipy.signal, about 1 s) is built by the
-        # pipeline thread before its first block: the sources receive and queue meanwhile,
-        # so READY is not delayed by it (docs/performance.md, start-up)
+        # built here, before any thread of ours receives: building it imports scipy.signal
+        # (about 1 s), and done in the pipeline thread while the ADC thread receives, that
+        # import starved the receiving thread of the GIL on a loaded machine, its frames
+        # waited past the receive-time plausibility window and the clock fit went wrong
+        # (docs/performance.md, start-up)
+        self._pipeline_for(self.adc.adc_config)  # ready for the first fix; rebuilt if the ADC says otherwise
         # 6. threads
         for name, target in (("adc", self._adc_loop), ("pipeline", self._pipeline_loop),
                              ("storage", self._storage_loop)):
@@ -502,11 +505,6 @@ class Daemon:
                            f"dropped so far; the sections they fall in are flagged queue-overflow")
 
     def _pipeline_loop(self) -> None:
-        if self.adc is not None:
-            try:  # ready for the first fix; rebuilt if the ADC says otherwise
-                self._pipeline_for(self.adc.adc_config)
-            except Exception as exc:  # noqa: BLE001 - the raw data is still recorded
-                self.error(f"pipeline: {type(exc).__name__}: {exc}")
         next_dog = 0.0
         next_status = time.monotonic() + STATUS_EVERY_S
         dog_every = self.notifier.watchdog_interval_s or 5.0
