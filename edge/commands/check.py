@@ -18,6 +18,7 @@ devices are opened here for ``--duration`` seconds.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 import time
@@ -33,37 +34,77 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", metavar="FILE", help="the daemon's TOML (default /etc/roughlog/roughlog.toml)")
     parser.add_argument("--config-only", action="store_true", help="only check the configuration")
     parser.add_argument("--socket", metavar="PATH", help="the running daemon's status socket (default: the config's)")
-    parser.add_argument("--data-dir", metavar="DIR", help="data directory to check (default: the config's)")
+    parser.add_argument("--data-dir", metavar="DIR", help="data directory to check (default: the running daemon's, "
+                                                          "else the config's)")
     parser.add_argument("--duration", type=float, default=5.0,
                         help="seconds to listen to the ADC and GPS when the daemon is not running (default 5)")
+    parser.add_argument("--json", action="store_true", help="print the checks as one JSON object")
 
 
 class Report:
-    def __init__(self, out=None) -> None:
-        self.out = out if out is not None else sys.stdout  # the stdout of the call, not of the import
+    def __init__(self, out=None, quiet: bool = False) -> None:
+        self.out = out if out is not None else sys.stdout
+        self.quiet = quiet  # --json: lines are collected, printed once at the end
         self.failed = 0
+        self.checks: list[dict] = []
 
-    def line(self, ok: bool | None, name: str, text: str) -> None:
+    def line(self, ok: bool | None, name: str, text: str, details: list[str] | None = None) -> None:
         tag = {True: "PASS", False: "FAIL", None: "SKIP"}[ok]
         if ok is False:
             self.failed += 1
-        print(f"{tag} {name}: {text}", file=self.out, flush=True)
+        self.checks.append({"check": name, "result": tag, "text": text, "details": list(details or [])})
+        if not self.quiet:
+            print(f"{tag} {name}: {text}", file=self.out, flush=True)
+            for d in details or []:
+                print(f"     - {d}", file=self.out, flush=True)
+
+    def finish(self) -> int:
+        code = 1 if self.failed else 0
+        if self.quiet:
+            print(json.dumps({"checks": self.checks, "failed": self.failed, "exit_status": code}), file=self.out)
+        return code
+
+
+def _probe(socket: Path) -> tuple[str, dict | str]:
+    """edge.service.status.probe_daemon, asked once more when a daemon may be there but busy."""
+    from edge.service.status import probe_daemon
+
+    presence, live = probe_daemon(socket, timeout_s=2.0)
+    if presence == "busy":
+        presence, live = probe_daemon(socket, timeout_s=5.0)  # loaded, not gone: ask once more
+    return presence, live
 
 
 def run(args: argparse.Namespace) -> int:
-    from edge.service.config import ConfigError, config_from_mapping, load_config
+    from edge.service.config import DEFAULT_CONFIG_PATH, DEFAULT_SOCKET_PATH, ConfigError, config_from_mapping, \
+        load_config
 
-    rep = Report()
+    rep = Report(quiet=args.json)
+    presence: str | None = None
+    live: dict | str | None = None
+    config_path = args.config
+    if config_path is None and not args.config_only:
+        # no file named: the running daemon's own configuration is the one to check
+        presence, live = _probe(Path(args.socket) if args.socket else DEFAULT_SOCKET_PATH)
+        src = live.get("config") if isinstance(live, dict) else None
+        if isinstance(src, str) and os.path.isfile(src):
+            config_path = src
+    # the daemon's own loader: `check` passes exactly what `roughlog run` would start with
+    cfg = None
     try:
-        cfg = load_config(args.config)
-        rep.line(True, "config", f"{cfg.source} is valid (vehicle {cfg.vehicle_id or '-'}, ADC {cfg.adc.kind} "
-                                 f"{cfg.adc.sample_rate_hz:g} Hz >= minimum {cfg.min_sample_rate_hz:.1f} Hz, "
-                                 f"{len(cfg.channels)} channel{'' if len(cfg.channels) == 1 else 's'})")
+        if config_path is None and presence == "answering" and isinstance(live, dict):
+            rep.line(True, "config", f"the running daemon's ({live.get('config')}), validated when it started")
+        elif config_path is None and not DEFAULT_CONFIG_PATH.exists():
+            raise ConfigError([f"no configuration file at {DEFAULT_CONFIG_PATH} (give --config FILE): the daemon "
+                               f"would start on the built-in defaults, with no vehicle id"], "defaults")
+        else:
+            cfg = load_config(config_path)
+            n = len(cfg.channels)
+            rep.line(True, "config", f"{cfg.source} is valid (vehicle {cfg.vehicle_id or '-'}, ADC {cfg.adc.kind} "
+                                     f"{cfg.adc.sample_rate_hz:g} Hz >= minimum {cfg.min_sample_rate_hz:.1f} Hz, "
+                                     f"{n} channel{'' if n == 1 else 's'} configured)")
     except ConfigError as exc:
-        rep.line(False, "config", f"{len(exc.problems)} problem(s)")
-        for p in exc.problems:
-            print(f"     - {p}", flush=True)
-        cfg = None
+        rep.line(False, "config", f"{len(exc.problems)} problem(s) in {exc.source}", exc.problems)
     if cfg is not None and cfg.upload is not None:
         # what `run` refuses at start (the token file's mode and content, the CA bundle)
         from edge.upload import Uploader
@@ -73,20 +114,19 @@ def run(args: argparse.Namespace) -> int:
         except Exception as exc:  # noqa: BLE001 - CredentialError, ParameterError: both refuse the start
             rep.line(False, "upload", f"roughlog run would refuse to start: {exc}")
     if args.config_only:
-        return 1 if rep.failed else 0
+        return rep.finish()
     if cfg is None:
         cfg = config_from_mapping({})  # the remaining checks on the defaults
-    data_dir = Path(args.data_dir) if args.data_dir else cfg.storage.data_dir
-    check_disk(rep, data_dir, cfg.storage.reserve_bytes)
-    from edge.service.status import probe_daemon
-
-    socket = Path(args.socket) if args.socket else cfg.status.socket
-    # never open a device a running daemon holds: only a daemon that cannot be there
-    # (no socket, or nobody listening on it) lets us open the ADC and GPS ourselves
-    presence, live = probe_daemon(socket, timeout_s=2.0)
-    if presence == "busy":
-        presence, live = probe_daemon(socket, timeout_s=5.0)  # loaded, not gone: ask once more
-    if presence == "answering":
+    if presence is None:
+        # never open a device a running daemon holds: only a daemon that cannot be there
+        # (no socket, or nobody listening on it) lets us open the ADC and GPS ourselves
+        presence, live = _probe(Path(args.socket) if args.socket else cfg.status.socket)
+    # the directory the running daemon writes to, not the configuration's guess
+    live_dir = ((live.get("disk") or {}).get("data_dir")) if isinstance(live, dict) else None
+    data_dir = Path(args.data_dir) if args.data_dir else Path(live_dir) if live_dir else cfg.storage.data_dir
+    check_disk(rep, data_dir, cfg.storage.reserve_bytes, "the running daemon's" if live_dir and not args.data_dir
+               else None)
+    if presence == "answering" and isinstance(live, dict):
         gps_utc = check_sources_live(rep, live, cfg)
     elif presence == "busy":
         rep.line(False, "sources", f"not opening the ADC and GPS: {live}; they may be in use by it "
@@ -98,15 +138,31 @@ def run(args: argparse.Namespace) -> int:
         check_clock(rep, gps_utc)
     else:
         check_clock(rep, None)
-    return 1 if rep.failed else 0
+    return rep.finish()
 
 
-def check_disk(rep: Report, data_dir: Path, reserve_bytes: int) -> None:
+def check_disk(rep: Report, data_dir: Path, reserve_bytes: int, whose: str | None = None) -> None:
+    """Write, fsync and remove a probe file in `data_dir`; never creates a directory.
+
+    A data directory that does not exist yet is checked where the daemon would create
+    it (the nearest existing parent must be writable), and said so.
+    """
     import shutil
 
+    label = f"{whose} {data_dir}" if whose else str(data_dir)
+    if not data_dir.is_dir():
+        if data_dir.exists():
+            rep.line(False, "disk", f"{label} is not a directory")
+            return
+        parent = data_dir.parent
+        while not parent.exists() and parent != parent.parent:
+            parent = parent.parent
+        ok = os.access(parent, os.W_OK | os.X_OK)
+        rep.line(ok, "disk", f"{label} does not exist; the daemon would create it under {parent}, which is "
+                             f"{'writable' if ok else 'NOT writable'}")
+        return
     probe = data_dir / f".roughlog-check-{os.getpid()}"
     try:
-        data_dir.mkdir(parents=True, exist_ok=True)
         with open(probe, "wb") as f:
             f.write(b"roughlog check\n" * 64)
             f.flush()
@@ -114,10 +170,10 @@ def check_disk(rep: Report, data_dir: Path, reserve_bytes: int) -> None:
         probe.unlink()
         free = shutil.disk_usage(data_dir).free
     except OSError as exc:
-        rep.line(False, "disk", f"{data_dir} is not writable: {exc.strerror or exc}")
+        rep.line(False, "disk", f"{label} is not writable: {exc.strerror or exc}")
         return
     ok = free > reserve_bytes
-    rep.line(ok, "disk", f"{data_dir} writable, {free / 2**20:.0f} MiB free "
+    rep.line(ok, "disk", f"{label} writable, {free / 2**20:.0f} MiB free "
                          f"({'above' if ok else 'BELOW'} the reserve of {reserve_bytes / 2**20:.0f} MiB)")
 
 
@@ -159,8 +215,11 @@ def check_sources_live(rep: Report, live: dict, cfg) -> float | None:
             ok, text = _rate_verdict(rate, src.get("nominal_rate_hz") or cfg.adc.sample_rate_hz,
                                      src.get("min_rate_hz") or cfg.min_sample_rate_hz)
             ok = ok and src.get("state") == "open"
+            n = src.get("channels")
             rep.line(ok, "adc", f"{src.get('device')} {src.get('state')} (from the running daemon, pid "
-                                f"{live.get('pid')}): {text}, frames lost {src.get('frames_lost')}")
+                                f"{live.get('pid')}, configuration {live.get('config')}): {text}, "
+                                f"{n if n is not None else '-'} channel{'' if n == 1 else 's'}, "
+                                f"frames lost {src.get('frames_lost')}")
     gps = live.get("gps") or {}
     if not gps.get("enabled", True):
         rep.line(None, "gps", "disabled in the configuration")

@@ -36,6 +36,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
+from edge.core.utc import utc_iso
+from edge.errors import RoughlogError
 from edge.progress import Progress
 
 __all__ = [
@@ -54,7 +56,7 @@ __all__ = [
 SCHEMA_VERSION = 1
 
 
-class AggregateError(ValueError):
+class AggregateError(RoughlogError, ValueError):
     """Input that cannot be aggregated (the message names the file and the problem)."""
 
 
@@ -318,7 +320,7 @@ def _jsonable(value: Any) -> Any:
     import datetime as dt  # noqa: PLC0415
 
     if isinstance(value, dt.datetime):
-        return value.strftime("%Y-%m-%dT%H:%M:%S.%f")[:-3] + "Z"
+        return utc_iso(value, 3)
     if isinstance(value, dt.date):
         return value.isoformat()
     if isinstance(value, float):
@@ -462,6 +464,7 @@ def read_summaries(paths: Iterable[str | Path], warn: IO[str] | None = None) -> 
     warn = sys.stderr if warn is None else warn
     records: list[dict] = []
     for path in (Path(p) for p in paths):
+        bad: list[int] = []  # one warning per file, not one per line (a wrong file has thousands)
         try:
             with open(path, encoding="utf-8", errors="replace") as f:
                 for line_no, line in enumerate(f, start=1):
@@ -472,9 +475,14 @@ def read_summaries(paths: Iterable[str | Path], warn: IO[str] | None = None) -> 
                     except json.JSONDecodeError:
                         rec = None
                     if not isinstance(rec, dict):
-                        warn.write(f"roughlog: {path}: line {line_no}: not a JSON object, skipped\n")
+                        bad.append(line_no)
                         continue
                     records.append(rec)
         except OSError as exc:
             raise AggregateError(f"{path}: cannot read summaries: {exc.strerror or exc}") from None
+        if len(bad) == 1:
+            warn.write(f"roughlog: {path}: line {bad[0]}: not a JSON object, skipped\n")
+        elif bad:
+            first = ", ".join(str(n) for n in bad[:3]) + (", ..." if len(bad) > 3 else "")
+            warn.write(f"roughlog: {path}: {len(bad)} line(s) not JSON objects, skipped (lines {first})\n")
     return records

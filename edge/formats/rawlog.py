@@ -41,6 +41,8 @@ from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader
 from mcap.writer import CompressionType, Writer
 
+from edge.errors import RoughlogError
+
 FORMAT_NAME = "roughlog-raw"
 FORMAT_VERSION = 1
 PROFILE = ""  # no ROS profile: our own channels plus a Foxglove well-known schema
@@ -159,7 +161,7 @@ STATUS_SCHEMA: dict[str, Any] = {
 }
 
 
-class RawFormatError(ValueError):
+class RawFormatError(RoughlogError, ValueError):
     """A raw recording, or a value written to one, is malformed; the message says what."""
 
 
@@ -446,6 +448,8 @@ class RawWriter:
             (a file path is required for fsync).
         clock: monotonic clock [s] used for the intervals (injectable for tests).
         compression: "zstd" (default), "lz4" or "none".
+        start_time_ns: log time [UTC ns] of the metadata message; None = the host's now
+            (a simulated run gives its own start, so every timestamp is on one clock).
     """
 
     def __init__(
@@ -459,6 +463,7 @@ class RawWriter:
         clock: Callable[[], float] = time.monotonic,
         compression: str = "zstd",
         summary_schema: Mapping[str, Any] | None = None,
+        start_time_ns: int | None = None,
     ) -> None:
         comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
         if compression not in comp:
@@ -495,7 +500,8 @@ class RawWriter:
             TOPIC_SUMMARY, "roughlog.SectionSummary", js, _json_bytes(summary_schema or SUMMARY_SCHEMA_FALLBACK), "json"
         )
         self._ch_status = self._channel(TOPIC_STATUS, "roughlog.Status", js, _json_bytes(STATUS_SCHEMA), "json")
-        now_ns = time.time_ns()
+        # the metadata's log time: the host's now, or (a simulated run) the same clock its data use
+        now_ns = time.time_ns() if start_time_ns is None else int(start_time_ns)
         self._add(self._ch_meta, _json_bytes(metadata.to_json()), now_ns, now_ns)
         self._w.add_metadata("roughlog", {"format": FORMAT_NAME, "format_version": str(FORMAT_VERSION),
                                           "metadata_json": json.dumps(metadata.to_json())})

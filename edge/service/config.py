@@ -28,6 +28,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
+from edge.errors import RoughlogError
+
 DEFAULT_CONFIG_PATH = Path("/etc/roughlog/roughlog.toml")
 DEFAULT_DATA_DIR = Path("/var/lib/roughlog")
 DEFAULT_SOCKET_PATH = Path("/run/roughlog/status.sock")
@@ -36,7 +38,7 @@ MiB = 1024 * 1024
 GiB = 1024 * MiB
 
 
-class ConfigError(ValueError):
+class ConfigError(RoughlogError, ValueError):
     """The configuration has one or more problems; `.problems` lists them, one line each."""
 
     def __init__(self, problems: list[str], source: str = "configuration") -> None:
@@ -76,6 +78,9 @@ class AdcConfig:
     adc_id: int = 0
     can: CanAdcConfig = field(default_factory=CanAdcConfig)
     serial: SerialAdcConfig = field(default_factory=SerialAdcConfig)
+    # the ADC's anti-alias filter ([sources.adc.anti_alias], edge.core.acquisition.AntiAliasFilter),
+    # compensated by the derivation; None: not known, not compensated
+    anti_alias: Any = None
 
 
 @dataclass(frozen=True)
@@ -152,8 +157,11 @@ class DaemonConfig:
 
 
 def min_sample_rate_hz(derivation: Any) -> float:
-    """The method's sampling rule f_s >= 2 v_max / lambda_min (method.md §3), in Hz."""
-    return 2.0 * float(derivation.v_max_mps) / float(derivation.lambda_min_m)
+    """The method's sampling rule f_s >= 2 v_max / lambda_min for `derivation`'s
+    v_max and lambda_min, in Hz (`edge.core.params.min_sample_rate_hz`)."""
+    from edge.core.params import min_sample_rate_hz as rule
+
+    return rule(float(derivation.v_max_mps), float(derivation.lambda_min_m))
 
 
 # ---------------------------------------------------------------------------
@@ -374,14 +382,36 @@ def config_from_mapping(mapping: dict, source: str = "configuration") -> DaemonC
         options=dict(can_options),
     )
     can_t.finish()
+    if can.interface is not None and kind == "can":
+        # the daemon opens can.Bus(interface=...): a name python-can does not know fails
+        # there, so it is refused here, where `roughlog check` sees it too
+        from can.interfaces import VALID_INTERFACES
+
+        if can.interface not in VALID_INTERFACES:
+            checker.problem(f"sources.adc.can.interface = {can.interface!r}: not a python-can interface, "
+                            f"must be one of {', '.join(sorted(VALID_INTERFACES))}")
     ser_t = adc_t.table("serial")
     serial = SerialAdcConfig(
         port=ser_t.string("port", SerialAdcConfig.port),
         baud=ser_t.integer("baud", SerialAdcConfig.baud, lo=1200, hi=20_000_000, unit="baud"),
     )
     ser_t.finish()
+    aa_raw = adc_t.raw("anti_alias", None)
+    anti_alias = None
+    if aa_raw is not None:
+        from edge.core.acquisition import AntiAliasFilter
+        from edge.params import ParameterError
+
+        if not isinstance(aa_raw, dict):
+            checker.problem(f"sources.adc.anti_alias = {aa_raw!r}: must be a table")
+        else:
+            try:
+                anti_alias = AntiAliasFilter.from_mapping(aa_raw, "sources.adc.anti_alias")
+            except (ParameterError, TypeError, ValueError) as exc:
+                checker.problem(str(exc))
     adc_t.finish()
-    adc = AdcConfig(kind=kind, sample_rate_hz=sample_rate_hz, adc_id=adc_id, can=can, serial=serial)
+    adc = AdcConfig(kind=kind, sample_rate_hz=sample_rate_hz, adc_id=adc_id, can=can, serial=serial,
+                    anti_alias=anti_alias)
 
     gps_t = sources.table("gps")
     gps = GpsConfig(

@@ -41,6 +41,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from edge.core.utc import utc_iso
 from edge.formats import rawlog
 from edge.service import memory
 from edge.service.config import DaemonConfig, check_identifier
@@ -120,9 +121,7 @@ class BoundedQueue:
 
 
 def _utc_iso(t_s: float | None) -> str | None:
-    if t_s is None or not np.isfinite(t_s):
-        return None
-    return _dt.datetime.fromtimestamp(t_s, _dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%S.%fZ")[:-4] + "Z"
+    return utc_iso(t_s, 3)
 
 
 def default_run_id(vehicle_id: str | None) -> str:
@@ -400,6 +399,8 @@ class Daemon:
         return bool(self.adc and self.adc.is_open and (self.gps is None or self.gps.is_open))
 
     def _raw_metadata(self, adc_config) -> rawlog.RunMetadata:
+        from edge.core.provenance import vehicle_track_values
+
         cfg = self.config
         chans = {c.id: c for c in cfg.channels}
         n = int(adc_config.n_channels)
@@ -411,7 +412,10 @@ class Daemon:
             channels=tuple(rawlog.ChannelInfo(i, chans[i].axle_box if i in chans else None,
                                               chans[i].side if i in chans else None,
                                               chans[i].sensor_id if i in chans else None) for i in range(n)),
-            extra={"config": cfg.source, **self._metadata_extra})
+            # the vehicle-track it derives with, so that a replay uses the same (edge.core.provenance)
+            extra={"config": cfg.source, "vehicle_track": vehicle_track_values(cfg.derivation.vehicle_track),
+                   **({"anti_alias": cfg.adc.anti_alias.to_mapping()} if cfg.adc.anti_alias is not None else {}),
+                   **self._metadata_extra})
 
     def _make_pipeline(self, sample_rate_hz: float, n_channels: int):
         from edge.core.pipeline import ChannelMeta, Pipeline, PipelineConfig, PipelineMeta
@@ -422,7 +426,8 @@ class Daemon:
         meta = PipelineMeta(vehicle_id=cfg.vehicle_id, sensor_id=sensor, run_id=self.run_id,
                             channels=tuple(ChannelMeta(c.id, c.axle_box, c.side) for c in cfg.channels))
         pcfg = PipelineConfig(derivation=cfg.derivation,
-                              timeline=TimelineConfig(min_rate_hz=cfg.min_sample_rate_hz))
+                              timeline=TimelineConfig(min_rate_hz=cfg.min_sample_rate_hz),
+                              anti_alias=cfg.adc.anti_alias)
         return Pipeline(meta, sample_rate_hz, n_channels, pcfg, route=cfg.route)
 
     def _pipeline_for(self, block):
