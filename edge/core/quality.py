@@ -25,9 +25,11 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy import signal
 
 from edge.core.bands import band_weights
+from edge.core.lazy import lazy_module
+
+signal = lazy_module("scipy.signal")  # imported at first use: the daemon's start path stays light (docs/performance.md)
 
 UNCERTAINTY_TOLERANCE_DB = 1.0  # a band whose level is uncertain by more than this is flagged
 
