@@ -35,7 +35,7 @@ import time
 _HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path[:] = [p for p in sys.path if os.path.abspath(p or os.curdir) != _HERE]
 
-import numpy as np  # noqa: E402
+import numpy as np
 
 MARGIN_M = 12.0
 
@@ -87,8 +87,10 @@ def day(args) -> int:
     from sim.speed import SpeedTable
 
     print("load average " + " ".join(f"{x:.2f}" for x in os.getloadavg()))
-    man = json.load(open(os.path.join(args.dir, "day.json")))
-    track = json.load(open(os.path.join(args.dir, man["track"])))
+    with open(os.path.join(args.dir, "day.json"), encoding="utf-8") as f:
+        man = json.load(f)
+    with open(os.path.join(args.dir, man["track"]), encoding="utf-8") as f:
+        track = json.load(f)
     rx, rr = read_truth_csv(os.path.join(args.dir, man["rail"]))
     circ = float(man["wheel_circumference_m"])
     passes = man["passes"]
@@ -111,11 +113,11 @@ def day(args) -> int:
             rec = sec.record(run_id=f"pass-{p['pass']:02d}", sensor_id="1L", chainage_ref="route",
                              direction="increasing" if d > 0 else "decreasing")
             # the section's span on the route (the grid is per pass: out and back differ by 2 m)
-            rec.update(chainage_start_m=lo, chainage_end_m=hi, section=int(round(lo * 10)))
+            rec.update(chainage_start_m=lo, chainage_end_m=hi, section=round(lo * 10))
             recs.append(rec)
     t_derive = time.process_time() - t0
     t1 = time.process_time()
-    out, skipped = calibrate(recs)
+    out, _ = calibrate(recs)
     t_fit = time.process_time() - t1
     cal = calibrate_records(recs, out)
     t_all = time.process_time() - t1

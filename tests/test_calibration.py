@@ -8,17 +8,25 @@ from __future__ import annotations
 
 import json
 import math
-from functools import lru_cache
+from functools import cache
 
 import numpy as np
 import pytest
-
-from edge.depot.calibration import (CalibrationError, FitConfig, calibrate_record, fit_route, fit_track,
-                                    observations_from_records, p2_frequency_hz, recompensation_ratio,
-                                    stretch_record)
-from edge.depot.compare import truth_levels_db
 from edge.derivation import DerivationConfig, derive_sections
 from edge.params import VehicleTrack
+
+from edge.depot.calibration import (
+    CalibrationError,
+    FitConfig,
+    calibrate_record,
+    fit_route,
+    fit_track,
+    observations_from_records,
+    p2_frequency_hz,
+    recompensation_ratio,
+    stretch_record,
+)
+from edge.depot.compare import truth_levels_db
 from sim.freqdomain import constant_speed_record, random_profile
 
 FS_HZ = 4000.0
@@ -51,7 +59,7 @@ def p2_closed_form_hz(p: VehicleTrack) -> float:
     return lo / (2 * math.pi)
 
 
-@lru_cache(maxsize=None)
+@cache
 def _records(k_n_per_m2: float, zeta: float, speeds: tuple, seed: int = 3, length_m: float = 160.0,
              start_m: float = 80.0) -> tuple:
     """Summary records (JSON round trip) of passes at the given speeds over one profile."""
@@ -75,8 +83,9 @@ def test_record_carries_payload_and_schema_2():
     assert len(cal["segment_speeds_mps"]) == 10
     assert cal["segment_speeds_mps"][0] == pytest.approx(8.0, rel=1e-3)
     assert cal["dkappa_cpm"] == 0.25
-    import jsonschema
     from pathlib import Path
+
+    import jsonschema
 
     docs = Path(__file__).resolve().parents[1] / "docs"
     jsonschema.validate(recs[0], json.loads((docs / "summary.schema.json").read_text()))
@@ -178,8 +187,9 @@ def test_route_finds_the_transition():
     assert stretches[1].fit.track.foundation_stiffness_n_per_m2 == pytest.approx(300e6, rel=0.1)
     rec = stretch_record(stretches[1], "s1")
     assert rec["kind"] == "stretch" and rec["method"] == "multi-speed"
-    import jsonschema
     from pathlib import Path
+
+    import jsonschema
 
     schema = json.loads((Path(__file__).resolve().parents[1] / "docs" / "calibration.schema.json").read_text())
     jsonschema.validate(json.loads(json.dumps(rec, allow_nan=False)), schema)
@@ -200,6 +210,7 @@ def test_calibrate_and_aggregate_commands(tmp_path, capsys):
     aggregate --calibration: the daily levels are the calibrated ones, each record names
     its track; without --calibration they are today's (wrong) ones."""
     from edge.aggregate import read_aggregate
+
     from edge.cli import main
 
     recs = []
@@ -248,11 +259,11 @@ def _wheel_profile(x: np.ndarray, phase_m: float, level: float = 1e-6, seed: int
     n = np.arange(1, int(WHEEL_C_M * 56) + 1)
     amp = level * (n / 10.0) ** -0.8 * rng.uniform(0.5, 1.5, n.size)
     ph = rng.uniform(0, 2 * np.pi, n.size)
-    nb = int(round(WHEEL_C_M / 0.001))
+    nb = round(WHEEL_C_M / 0.001)
     spec = np.zeros(nb // 2 + 1, dtype=complex)
     spec[n] = amp * np.exp(1j * ph) * nb / 2
     one_turn = np.fft.irfft(spec, nb)
-    idx = (np.arange(x.size) + int(round(phase_m / 0.001))) % nb
+    idx = (np.arange(x.size) + round(phase_m / 0.001)) % nb
     return one_turn[idx], n, amp
 
 
@@ -276,8 +287,9 @@ def test_wheel_separated_and_removed(wheel_level):
             if s.segments_used == 10 and s.chainage_start_m >= 60 and s.chainage_end_m <= 195:
                 recs.append(json.loads(json.dumps(s.record(run_id=f"run{run}", sensor_id="A1"))))
     out, _ = calibrate(recs)
-    import jsonschema
     from pathlib import Path
+
+    import jsonschema
 
     schema = json.loads((Path(__file__).resolve().parents[1] / "docs" / "calibration.schema.json").read_text())
     for o in out:

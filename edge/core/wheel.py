@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["harmonic_basis", "sync_harmonic_sums", "harmonic_mean_squares", "decimation_response"]
+__all__ = ["decimation_response", "harmonic_basis", "harmonic_mean_squares", "sync_harmonic_sums"]
 
 
 def decimation_response(kappa_cpm, cell_m: float, factor: int) -> np.ndarray:

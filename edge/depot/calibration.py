@@ -36,9 +36,9 @@ chainage with the least weighted squared deviation plus a penalty per boundary
 from __future__ import annotations
 
 import math
-from functools import lru_cache
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field, fields, replace
+from functools import lru_cache
 from typing import Any
 
 import numpy as np
@@ -46,8 +46,8 @@ from scipy.optimize import least_squares
 
 from edge.core.bands import BandGrid, exact_centres_cpm
 from edge.core.params import VehicleTrack
-from edge.errors import RoughlogError
 from edge.core.receptance import transfer, transfer_magnitude_sq
+from edge.errors import RoughlogError
 
 __all__ = [
     "CALIBRATION_SCHEMA_VERSION",
@@ -55,19 +55,19 @@ __all__ = [
     "FitConfig",
     "Observation",
     "TrackFit",
-    "observations_from_records",
-    "fit_track",
-    "fit_route",
-    "p2_frequency_hz",
-    "recompensation_ratio",
+    "calibrate",
     "calibrate_record",
-    "stretch_record",
+    "calibrate_records",
+    "fit_route",
+    "fit_track",
+    "observations_from_records",
+    "p2_frequency_hz",
     "read_calibration",
+    "recompensation_ratio",
+    "remove_wheel",
+    "stretch_record",
     "track_from_mapping",
     "wheel_spectra",
-    "remove_wheel",
-    "calibrate",
-    "calibrate_records",
 ]
 
 CALIBRATION_SCHEMA_VERSION = 1
@@ -654,7 +654,7 @@ def stretch_record(stretch: Stretch, stretch_id: str, chainage_ref: str | None =
 
 def read_calibration(path) -> list[dict]:
     """Read a calibration JSON Lines file (as written by `roughlog calibrate`)."""
-    import json  # noqa: PLC0415
+    import json
 
     out = []
     try:
@@ -712,7 +712,6 @@ def calibrate_record(rec: dict, stretch: dict, max_sigma_db: float = 1.0) -> dic
     full = np.full(n_lines, np.nan)
     full[o.line0:] = o.psd
     kappa = np.arange(n_lines) * o.dkappa_cpm
-    ok = np.isfinite(full)
     ms_used = grid.mean_squares(full)
 
     def correction(track: VehicleTrack) -> np.ndarray:
@@ -934,7 +933,7 @@ def wheel_band_ms_in_psd(harmonic_ms: Sequence[float], circumference_m: float, b
     w = np.asarray(harmonic_ms, dtype=float)
     w = np.where(np.isfinite(w) & (w > 0), w, 0.0)
     kn = np.arange(1, w.size + 1) / circumference_m
-    n_lines = int(math.ceil(kn[-1] / dkappa_cpm)) + 8
+    n_lines = math.ceil(kn[-1] / dkappa_cpm) + 8
     j = np.arange(n_lines)
     psd = np.zeros(n_lines)
     for k, wn in zip(kn, w):
