@@ -36,6 +36,7 @@ chainage with the least weighted squared deviation plus a penalty per boundary
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field, fields, replace
 from functools import lru_cache
@@ -895,7 +896,10 @@ def wheel_spectra(records: Sequence[dict], stretches: Sequence[dict] = (), min_s
         n_s = band_ms.shape[0]
         mean = band_ms.mean(axis=0)
         sem = band_ms.std(axis=0, ddof=1) / math.sqrt(n_s) if n_s > 1 else np.full(mean.shape, np.inf)
-        lk = np.nanmean(np.array(leak), axis=0)
+        with np.errstate(all="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # a harmonic outside every PSD: NaN, said as null
+            lk = np.nanmean(np.array(leak), axis=0)
+            h_mean = np.nanmean(wmat, axis=0)
         leak_ms = np.array([np.nansum(lk[(kh >= a) & (kh < b)]) for a, b in zip(lo, hi)])
         # the rail's residue in the average must not exceed the wheel: where it does, the
         # estimate rests on the leak model (eq. 4) more than on the wheel
@@ -911,11 +915,11 @@ def wheel_spectra(records: Sequence[dict], stretches: Sequence[dict] = (), min_s
             "bands_m": [float(b) for b in bands],
             "levels_db": [None if not math.isfinite(v) else float(v) for v in levels],
             "sigma_db": [None if not math.isfinite(v) else float(v) for v in sig_db],
-            "mean_square_m2": [float(v) for v in mean],
-            "rail_leak_mean_square_m2": [float(v) for v in leak_ms],
+            "mean_square_m2": [float(v) if math.isfinite(v) else None for v in mean],
+            "rail_leak_mean_square_m2": [float(v) if math.isfinite(v) else None for v in leak_ms],
             "upper_mean_square_m2": [float(v) if (math.isfinite(v) and h) else None
                                      for v, h in zip(np.maximum(mean, 0.0) + 2 * sem, has)],
-            "harmonic_ms_m2": [float(v) for v in np.nanmean(wmat, axis=0)],
+            "harmonic_ms_m2": [float(v) if math.isfinite(v) else None for v in h_mean],
         })
     return out
 
