@@ -21,9 +21,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from edge.aggregate import AggregateConfig, aggregate_files  # noqa: E402
-from tests.across_days import build_route, make_pass, rail_profiles  # noqa: E402
-from tests.test_across_days import DAYS, PASSES, run_pipeline, utc_s  # noqa: E402
+from edge.depot.aggregate import AggregateConfig, aggregate_files
+from tests.across_days import build_route, make_pass, rail_profiles
+from tests.test_across_days import DAYS, PASSES, run_pipeline, utc_s
 
 
 def main() -> int:

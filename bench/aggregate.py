@@ -22,8 +22,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from edge.aggregate import AggregateConfig, aggregate_files  # noqa: E402
-from edge.bands import iso3095_limit_db, nominal_wavelengths_m  # noqa: E402
+from edge.depot.aggregate import AggregateConfig, aggregate_files
+from edge.core.bands import iso3095_limit_db, nominal_wavelengths_m
 
 
 def write_fleet(out: Path, vehicles: int, days: int, sections: int, passes: int, seed: int = 1) -> list[Path]:

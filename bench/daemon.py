@@ -298,8 +298,8 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(stream=sys.stderr, level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
 
     from hil.tram import SimulatedTram, load_simulated_run, simulated_config
-    from edge.daemon import Daemon
-    from edge.memory import process_memory
+    from edge.service.daemon import Daemon
+    from edge.service.memory import process_memory
     from hil.looped import rss_and_cpu
     from sim.scenario import load_scenario
 

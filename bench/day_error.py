@@ -30,13 +30,13 @@ import time
 _HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path[:] = [p for p in sys.path if os.path.abspath(p or os.curdir) != _HERE]
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from edge import rawlog  # noqa: E402
-from edge.commands.compare import truth_levels_db  # noqa: E402
-from edge.derivation import DerivationConfig, derive_sections  # noqa: E402
-from sim.run import read_truth_csv  # noqa: E402
-from sim.speed import SpeedTable  # noqa: E402
+from edge.formats import rawlog
+from edge.depot.compare import truth_levels_db
+from edge.core.derivation import DerivationConfig, derive_sections
+from sim.run import read_truth_csv
+from sim.speed import SpeedTable
 
 MARGIN_M = 12.0
 

@@ -30,9 +30,9 @@ sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != _HERE]
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from edge.core.derivation import DerivationConfig, SectionDeriver  # noqa: E402
+from edge.core.derivation import DerivationConfig, SectionDeriver
 
 
 GOAL_RTF = 500.0  # issue 2 / issue 9: real-time factor for 4 channels at 10 kHz on one core
@@ -94,8 +94,8 @@ def accuracy() -> None:
     """
     from scipy import signal
 
-    from edge.bands import band_mean_squares, exact_centres_cpm, level_db, nominal_wavelengths_m
-    from edge.derivation import derive_sections
+    from edge.core.bands import band_mean_squares, exact_centres_cpm, level_db, nominal_wavelengths_m
+    from edge.core.derivation import derive_sections
     from sim.freqdomain import profile_record
     from sim.roughness import RoughnessSpec, generate_profile
 
@@ -135,8 +135,8 @@ def modes_table() -> None:
     """
     from scipy import signal
 
-    from edge.bands import band_mean_squares, exact_centres_cpm, level_db, nominal_wavelengths_m
-    from edge.derivation import derive_sections
+    from edge.core.bands import band_mean_squares, exact_centres_cpm, level_db, nominal_wavelengths_m
+    from edge.core.derivation import derive_sections
     from sim import model, sensor, speed
     from sim.freqdomain import profile_record
     from sim.roughness import RoughnessSpec, generate_profile

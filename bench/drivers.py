@@ -35,13 +35,13 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import can  # noqa: E402
+import can
 
-from drivers.can_adc import AdcDecoder, AdcEncoder  # noqa: E402
-from drivers.can_source import BusConfig, CanSource  # noqa: E402
-from drivers.nmea import NmeaDecoder, NmeaReader  # noqa: E402
-from drivers.types import AdcConfig  # noqa: E402
-from edge.timeline import Timeline  # noqa: E402
+from drivers.can_adc import AdcDecoder, AdcEncoder
+from drivers.can_source import BusConfig, CanSource
+from drivers.nmea import NmeaDecoder, NmeaReader
+from drivers.types import AdcConfig
+from edge.core.timeline import Timeline
 
 CAPTURES = Path("/work/shared/data/nmea")
 

@@ -31,8 +31,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from hil.emulators import EmulatedAdc  # noqa: E402
-from hil.rigs import RigUnavailable, bus_availability, open_rig  # noqa: E402
+from hil.emulators import EmulatedAdc
+from hil.rigs import RigUnavailable, bus_availability, open_rig
 
 
 def receiver_spec(rig) -> str:

@@ -36,11 +36,11 @@ _HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != _HERE]  # bench/sim.py would shadow sim
 sys.path.insert(0, str(ROOT))
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from edge.formats import rawlog  # noqa: E402
-from edge.commands.replay import replay_files  # noqa: E402
-from edge.core.derivation import SectionDeriver  # noqa: E402
+from edge.formats import rawlog
+from edge.commands.replay import replay_files
+from edge.core.derivation import SectionDeriver
 
 GOAL_PER_CHANNEL = 200.0  # issue 21
 

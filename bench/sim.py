@@ -56,8 +56,8 @@ import scipy.linalg as sla
 import scipy.signal as sg
 from scipy.integrate import solve_ivp
 
-from edge import bands
-from edge.params import VehicleTrack
+from edge.core import bands
+from edge.core.params import VehicleTrack
 from sim.model import ModelOptions, _band, _build_mesh, _decimation_filter, simulate
 from sim.roughness import RoughnessSpec, generate_profile
 from sim.speed import ConstantSpeed
@@ -138,7 +138,7 @@ def timed_sim(profile, end_m, method, **opts):
 
 def validation() -> None:
     """Print the figures the tests check (tests/test_sim_model.py), for docs/simulator.md."""
-    from edge.receptance import transfer, transfer_magnitude_sq
+    from edge.core.receptance import transfer, transfer_magnitude_sq
     from sim.speed import ConstantAcceleration
 
     profile = generate_profile(RoughnessSpec(), seed=11)
@@ -226,7 +226,7 @@ def _load() -> str:
 
 def varying(seed: int, day_pass: int) -> None:
     """Today's stepper vs the fast pass at varying speed (see the module docstring)."""
-    from edge.receptance import transfer_magnitude_sq
+    from edge.core.receptance import transfer_magnitude_sq
     from sim import route_model as rm
     from sim.speed import ConstantAcceleration
 

@@ -35,7 +35,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "tests"))  # the nginx helper the upload tests use
 sys.path.insert(0, str(REPO))
 
-from upload_helpers import Nginx  # noqa: E402
+from upload_helpers import Nginx
 
 _CHILD = r"""
 import json, os, resource, sys, time

@@ -185,7 +185,7 @@ class AdcSource(abc.ABC):
         """The consumer's time now, s (``time_map(time.monotonic())``)."""
         return float(self.time_map(np.asarray(time.monotonic(), dtype=np.float64)))
 
-    def _map_times(self, t_s: Sequence[float] | np.ndarray) -> np.ndarray:
+    def _map_times(self, t_s: float | Sequence[float] | np.ndarray) -> np.ndarray:
         return np.asarray(self.time_map(np.asarray(t_s, dtype=np.float64)), dtype=np.float64)
 
     def __enter__(self) -> "AdcSource":

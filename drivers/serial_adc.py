@@ -229,7 +229,8 @@ class SerialAdcDecoder:
             return []
         out = self._seq.push(np.asarray(wire, np.int64), np.asarray(lens, np.int64), list(vals),
                              np.asarray(ts, np.float64), self.config.n_channels, self._meta())
-        wire.clear(); lens.clear(); vals.clear(); ts.clear()
+        for pending in (wire, lens, vals, ts):
+            pending.clear()
         return out
 
     def _set_config(self, cfg: AdcConfig) -> list[SampleBlock]:

@@ -255,7 +255,7 @@ class PacedThread:
         boost_thread_priority(self.NICE)
         try:
             self._run()
-        except BaseException as exc:  # reported to the harness, never silent
+        except BaseException as exc:  # noqa: BLE001 - reported to the harness, never silent
             self.error = exc
         finally:
             self.finished.set()

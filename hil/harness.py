@@ -20,7 +20,7 @@ Steps (`run_hil`):
 7. read what it wrote — summaries (JSON Lines) and raw MCAP (`edge.rawlog.RawReader`)
    — and check: every sample that reached the daemon is in the raw files at its
    counter with its value; the daemon's loss counters equal what the harness withheld;
-   the summaries' bands against the truth (engineer R's comparison, `sim.compare`);
+   the summaries' bands against the truth (`edge.depot.compare`);
    the fault's expected outcome.
 
 The report lists per section the bands, the errors against the truth and the
@@ -140,7 +140,7 @@ def load_sim_dir(path: str | Path) -> LoadedRun:
     Samples must be contiguous (a simulated recording has no gaps); NMEA receive
     times come back on the run's clock (the simulator's monotonic base subtracted).
     """
-    from edge import rawlog
+    from edge.formats import rawlog
     from sim.run import MONOTONIC_BASE_S, read_truth_csv
     from sim.scenario import Scenario
 
@@ -409,7 +409,7 @@ def daemon_config(run: Any, rig, gps_port: str, work: Path, faults: HilFaults) -
 
 def _validate_config(cfg: dict) -> list[str]:
     """The daemon's own verdict on the configuration (empty = valid)."""
-    from edge.config import ConfigError, config_from_mapping
+    from edge.service.config import ConfigError, config_from_mapping
 
     try:
         config_from_mapping(cfg, source="hil")
@@ -419,7 +419,7 @@ def _validate_config(cfg: dict) -> list[str]:
 
 
 def _query(sock: Path) -> dict | None:
-    from edge.status import query_status
+    from edge.service.status import query_status
 
     try:
         return query_status(sock, timeout_s=2.0)
@@ -609,7 +609,7 @@ def _play(opts: HilOptions, run: Any, rig, gps_pty: PtyPair, work: Path, report:
 
 
 def _min_rate(cfg: dict) -> float:
-    from edge.config import config_from_mapping
+    from edge.service.config import config_from_mapping
 
     c = dict(cfg)
     c["sources"] = json.loads(json.dumps(cfg["sources"]))
@@ -699,7 +699,7 @@ def read_summaries(data_dir: Path) -> tuple[list[dict], list[str]]:
 
 def read_raw(data_dir: Path, n_channels: int) -> tuple[dict[int, np.ndarray], int, list[str], int]:
     """Samples in the daemon's raw MCAP files: counter -> counts row; NMEA lines; problems; duplicates."""
-    from edge import rawlog
+    from edge.formats import rawlog
 
     samples: dict[int, np.ndarray] = {}
     nmea = 0

@@ -1,7 +1,7 @@
 """Private network namespaces for python-can ``udp_multicast``, and vcan0 where SocketCAN exists.
 
 `NetNamespace` creates a namespace holding only ``lo``, with multicast enabled on
-that loopback and ``224.0.0.0/4`` routed to it (DESIGN.md: the only setup under
+that loopback and ``224.0.0.0/4`` routed to it (docs/hil.md: the only setup under
 which IPv4 multicast works in a bare namespace; IPv6 on lo delivers nothing). No
 real interface is ever touched, so no frame can leave the machine. Programs run in
 it with ``ip netns exec`` (`wrap`, `popen`); sockets of THIS process are created in

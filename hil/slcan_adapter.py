@@ -18,7 +18,7 @@ hex digits of ms when on), ``M``/``m`` acceptance (ignored), ``X``/``Q`` (auto
 poll / startup, accepted). Frames the host transmits (``t…``) are acknowledged
 (``z``/``Z``) and offered to the CAN side (`bus.recv`) unless listen-only.
 
-Transfer rate: python-can's slcan reads byte by byte (DESIGN.md: ~9,700 classic
+Transfer rate: python-can's slcan reads byte by byte (about 9,700 classic
 or ~2,000 FD frames/s flat out). Like a real adapter (its MCU FIFO plus the host
 kernel's USB/tty buffers), frames wait in a FIFO of `buffer_bytes` while the host
 is slow to read, so the CAN side (the emulated ADC) is never held up; a frame that

@@ -33,7 +33,7 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
-from edge.params import VehicleTrack
+from edge.core.params import VehicleTrack
 from sim.scenario import (BUILTIN_DIR, AcquisitionConfig, GpsConfig, RoughnessConfig, RouteConfig, RunInfo,
                           ScenarioError, SpeedConfig, _read_channels, _read_outages, _read_roughness, _read_table,
                           _read_vehicle_track, _as_mapping)
@@ -434,7 +434,7 @@ class DaySimulator:
 
 def _route_for(day: ServiceDay, plan: PassPlan):
     """The route on Earth along the direction of travel, and the chainage offset of the pass's start."""
-    from edge.route import Route
+    from edge.core.route import Route
     from sim.gps import build_route
 
     fwd = build_route(day.route, day.roughness.length_m + 20.0)

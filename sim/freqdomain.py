@@ -3,7 +3,7 @@
 A roughness profile delta(x) on a uniform grid is treated as one period of a periodic
 signal (it is tapered to zero at both ends and zero padded, so the wrap-around does
 not matter). At constant speed v its Fourier line at spatial frequency kappa becomes a
-time line at f = kappa v, and the acceleration line is H(2 pi f) times it (method.md
+time line at f = kappa v, and the acceleration line is H(2 pi f) times it (docs/derivation.md
 eq. 1 in amplitude form). The time signal is the inverse FFT: exact band-limited
 interpolation of the profile at the sample positions, and the exact steady-state
 response of the linear vehicle-track model, with no integration error. Used as the
@@ -20,9 +20,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from edge.bands import band_edges, exact_centres_cpm, iso3095_limit_db, nominal_wavelengths_m
-from edge.params import VehicleTrack
-from edge.receptance import transfer
+from edge.core.bands import band_edges, exact_centres_cpm, iso3095_limit_db, nominal_wavelengths_m
+from edge.core.params import VehicleTrack
+from edge.core.receptance import transfer
 
 
 @dataclass(frozen=True)

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from edge.route import WGS84_A_M, WGS84_F, Route, ecef_to_geodetic, geodetic_to_ecef
+from edge.core.route import WGS84_A_M, WGS84_F, Route, ecef_to_geodetic, geodetic_to_ecef
 from sim.scenario import GpsConfig, RouteConfig, ScenarioError
 
 KNOTS_PER_MPS = 3600.0 / 1852.0

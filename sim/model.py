@@ -1,6 +1,6 @@
 """The moving-element vehicle-track model and its time integration.
 
-Model (method.md section 8; Koh, Ong, Chua & Feng 2003). In the coordinate
+Model (docs/derivation.md; Carrigan, Fidler & Talbot 2019; Koh, Ong, Chua & Feng 2003). In the coordinate
 r = x - s(t) that moves with the wheel (v = ds/dt, alpha = dv/dt), the rail's
 vertical displacement y(r, t) (up positive) obeys
 
@@ -60,7 +60,7 @@ import scipy.linalg.lapack as lapack
 import scipy.signal as signal
 import scipy.sparse as sp
 
-from edge.params import ParameterError, VehicleTrack
+from edge.core.params import ParameterError, VehicleTrack
 
 _KL = 4
 _KU = 4

@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.interpolate import CubicSpline
 
-from edge import bands
+from edge.core import bands
 
 
 def _check_positive(name: str, value, allow_zero: bool = False) -> float:

@@ -45,7 +45,7 @@ import scipy.linalg.lapack as lapack
 import scipy.signal as signal
 import scipy.sparse as sp
 
-from edge.params import ParameterError, VehicleTrack
+from edge.core.params import ParameterError, VehicleTrack
 from sim.model import ModelOptions, _decimate, _decimation_filter, _hermite
 
 _KL = 4
@@ -494,7 +494,7 @@ def impulse_responses(params: VehicleTrack, wheel_positions_m: Sequence[float], 
     wrap-around is negligible. The convective (moving-load) terms are left out: at tram
     speeds they change the transfer by < 0.01 dB (docs/simulator.md section 7).
     """
-    from edge.receptance import coupled_transfer
+    from edge.core.receptance import coupled_transfer
 
     n = n_min
     while True:

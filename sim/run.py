@@ -28,9 +28,9 @@ from typing import Callable, Iterator
 
 import numpy as np
 
-from edge import rawlog
+from edge.formats import rawlog
 from sim.gps import GpsTrack, build_route, synthesize_gps
-from sim.scenario import Scenario, ScenarioError, roughness_spec  # noqa: F401 (roughness_spec: its old home)
+from sim.scenario import Scenario, ScenarioError, roughness_spec
 from sim.sensor import SensorModel
 
 MONOTONIC_BASE_S = 1000.0  # the simulated computer's CLOCK_MONOTONIC at t = 0 (an uptime)
@@ -225,7 +225,7 @@ class ScenarioRun:
 
         sim_cfg = self.scenario.simulation
         if sim_cfg.model == "fast" or (sim_cfg.model == "auto" and sim_cfg.contact == "linear"):
-            from sim.route_model import simulate_fast as simulate  # noqa: F811 (docs/simulator.md section 7)
+            from sim.route_model import simulate_fast as simulate
         fs = self.true_rate_hz
         per = max(1, int(round(chunk_s * fs)))
         warm = int(round(warmup_s * fs))

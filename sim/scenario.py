@@ -27,7 +27,7 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
-from edge.params import ParameterError, VehicleTrack
+from edge.core.params import ParameterError, VehicleTrack
 
 BUILTIN_DIR = Path(__file__).with_name("scenarios")
 DEFAULT_SCENARIO = "paper"

@@ -20,7 +20,7 @@ import numpy as np
 
 from drivers.nmea import NmeaDecoder
 from drivers.types import SampleBlock
-from edge.route import Route, ecef_to_geodetic, geodetic_to_ecef
+from edge.core.route import Route, ecef_to_geodetic, geodetic_to_ecef
 from sim.freqdomain import constant_speed_record, random_profile
 from sim.gps import synthesize_gps
 from sim.scenario import GpsConfig

@@ -17,7 +17,7 @@ from tests.conftest import require_module
 
 require_module("duckdb")
 
-from edge.aggregate import (RMS_SQL, SECTION_SQL, AggregateConfig, AggregateError,  # noqa: E402
+from edge.depot.aggregate import (RMS_SQL, SECTION_SQL, AggregateConfig, AggregateError,  # noqa: E402
                             aggregate_files, import_duckdb, read_aggregate, write_jsonl)
 
 DOCS = Path(__file__).resolve().parent.parent / "docs"

@@ -26,10 +26,10 @@ from tests.conftest import require_module
 require_module("duckdb")
 require_module("matplotlib")
 
-from edge.aggregate import AggregateConfig, aggregate_files, read_aggregate  # noqa: E402
-from edge.derivation import DerivationConfig  # noqa: E402
-from edge.pipeline import ChannelMeta, Pipeline, PipelineConfig, PipelineMeta  # noqa: E402
-from edge.plots import compare_records_with_truth, plot_compare, plot_spectrum, plot_track  # noqa: E402
+from edge.depot.aggregate import AggregateConfig, aggregate_files, read_aggregate  # noqa: E402
+from edge.core.derivation import DerivationConfig  # noqa: E402
+from edge.core.pipeline import ChannelMeta, Pipeline, PipelineConfig, PipelineMeta  # noqa: E402
+from edge.depot.plots import compare_records_with_truth, plot_compare, plot_spectrum, plot_track  # noqa: E402
 from sim.run import write_truth_csv  # noqa: E402
 from tests.across_days import (GROUND_DROP_DB, GROUND_FROM_M, GROUND_TO_M, SAMPLE_RATE_HZ,  # noqa: E402
                                build_route, make_pass, rail_profiles)
@@ -217,7 +217,7 @@ def test_plots_from_the_runs(days, tmp_path):
 
 def test_replay_with_a_route_then_aggregate_and_plot_from_the_command_line(tmp_path):
     """The files way: raw MCAP -> roughlog replay --route -> roughlog aggregate -> roughlog plot."""
-    from edge.rawlog import ChannelInfo, RawWriter, RunMetadata
+    from edge.formats.rawlog import ChannelInfo, RawWriter, RunMetadata
     from tests.across_days import SCALE_MPS2_PER_COUNT
 
     route = build_route()
@@ -262,7 +262,7 @@ def test_replay_with_a_route_then_aggregate_and_plot_from_the_command_line(tmp_p
 
 
 def test_section_centres_are_on_the_route(days):
-    from edge.route import Route
+    from edge.core.route import Route
 
     route = Route.from_file(days["route_file"])
     for recs in days["records"].values():

@@ -13,7 +13,7 @@ from tests.conftest import require_module
 
 require_module("matplotlib")
 
-from edge.plots import PlotError, plot_compare, plot_spectrum, plot_track, select_section_records  # noqa: E402
+from edge.depot.plots import PlotError, plot_compare, plot_spectrum, plot_track, select_section_records  # noqa: E402
 
 BANDS = [1.0, 0.8, 0.63, 0.5, 0.4, 0.315, 0.25]
 LIMIT = [None, None, None, None, 17.1, 15.0, 13.0]

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from scipy.integrate import quad
 
-from edge.route import (WGS84_A_M, WGS84_F, ChainageTracker, Route, RouteError,
+from edge.core.route import (WGS84_A_M, WGS84_F, ChainageTracker, Route, RouteError,
                         ecef_to_geodetic, geodetic_to_ecef)
 
 E2 = WGS84_F * (2 - WGS84_F)
@@ -248,7 +248,7 @@ def test_tracker_continuity_on_a_route_that_passes_close_to_itself():
 
 
 def test_route_chainage_callable_gives_nan_off_the_route():
-    from edge.route import RouteChainage
+    from edge.core.route import RouteChainage
 
     route = Route.from_points([52.0, 52.01], [0.0, 0.0], off_route_m=20)
     fn = RouteChainage(route)

@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from edge.derivation import DerivationConfig
-from edge.route_sections import RouteSectionDeriver
+from edge.core.derivation import DerivationConfig
+from edge.core.route_sections import RouteSectionDeriver
 from sim.freqdomain import constant_speed_record, random_profile
 
 FS_HZ = 2500.0
@@ -145,7 +145,7 @@ def test_pipeline_with_a_route_discards_off_route_segments_as_off_route():
     """Real timeline + RouteChainage + pipeline: fixes 60 m off the line for 40 m of track."""
     import dataclasses
 
-    from edge.pipeline import Pipeline, PipelineMeta
+    from edge.core.pipeline import Pipeline, PipelineMeta
     from tests.across_days import SAMPLE_RATE_HZ, build_route, make_pass, rail_profiles
 
     route = build_route()

@@ -1,10 +1,10 @@
-"""EN 15610 third-octave bands and the ISO 3095 limit against closed forms (method.md sections 6, 7)."""
+"""EN 15610 third-octave bands and the ISO 3095 limit against closed forms (docs/derivation.md; Carrigan, Fidler & Talbot 2019)."""
 
 import numpy as np
 import pytest
 from scipy import signal
 
-from edge.bands import (band_edges, band_mean_squares, exact_centres_cpm, iso3095_limit_db, level_db,
+from edge.core.bands import (band_edges, band_mean_squares, exact_centres_cpm, iso3095_limit_db, level_db,
                         nominal_wavelengths_m)
 
 PAPER_LIST = [1, 0.8, 0.63, 0.5, 0.4, 0.315, 0.25, 0.2, 0.16, 0.125, 0.1, 0.08, 0.063, 0.05, 0.04,

@@ -17,8 +17,8 @@ from edge.depot.calibration import (CalibrationError, FitConfig, calibrate_recor
                                     observations_from_records, p2_frequency_hz, recompensation_ratio,
                                     stretch_record)
 from edge.depot.compare import truth_levels_db
-from edge.derivation import DerivationConfig, derive_sections
-from edge.params import VehicleTrack
+from edge.core.derivation import DerivationConfig, derive_sections
+from edge.core.params import VehicleTrack
 from sim.freqdomain import constant_speed_record, random_profile
 
 FS_HZ = 4000.0
@@ -150,7 +150,7 @@ def test_recompensation_equals_deriving_with_the_other_track():
     assert n >= 1
     # and eq. 2 against its definition at one line
     ratio = recompensation_ratio([10.0], [11.0], VehicleTrack(), b)
-    from edge.receptance import transfer_magnitude_sq as h2
+    from edge.core.receptance import transfer_magnitude_sq as h2
     assert ratio[0] == pytest.approx(h2(110.0, b) / h2(110.0, VehicleTrack()), rel=1e-12)
 
 
@@ -190,7 +190,7 @@ def test_calibrate_and_aggregate_commands(tmp_path, capsys):
     """roughlog calibrate on passes over slab track derived with Table 2, then roughlog
     aggregate --calibration: the daily levels are the calibrated ones, each record names
     its track; without --calibration they are today's (wrong) ones."""
-    from edge.aggregate import read_aggregate
+    from edge.depot.aggregate import read_aggregate
     from edge.cli import main
 
     recs = []
@@ -272,7 +272,7 @@ def test_wheel_separated_and_removed(wheel_level):
     assert len(stretch) == 1 and len(wheel) == 1
     assert stretch[0]["track"]["foundation_stiffness_n_per_m2"] == pytest.approx(300e6, rel=0.1)
     bands = np.array(wheel[0]["bands_m"])
-    from edge.bands import band_edges, level_db
+    from edge.core.bands import band_edges, level_db
     lo, hi = band_edges(exact_centres(bands))
     kh = n / WHEEL_C_M
     wheel_true = level_db(np.array([np.sum(amp[(kh >= a) & (kh < b)] ** 2 / 2) for a, b in zip(lo, hi)]))
@@ -309,5 +309,5 @@ def test_wheel_separated_and_removed(wheel_level):
 
 
 def exact_centres(bands):
-    from edge.bands import exact_centres_cpm
+    from edge.core.bands import exact_centres_cpm
     return exact_centres_cpm(bands)

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from edge.config import ConfigError, config_from_mapping, load_config, min_sample_rate_hz
+from edge.service.config import ConfigError, config_from_mapping, load_config, min_sample_rate_hz
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -24,7 +24,7 @@ def test_defaults_are_a_valid_configuration():
 
 def test_minimum_rate_is_the_methods_sampling_rule():
     cfg = config_from_mapping({})
-    # method.md §3: 2 * 20 m/s / 0.03 m = 1333 Hz for the tram's defaults
+    # docs/derivation.md; Carrigan, Fidler & Talbot 2019: 2 * 20 m/s / 0.03 m = 1333 Hz for the tram's defaults
     assert min_sample_rate_hz(cfg.derivation) == pytest.approx(2 * cfg.derivation.v_max_mps / cfg.derivation.lambda_min_m)
     assert cfg.min_sample_rate_hz == pytest.approx(1333.33, abs=0.01)
 
@@ -117,7 +117,7 @@ def test_bad_configuration_stops_the_daemon_before_it_starts(tmp_path):
 
 
 def test_route_file_gives_the_pipeline_route_chainage(tmp_path):
-    from edge.pipeline import Pipeline, PipelineMeta
+    from edge.core.pipeline import Pipeline, PipelineMeta
 
     route_csv = tmp_path / "line.csv"
     route_csv.write_text("latitude,longitude\n52.2000,0.1200\n52.2000,0.1300\n52.2050,0.1400\n")

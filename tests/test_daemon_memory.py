@@ -24,15 +24,15 @@ import numpy as np
 import pytest
 
 from daemon_helpers import ROOT, SHORT_SCENARIO
-from edge import memory
-from edge.pipeline import FixedRing
+from edge.service import memory
+from edge.core.pipeline import FixedRing
 
 GLIBC = memory.mallinfo() is not None
 
 _PROBE = r"""
 import json, sys
 import numpy as np
-from edge import memory
+from edge.service import memory
 tuned = memory.tune_malloc() if sys.argv[1] == "tuned" else None
 big = np.ones(8 << 20, dtype=np.uint8)   # mmapped (default threshold 128 KiB) ...
 del big                                  # ... and its free raises glibc's dynamic threshold to 8 MiB
@@ -87,7 +87,7 @@ def test_fixed_ring_keeps_the_newest_rows_oldest_first():
 
 
 def test_histories_and_dedup_keys_take_no_memory_while_they_fill(tmp_path):
-    from edge.storage import DEDUP_WINDOW, SummaryStore
+    from edge.service.storage import DEDUP_WINDOW, SummaryStore
 
     ring = FixedRing(6000, 3)
     store = SummaryStore(tmp_path, "run-a")
@@ -97,13 +97,13 @@ def test_histories_and_dedup_keys_take_no_memory_while_they_fill(tmp_path):
         for i in range(12000):
             ring.append(float(i), 1.0, 2.0)
         for i in range(DEDUP_WINDOW + 100):
-            store._remember(i * 7919)  # noqa: SLF001 - the window's memory is what is tested
+            store._remember(i * 7919)
         grown, _ = tracemalloc.get_traced_memory()
     finally:
         tracemalloc.stop()
     # a deque of 6000 3-float tuples is ~0.8 MB, a set + deque of 4096 keys ~0.3 MB
     assert grown - base < 20_000, grown - base
-    assert store._known(7919 * (DEDUP_WINDOW + 99)) and not store._known(0)  # noqa: SLF001 - oldest forgotten
+    assert store._known(7919 * (DEDUP_WINDOW + 99)) and not store._known(0)
 
 
 # the short scenario (300 m at 15 m/s) with the reference load's 4 channels
@@ -125,7 +125,7 @@ def run_and_sample_rss(tmp_path, wall_s: float = 42.0, speedup: float = 10.0):
     exit code on SIGTERM."""
     import tomllib
 
-    from edge.commands.run import load_simulated_run
+    from hil.tram import load_simulated_run
     from hil.looped import LoopedDaemon, rss_and_cpu
     from sim.scenario import Scenario
 

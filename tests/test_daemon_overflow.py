@@ -10,16 +10,15 @@ import threading
 import time
 import tomllib
 
-import pytest
 
 from tests.daemon_helpers import SHORT_SCENARIO
 
 
 def test_stalled_pipeline_overflows_the_queue_flags_sections_and_stops_the_watchdog(tmp_path,
                                                                                      tmp_path_factory):
-    from edge.commands.run import SimulatedTram, load_simulated_run, simulated_config
-    from edge.daemon import Daemon
-    from edge.sdnotify import Notifier
+    from hil.tram import SimulatedTram, load_simulated_run, simulated_config
+    from edge.service.daemon import Daemon
+    from edge.service.sdnotify import Notifier
     from sim.scenario import Scenario
 
     scenario = Scenario.from_mapping(tomllib.loads(SHORT_SCENARIO))

@@ -27,7 +27,7 @@ def _utc(text: str) -> float:
 
 
 def powercut_run(tmp_path: Path, scenario_text: str | None, n_kills: int, seed: int, cache: Path) -> None:
-    from edge.commands.run import load_simulated_run
+    from hil.tram import load_simulated_run
     from hil.emulators import EmulatedAdc, EmulatedGps
     from hil.ptypair import PtyPair
     from hil.rigs import DaemonProcess, NotifyListener, SlcanRig

@@ -5,7 +5,7 @@ from __future__ import annotations
 import os
 import socket
 
-from edge.sdnotify import Notifier
+from edge.service.sdnotify import Notifier
 
 
 def _listen(path):

@@ -9,14 +9,14 @@ import tomllib
 
 import numpy as np
 
-from edge import rawlog
+from edge.formats import rawlog
 from tests.daemon_helpers import SHORT_SCENARIO
 
 
 def test_serial_adc_on_a_pty(tmp_path, tmp_path_factory):
-    from edge.commands.run import load_simulated_run
-    from edge.config import config_from_mapping
-    from edge.daemon import Daemon
+    from hil.tram import load_simulated_run
+    from edge.service.config import config_from_mapping
+    from edge.service.daemon import Daemon
     from hil.emulators import EmulatedGps, EmulatedSerialAdc
     from hil.ptypair import PtyPair
     from sim.scenario import Scenario

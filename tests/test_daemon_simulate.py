@@ -13,8 +13,8 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
-from edge import rawlog
-from edge.commands.compare import compare_records
+from edge.formats import rawlog
+from edge.depot.compare import compare_records
 from sim.run import read_truth_csv
 from sim.scenario import load_scenario
 

@@ -8,7 +8,7 @@ import stat
 
 import pytest
 
-from edge.status import StatusServer, format_status, query_status
+from edge.service.status import StatusServer, format_status, query_status
 
 
 def test_serves_json_with_owner_group_mode(tmp_path):
@@ -66,7 +66,7 @@ def test_status_with_unknown_values_is_still_valid_json(tmp_path):
     import json
     import numpy as np
 
-    from edge.status import StatusServer, query_status
+    from edge.service.status import StatusServer, query_status
 
     snap = {"rate_hz": float("nan"), "ppm": np.float64("inf"), "lost": np.int64(3), "arr": np.array([1.0, np.nan]),
             "path": tmp_path}

@@ -54,7 +54,7 @@ def test_unit_has_what_the_daemon_relies_on():
                  "TimeoutStopSec=", "ProtectSystem=strict"):
         assert line in text, line
     # the daemon's defaults are where the unit gives it access
-    from edge.config import DEFAULT_DATA_DIR, DEFAULT_SOCKET_PATH
+    from edge.service.config import DEFAULT_DATA_DIR, DEFAULT_SOCKET_PATH
 
     assert str(DEFAULT_DATA_DIR) == "/var/lib/roughlog" and str(DEFAULT_SOCKET_PATH).startswith("/run/roughlog/")
     assert (ROOT / "systemd" / "install.sh").stat().st_mode & 0o111

@@ -9,9 +9,9 @@ reused) is checked against the same derivation one segment at a time, each resam
 import numpy as np
 import pytest
 
-import edge.derivation as derivation
-from edge.derivation import DerivationConfig, SectionDeriver
-from edge.inverse import cell_means
+import edge.core.derivation as derivation
+from edge.core.derivation import DerivationConfig, SectionDeriver
+from edge.core.inverse import cell_means
 
 
 def reference_cells(x, y, x0, dx, n_cells):

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from scipy import signal
 
-from edge.bands import band_mean_squares, exact_centres_cpm, level_db, nominal_wavelengths_m
-from edge.derivation import DerivationConfig, derive_sections
+from edge.core.bands import band_mean_squares, exact_centres_cpm, level_db, nominal_wavelengths_m
+from edge.core.derivation import DerivationConfig, derive_sections
 from sim import model, roughness, scenario, sensor, speed
 from sim.freqdomain import profile_record
 

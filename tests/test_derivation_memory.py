@@ -11,7 +11,7 @@ import tracemalloc
 
 import numpy as np
 
-from edge.derivation import DerivationConfig, SectionDeriver
+from edge.core.derivation import DerivationConfig, SectionDeriver
 
 FS = 10000.0
 BLOCK = 1000  # 100 ms

@@ -9,10 +9,10 @@ import jsonschema
 import numpy as np
 import pytest
 
-from edge.derivation import (DerivationConfig, SampleRateError, SectionDeriver, check_sample_rate,
+from edge.core.derivation import (DerivationConfig, SampleRateError, SectionDeriver, check_sample_rate,
                              derive_sections)
-from edge.params import ParameterError, VehicleTrack
-from edge.segmenter import exit_speed_mps, segment_kinematics, smearing_pct
+from edge.core.params import ParameterError, VehicleTrack
+from edge.core.segmenter import exit_speed_mps, segment_kinematics, smearing_pct
 
 FS = 2000.0
 SCHEMA = json.loads((Path(__file__).resolve().parents[1] / "docs" / "summary.schema.json").read_text())
@@ -338,7 +338,7 @@ def test_antialias_cutoff_limits_bands(mode):
                            DerivationConfig(mode=mode, max_frequency_hz=300.0))
     full = [s for s in secs if s.segments_used == 10]
     assert full
-    from edge.bands import exact_centres_cpm
+    from edge.core.bands import exact_centres_cpm
     hi = exact_centres_cpm(full[0].bands_m) * 10 ** 0.05
     for s in full:
         assert np.all(np.isnan(s.levels_db[hi > 30.0]))

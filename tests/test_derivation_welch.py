@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 from scipy import signal
 
-from edge.derivation import DerivationConfig, SectionDeriver
-from edge.inverse import StreamingPrewhitener, design_prewhitening, prewhiten
-from edge.receptance import transfer
+from edge.core.derivation import DerivationConfig, SectionDeriver
+from edge.core.inverse import StreamingPrewhitener, design_prewhitening, prewhiten
+from edge.core.receptance import transfer
 
 FS = 10000.0
 V = 10.0  # 4 m = 4000 samples exactly

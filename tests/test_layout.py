@@ -49,8 +49,8 @@ def test_old_names_in_a_fresh_interpreter():
 
 def test_documented_user_names():
     from drivers.can_adc import AdcDecoder
-    from edge.derivation import DerivationConfig, SectionDeriver, derive_sections
-    from edge import rawlog
+    from edge.core.derivation import DerivationConfig, SectionDeriver, derive_sections
+    from edge.formats import rawlog
     import edge.core.derivation as core
 
     assert derive_sections is core.derive_sections
@@ -100,3 +100,98 @@ def test_one_exception_root_and_no_problems_attached_at_run_time():
     else:
         raise AssertionError("an unknown key was accepted")
     assert ParameterError("one").problems == ["one"]
+
+
+# -- the import rules of docs/architecture.md, read from the source (ast), not by importing
+
+PACKAGES = ("edge", "drivers", "sim", "hil")
+
+
+def _module_files() -> dict[str, Path]:
+    out = {}
+    for pkg in PACKAGES:
+        for p in (ROOT / pkg).rglob("*.py"):
+            parts = p.relative_to(ROOT).with_suffix("").parts
+            out[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = p
+    return out
+
+
+def _import_graph() -> dict[str, set[str]]:
+    """module -> the project's modules it imports (anywhere in it, lazy imports too)."""
+    import ast
+
+    mods = _module_files()
+
+    def resolve(name: str) -> str | None:
+        name = edge.MOVED_MODULES.get(name, name)
+        while name and name not in mods:
+            name = name.rpartition(".")[0]
+        return name or None
+
+    graph: dict[str, set[str]] = {}
+    for name, path in mods.items():
+        deps: set[str] = set()
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.Import):
+                targets = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                base = node.module or ""
+                if node.level:
+                    pkg = name if path.name == "__init__.py" else name.rpartition(".")[0]
+                    for _ in range(node.level - 1):
+                        pkg = pkg.rpartition(".")[0]
+                    base = f"{pkg}.{base}" if base else pkg
+                # `from pkg import module` imports the module, `from module import name` the module
+                targets = [f"{base}.{a.name}" if (f"{base}.{a.name}" in mods or f"{base}.{a.name}" in edge.MOVED_MODULES)
+                           else base for a in node.names]
+            else:
+                continue
+            deps.update(r for r in map(resolve, targets) if r is not None)
+        deps.discard(name)
+        graph[name] = deps
+    return graph
+
+
+def test_only_the_cli_imports_edge_commands_and_drivers_import_nothing_above():
+    graph = _import_graph()
+    assert "edge.commands.run" in graph and "drivers.adc_source" in graph
+    bad = sorted((m, d) for m, deps in graph.items() for d in deps
+                 if d.startswith("edge.commands") and not (m.startswith("edge.commands") or m == "edge.cli"))
+    assert not bad, f"library modules importing the CLI: {bad}"
+    bad = sorted((m, d) for m, deps in graph.items() if m.startswith("drivers") for d in deps
+                 if not d.startswith("drivers"))
+    assert not bad, f"drivers importing edge/sim/hil: {bad}"
+
+
+def test_no_import_cycle_among_the_projects_modules():
+    graph = _import_graph()
+    # Tarjan's strongly connected components; any with more than one module is a cycle
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    cycles: list[list[str]] = []
+    sys.setrecursionlimit(max(sys.getrecursionlimit(), 10 * len(graph)))
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        for w in graph[v]:
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                cycles.append(sorted(comp))
+
+    for v in graph:
+        if v not in index:
+            visit(v)
+    assert not cycles, f"import cycles: {cycles}"

@@ -1,10 +1,10 @@
-"""Receptances against closed forms and limit cases (method.md section 1)."""
+"""Receptances against closed forms and limit cases (docs/derivation.md; Carrigan, Fidler & Talbot 2019)."""
 
 import numpy as np
 import pytest
 
-from edge.params import ParameterError, VehicleTrack
-from edge.receptance import rail_receptance, transfer, transfer_magnitude_sq, wheel_receptance
+from edge.core.params import ParameterError, VehicleTrack
+from edge.core.receptance import rail_receptance, transfer, transfer_magnitude_sq, wheel_receptance
 
 
 def test_static_rail_receptance_closed_form():
@@ -78,7 +78,7 @@ def test_unknown_key_named():
 
 # --- cross-receptance at a distance and several wheels on one rail (docs/simulator.md section 6)
 
-from edge.receptance import _beam_wavenumber, coupled_transfer, rail_cross_receptance  # noqa: E402
+from edge.core.receptance import _beam_wavenumber, coupled_transfer, rail_cross_receptance  # noqa: E402
 
 _TRACKS = {
     "ballast": VehicleTrack(),

@@ -1,4 +1,4 @@
-"""The paper's results (method.md section 9), from the simulator through the recording and the derivation.
+"""The paper's results (docs/derivation.md; Carrigan, Fidler & Talbot 2019), from the simulator through the recording and the derivation.
 
 Constant speed 5, 10, 20 m/s: the derived bands within +-1 dB of the actual ones in the
 22 m section from 5 m. Accelerating at 1.6 m/s^2 from standstill: in the sections where
@@ -15,10 +15,10 @@ import dataclasses
 import numpy as np
 import pytest
 
-from edge.commands.compare import compare_records
+from edge.depot.compare import compare_records
 from edge.commands.replay import replay_files
-from edge.derivation import DerivationConfig
-from edge.pipeline import PipelineConfig
+from edge.core.derivation import DerivationConfig
+from edge.core.pipeline import PipelineConfig
 from sim.run import read_truth_csv, write_scenario
 from sim.scenario import load_scenario
 

@@ -15,8 +15,8 @@ from mcap.exceptions import McapError
 from mcap.reader import make_reader
 
 from drivers.types import SampleBlock
-from edge import rawlog
-from edge.rawlog import AccelBlock, FixMessage, JsonMessage, NmeaMessage, RawFormatError, RawReader, RawWriter, RunMetadata
+from edge.formats import rawlog
+from edge.formats.rawlog import AccelBlock, FixMessage, JsonMessage, NmeaMessage, RawFormatError, RawReader, RawWriter, RunMetadata
 
 T0_NS = 1_767_225_600_000_000_000  # 2026-01-01T00:00:00Z
 
@@ -130,7 +130,7 @@ def test_truncated_file_reads_up_to_the_torn_end(tmp_path):
 
 WRITER_SCRIPT = r"""
 import sys, time, numpy as np
-from edge.rawlog import RawWriter, RunMetadata
+from edge.formats.rawlog import RawWriter, RunMetadata
 meta = RunMetadata(sample_rate_hz=10000.0, scale_mps2_per_count=(0.01,))
 w = RawWriter(sys.argv[1], meta, flush_interval_s=0.05, fsync_interval_s=0.1)
 i = 0

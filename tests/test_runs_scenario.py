@@ -43,7 +43,7 @@ def test_every_key_is_documented():
         for f in dataclasses.fields(cls):
             if f.init:
                 assert f"`{f.name}`" in text, f"{cls.__name__}.{f.name} is not documented in docs/scenario.md"
-    from edge.params import VehicleTrack
+    from edge.core.params import VehicleTrack
 
     for f in dataclasses.fields(VehicleTrack):
         assert f"`{f.name}`" in text

@@ -10,7 +10,7 @@ import pytest
 from scipy import signal
 
 from drivers.nmea import NmeaParser
-from edge.timeline import haversine_m
+from edge.core.timeline import haversine_m
 from sim.gps import build_route, format_lat, format_lon, nmea_checksum, synthesize_gps
 from sim.scenario import AcquisitionConfig, ChannelConfig, GpsConfig, RouteConfig
 from sim.sensor import SensorModel, adc_lsb_mps2, white_noise_sigma

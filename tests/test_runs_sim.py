@@ -9,10 +9,10 @@ import sys
 import numpy as np
 import pytest
 
-from edge import rawlog
-from edge.commands.compare import truth_levels_db
+from edge.formats import rawlog
+from edge.depot.compare import truth_levels_db
 from edge.commands.replay import replay_files
-from edge.pipeline import PipelineConfig
+from edge.core.pipeline import PipelineConfig
 from sim.run import read_truth_csv, simulate_scenario, write_scenario
 from sim.scenario import Scenario, load_scenario
 

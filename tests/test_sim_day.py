@@ -11,8 +11,8 @@ import pytest
 import scipy.signal as sg
 from mcap.reader import make_reader
 
-from edge import rawlog
-from edge.params import VehicleTrack
+from edge.formats import rawlog
+from edge.core.params import VehicleTrack
 from sim import route_model as rm
 from sim.day import ServiceDay, load_day, plan_passes
 from sim.roughness import RoughnessSpec, WheelRoughnessSpec, generate_profile

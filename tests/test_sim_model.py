@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 import scipy.signal as sg
 
-from edge import bands
-from edge.params import ParameterError, VehicleTrack
-from edge.receptance import transfer, transfer_magnitude_sq
+from edge.core import bands
+from edge.core.params import ParameterError, VehicleTrack
+from edge.core.receptance import transfer, transfer_magnitude_sq
 from sim.model import ModelOptions, simulate
 from sim.roughness import RoughnessSpec, generate_profile
 from sim.speed import ConstantAcceleration, ConstantSpeed

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import scipy.signal as sg
 
-from edge import bands
+from edge.core import bands
 from sim.roughness import RoughnessSpec, WheelRoughnessSpec, envelope_levels_db, generate_profile
 
 

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 import scipy.signal as sg
 
-from edge import bands
-from edge.params import ParameterError, VehicleTrack
-from edge.receptance import coupled_transfer, transfer_magnitude_sq
+from edge.core import bands
+from edge.core.params import ParameterError, VehicleTrack
+from edge.core.receptance import coupled_transfer, transfer_magnitude_sq
 from sim import route_model as rm
 from sim.model import ModelOptions
 from sim.roughness import RoughnessSpec, generate_profile

@@ -16,7 +16,7 @@ def test_constant_speed_state_and_inverse():
 
 
 def test_paper_acceleration_from_standstill_table1():
-    # method.md Table 1: a 4 m segment entered at v1 under 1.6 m/s^2 is left at sqrt(v1^2 + 2 a l).
+    # Carrigan, Fidler & Talbot 2019, Table 1: a 4 m segment entered at v1 under 1.6 m/s^2 is left at sqrt(v1^2 + 2 a l).
     p = ConstantAcceleration(0.0, 1.6)
     for v1, v2 in ((1.0, 3.71), (3.8, 5.22), (5.5, 6.56)):
         s1 = v1 * v1 / (2 * 1.6)

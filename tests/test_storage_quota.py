@@ -6,8 +6,8 @@ import os
 import time
 from pathlib import Path
 
-from edge.config import MiB, StorageConfig
-from edge.storage import Quota
+from edge.service.config import MiB, StorageConfig
+from edge.service.storage import Quota
 
 
 def _file(path: Path, size: int, mtime: float) -> Path:

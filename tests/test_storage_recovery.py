@@ -12,19 +12,20 @@ import time
 from pathlib import Path
 
 import numpy as np
+from mcap.exceptions import McapError
 from mcap.reader import make_reader
 
-from edge import rawlog
-from edge.config import StorageConfig
-from edge.storage import (RawStore, SummaryStore, recover_data_dir, recover_summaries_file)
+from edge.formats import rawlog
+from edge.service.config import StorageConfig
+from edge.service.storage import (RawStore, SummaryStore, recover_data_dir, recover_summaries_file)
 
 WRITER = textwrap.dedent("""
     import sys, time
     import numpy as np
     from pathlib import Path
-    from edge import rawlog
-    from edge.config import StorageConfig
-    from edge.storage import RawStore
+    from edge.formats import rawlog
+    from edge.service.config import StorageConfig
+    from edge.service.storage import RawStore
     cfg = StorageConfig(data_dir=Path(sys.argv[1]), chunk_size_bytes=16384, fsync_interval_s=0.05)
     meta = rawlog.RunMetadata(sample_rate_hz=10000.0, scale_mps2_per_count=(0.01,) * 4, run_id="cut")
     store = RawStore(cfg, "cut", meta)
@@ -69,7 +70,7 @@ def test_raw_file_cut_by_sigkill_is_recovered_into_valid_mcap(tmp_path):
         try:
             list(make_reader(f).iter_messages())
             refused = False
-        except Exception:
+        except McapError:
             refused = True
     assert refused
 

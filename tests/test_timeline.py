@@ -10,7 +10,7 @@ import pytest
 
 from drivers.nmea import Fix
 from drivers.types import SampleBlock
-from edge.timeline import (ClockFit, SampleRateError, Timeline, TimelineConfig, check_sample_rate,
+from edge.core.timeline import (ClockFit, SampleRateError, Timeline, TimelineConfig, check_sample_rate,
                            haversine_m, min_sample_rate_hz)
 
 R_M = 6371008.8
@@ -45,7 +45,8 @@ def _run(*, fs_true=10000 * (1 + 200e-6), duration_s=40.0, v0=4.0, acc=0.15, gps
     rng = np.random.default_rng(seed)
     t_mono0 = 5000.0
     utc0 = 1.8e9
-    s_true = lambda t: v0 * t + 0.5 * acc * t * t
+    def s_true(t):
+        return v0 * t + 0.5 * acc * t * t
     fixes = []
     for k in range(int(duration_s * gps_hz) + 1):
         tf = k / gps_hz
@@ -164,13 +165,15 @@ def test_speed_that_disagrees_with_the_distance_is_counted():
 
 def test_chainage_from_a_route_function():
     # a route running south: chainage 1000 m at the start, decreasing northwards
-    fn = lambda lat, lon: 1000.0 - math.radians(lat - LAT0) * R_M
+    def fn(lat, lon):
+        return 1000.0 - math.radians(lat - LAT0) * R_M
     r = _run(chainage_fn=fn, duration_s=15.0)
     pos = np.concatenate([o.position_m for o in r["out"]])
     tau = r["tau"]
     ok = np.isfinite(pos) & (tau > 3)
     assert np.max(np.abs(pos[ok] - (1000.0 - r["s_true"](tau[ok])))) < 0.05
-    off = lambda lat, lon: math.nan     # off route everywhere
+    def off(lat, lon):  # off route everywhere
+        return math.nan
     r = _run(chainage_fn=off, duration_s=5.0)
     assert all(np.isnan(o.position_m).all() for o in r["out"])
 

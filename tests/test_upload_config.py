@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from edge.params import ParameterError
+from edge.core.params import ParameterError
 from edge.upload import (CredentialError, Entry, Outbox, OutboxLocked, UploadConfig, Uploader, atomic_write_json,
                          backoff_delay_s, date_for, file_kind, order_pending, read_token, redact_url)
 

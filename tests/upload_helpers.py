@@ -298,7 +298,7 @@ class HashCorruptingFakeServer:
                 flipped[len(flipped) // 2] ^= 0x01
                 return bytes(flipped)
 
-            def do_HEAD(self) -> None:  # noqa: N802
+            def do_HEAD(self) -> None:
                 p = self._file()
                 if p.is_file():
                     self.send_response(200)
@@ -316,7 +316,7 @@ class HashCorruptingFakeServer:
                     self.send_header("Content-Length", "0")
                 self.end_headers()
 
-            def do_GET(self) -> None:  # noqa: N802
+            def do_GET(self) -> None:
                 p = self._file()
                 if not p.is_file():
                     self.send_response(404)
@@ -331,7 +331,7 @@ class HashCorruptingFakeServer:
                 self.end_headers()
                 self.wfile.write(data)
 
-            def do_PUT(self) -> None:  # noqa: N802
+            def do_PUT(self) -> None:
                 n = int(self.headers["Content-Length"])
                 p = self._file()
                 p.parent.mkdir(parents=True, exist_ok=True)

@@ -22,7 +22,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from edge.aggregate import AggregateError, read_summaries, write_jsonl
+    from edge.depot.aggregate import AggregateError, read_summaries, write_jsonl
     from edge.depot.calibration import CalibrationError, FitConfig, calibrate
 
     try:

@@ -66,7 +66,8 @@ def run(args: argparse.Namespace) -> int:
     from hil.harness import (HilOptions, format_matrix, load_run_scenario, run_hil, run_matrix)
     from hil.rigs import best_bus
 
-    log = (lambda s: print(s, file=sys.stderr, flush=True))
+    def log(s: str) -> None:
+        print(s, file=sys.stderr, flush=True)
     matrix = args.faults in ("matrix", "matrix-short")
     loaded = None
     try:

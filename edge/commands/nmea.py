@@ -19,7 +19,6 @@ import stat
 import sys
 import time
 from collections.abc import Iterator
-from datetime import datetime, timezone
 
 
 def configure(parser: argparse.ArgumentParser) -> None:

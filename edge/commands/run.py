@@ -145,7 +145,7 @@ def run_simulated(scenario_name: str, data_dir: Path, speedup: float = DEFAULT_S
                     metadata_extra={"scenario": scenario.to_mapping()}, stop_when=played_out)
     stop_requested = threading.Event()
 
-    def on_signal(signum, frame):  # noqa: ARG001
+    def on_signal(signum, frame):
         stop_requested.set()
         daemon.request_stop()
 

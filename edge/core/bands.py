@@ -1,6 +1,6 @@
 """EN 15610 one-third-octave bands of wavelength, band levels and the ISO 3095 limit.
 
-Base-10 bands (method.md section 6): band k is centred on the spatial frequency
+Base-10 bands (docs/derivation.md; Carrigan, Fidler & Talbot 2019): band k is centred on the spatial frequency
 kappa_k = 10^(k/10) cycles/m exactly, with edges 10^(+-1/20) kappa_k; its nominal
 wavelength is the R10 rounding of 1/kappa_k (1 m, 0.8, 0.63, 0.5, 0.4, 0.315, ...).
 Band mean squares are sums of PSD x line width over the lines inside a band, the
@@ -18,7 +18,7 @@ import numpy as np
 _R10 = (1.0, 1.25, 1.6, 2.0, 2.5, 3.15, 4.0, 5.0, 6.3, 8.0)
 
 # ISO 3095:2013 rail roughness limit, dB re 1 um, by band index k (lambda = 10^(-k/10) m):
-# k = 4 is 40 cm ... k = 25 is 3.15 mm (method.md section 7).
+# k = 4 is 40 cm ... k = 25 is 3.15 mm (docs/derivation.md; Carrigan, Fidler & Talbot 2019).
 _ISO3095_DB = (17.1, 15.0, 13.0, 11.0, 9.0, 7.0, 4.9, 2.9, 0.9, -1.1, -3.2,
                -5.0, -5.6, -6.2, -6.8, -7.4, -8.0, -8.6, -9.2, -9.8, -10.4, -11.0)
 _ISO3095_K0 = 4

@@ -1,6 +1,6 @@
 """The derivation: axle-box acceleration + position per sample -> roughness spectra per section.
 
-Method (docs/derivation.md, method.md sections 2-6):
+Method (docs/derivation.md; Carrigan, Fidler & Talbot 2019):
 
 * Segments of fixed length l_s (4 m) start on the chainage grid x_g = g * step,
   step = l_s (1 - overlap) (2 m); section i holds the K segments starting at
@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, fields
-from datetime import datetime, timezone
 
 import numpy as np
 

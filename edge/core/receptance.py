@@ -3,7 +3,7 @@
 Convention: e^{i omega t}; omega in rad/s; receptances in m/N; H in (m/s^2)/m = 1/s^2.
 All functions are pure and vectorised over omega.
 
-References: method.md section 1; Thompson, Railway Noise and Vibration (2009) section 3.2.
+References: docs/derivation.md; Carrigan, Fidler & Talbot 2019; Thompson, Railway Noise and Vibration (2009) section 3.2.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Segments of fixed length in distance: kinematics and wavelength smearing (method.md sections 3, 4).
+"""Segments of fixed length in distance: kinematics and wavelength smearing (docs/derivation.md; Carrigan, Fidler & Talbot 2019).
 
 Pure functions used by the streaming deriver (edge.derivation), which owns the sample
 buffer: the segment grid, each segment's entry / average / exit speed from the times at
@@ -32,7 +32,7 @@ def smearing_pct(v1_mps, v2_mps):
 
     v_avg = (v1 + v2) / 2 (constant acceleration: v_avg = l_s / T_s); the smearing at
     each end is the ratio of the larger to the smaller of (v_end, v_avg) minus one, in
-    percent (method.md section 4: (v_avg/v1 - 1) 100 at entry, (v2/v_avg - 1) 100 at exit
+    percent (docs/derivation.md; Carrigan, Fidler & Talbot 2019: (v_avg/v1 - 1) 100 at entry, (v2/v_avg - 1) 100 at exit
     when accelerating). Infinite where an end speed is <= 0.
 
     Returns

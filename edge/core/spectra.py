@@ -1,4 +1,4 @@
-"""Per-segment periodograms and their roughness translation (method.md sections 1, 2).
+"""Per-segment periodograms and their roughness translation (docs/derivation.md; Carrigan, Fidler & Talbot 2019).
 
 A segment of N samples (the samples whose position lies in [x0, x0 + l_s)) is
 Hann-windowed (the periodic Hann of scipy.signal.get_window, as scipy.signal.welch uses),

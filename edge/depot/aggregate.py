@@ -63,7 +63,7 @@ class AggregateError(RoughlogError, ValueError):
 def import_duckdb():
     """Import duckdb, or raise ImportError saying how to install it."""
     try:
-        import duckdb  # noqa: PLC0415 - optional dependency, imported lazily on purpose
+        import duckdb
     except ImportError as exc:
         raise ImportError(
             "roughlog aggregate needs DuckDB, which the vehicle does not install: "
@@ -271,7 +271,7 @@ def _bad_json_lines(path: Path, limit: int = 5) -> tuple[int, list[str]]:
     bad, where = 0, []
     opener = open
     if path.suffix == ".gz":
-        import gzip  # noqa: PLC0415
+        import gzip
 
         opener = gzip.open  # type: ignore[assignment]
     with opener(path, "rt", encoding="utf-8", errors="replace") as f:
@@ -317,7 +317,7 @@ def _load(con, paths: Sequence[Path], warn: IO[str], progress: bool | None) -> N
 
 def _jsonable(value: Any) -> Any:
     """DuckDB result values to JSON: dates/timestamps as ISO 8601, NaN as null."""
-    import datetime as dt  # noqa: PLC0415
+    import datetime as dt
 
     if isinstance(value, dt.datetime):
         return utc_iso(value, 3)
@@ -397,9 +397,9 @@ def aggregate_files(paths: Iterable[str | Path], config: AggregateConfig = Aggre
 def _aggregate_calibrated(paths: list[Path], config: AggregateConfig, warn: IO[str], progress: bool | None,
                           calibration: Path) -> list[dict]:
     """aggregate_files over the records re-compensated with a calibration file."""
-    import tempfile  # noqa: PLC0415
+    import tempfile
 
-    from edge.depot.calibration import CalibrationError, calibrate_records, read_calibration  # noqa: PLC0415
+    from edge.depot.calibration import CalibrationError, calibrate_records, read_calibration
 
     try:
         stretches = read_calibration(calibration)

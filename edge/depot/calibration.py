@@ -654,7 +654,7 @@ def stretch_record(stretch: Stretch, stretch_id: str, chainage_ref: str | None =
 
 def read_calibration(path) -> list[dict]:
     """Read a calibration JSON Lines file (as written by `roughlog calibrate`)."""
-    import json  # noqa: PLC0415
+    import json
 
     out = []
     try:
@@ -712,7 +712,6 @@ def calibrate_record(rec: dict, stretch: dict, max_sigma_db: float = 1.0) -> dic
     full = np.full(n_lines, np.nan)
     full[o.line0:] = o.psd
     kappa = np.arange(n_lines) * o.dkappa_cpm
-    ok = np.isfinite(full)
     ms_used = grid.mean_squares(full)
 
     def correction(track: VehicleTrack) -> np.ndarray:

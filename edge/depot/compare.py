@@ -67,7 +67,7 @@ def truth_levels_db(distance_m: np.ndarray, roughness_m: np.ndarray, start_m: fl
         psd_sum = p if psd_sum is None else psd_sum + p
         used += 1
     centres = exact_centres_cpm(np.asarray(bands_m, float))
-    if used == 0:
+    if psd_sum is None:  # no whole segment in the span
         return np.full(len(centres), np.nan), 0
     dk = 1.0 / (n * dx)
     return np.asarray(level_db(band_mean_squares(psd_sum / used, dk, centres)), float), used

@@ -62,8 +62,8 @@ class PlotResult:
 def import_matplotlib():
     """Return (Figure, FigureCanvasAgg), or raise ImportError saying how to install matplotlib."""
     try:
-        from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: PLC0415
-        from matplotlib.figure import Figure  # noqa: PLC0415
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.figure import Figure
     except ImportError as exc:
         raise ImportError("roughlog plot needs matplotlib, which the vehicle does not install: "
                           "pip install 'roughlog[plots]' (or pip install matplotlib)") from exc
@@ -243,7 +243,7 @@ def plot_spectrum(records: Sequence[dict], out: str | Path, section: int | None 
         pax.set_xscale("log")
         pax.set_yscale("log")
         pax.invert_xaxis()
-        from matplotlib.ticker import FuncFormatter  # noqa: PLC0415
+        from matplotlib.ticker import FuncFormatter
 
         pax.xaxis.set_major_formatter(FuncFormatter(lambda v, _pos: f"{v:g}"))
         pax.set_xlabel("wavelength (m)")
@@ -451,10 +451,10 @@ def compare_records_with_truth(records: Sequence[dict], truth, channel: int | No
     channel : the channel to compare (default: the lowest present).
     offset_m : truth distance = chainage + offset_m.
     """
-    from edge.depot.compare import compare_records  # noqa: PLC0415
+    from edge.depot.compare import compare_records
 
     if isinstance(truth, (str, Path)):
-        from sim.run import read_truth_csv  # noqa: PLC0415
+        from sim.run import read_truth_csv
 
         dist, rough = read_truth_csv(truth)
     else:

@@ -847,7 +847,7 @@ class Daemon:
 
     def run_until_signal(self) -> int:
         """Start, run until SIGTERM/SIGINT (or the sources finish), stop; the exit status."""
-        def on_signal(signum, frame):  # noqa: ARG001
+        def on_signal(signum, frame):
             self.stop_event.set()
 
         old = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}

@@ -490,7 +490,7 @@ class RawStore:
     def sync(self) -> None:
         """Flush and fsync the open file if its interval is due (the writer checks on each write too)."""
         if self._writer is not None:
-            self._writer._maybe_sync()  # noqa: SLF001 - the writer's own interval logic, on an idle stream
+            self._writer._maybe_sync()
 
     def rotate(self) -> Path | None:
         """Close the open file into a valid MCAP (footer written, renamed to ``.mcap``) and offer it.
@@ -692,7 +692,7 @@ class Quota:
     def _uploaded(self, p: Path) -> bool:
         try:
             return bool(self.is_uploaded(p))
-        except Exception:  # the outbox failing to answer must not stop the quota
+        except Exception:  # noqa: BLE001 - the outbox failing to answer must not stop the quota
             return False
 
     def _set_recording(self, ok: bool) -> None:

@@ -247,7 +247,7 @@ def _config_problems(c: UploadConfig) -> list[str]:
 def _url_problem(url: str) -> str | None:
     try:
         parts = urllib.parse.urlsplit(url)
-        parts.port  # noqa: B018 - raises ValueError on a bad port
+        parts.port
     except ValueError as exc:
         return f"not a valid URL ({exc})"
     if parts.scheme not in ("http", "https"):
@@ -1071,7 +1071,7 @@ class Uploader:
             self.outbox.changed.clear()
             try:
                 r = self.run_pass(stop)
-            except Exception as exc:  # noqa: BLE001 - the uploader thread must not die (e.g. state disk full)
+            except Exception as exc:
                 LOG.exception("upload: pass failed: %s", exc)
                 r = PassResult(reachable=False, transport_error=True, remaining=1)
             if r.remaining == 0 and until_empty:
