@@ -7,7 +7,7 @@ derivation's and not the GPS's), the rail's truth (rail.csv) and the stretches
 (track.json). Each pass is derived with ``edge.derivation.derive_sections`` and the
 default ``DerivationConfig()`` (Table 2 everywhere, the default inverse mode); each
 section's run-distance span is mapped to route chainage, and its band levels are
-compared with the rail truth's over that chainage (``edge.commands.compare.truth_levels_db``,
+compared with the rail truth's over that chainage (``edge.depot.compare.truth_levels_db``,
 the derivation's own Welch). A section counts for a kind of track when its chainage
 span, widened by 12 m each side (the moving mesh's reach plus the transition), lies
 in one stretch. The truth is the rail alone: the measured levels also hold the

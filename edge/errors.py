@@ -30,6 +30,7 @@ class                                       raised when
 `sim.scenario.ScenarioError`                a scenario file out of range (ParameterError)
 `hil.netns.NetnsError`                      a network namespace cannot be made (RuntimeError)
 `hil.rigs.RigUnavailable`                   a HIL transport is not available here (RuntimeError)
+`hil.guest.GuestError`                      the SocketCAN guest cannot be built or started (RuntimeError)
 ==========================================  ========================================================
 """
 

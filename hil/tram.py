@@ -234,6 +234,14 @@ def simulated_config(scenario, run, data_dir: Path, tram: SimulatedTram, config_
                                source=f"--simulate {scenario.run.name}")
 
 
+def _simulated_anti_alias(scenario, sample_rate_hz: float) -> dict:
+    """The simulated ADC's own anti-alias filter (sim/sensor.py) as [sources.adc.anti_alias]."""
+    from edge.core.acquisition import recording_anti_alias
+
+    aa, _ = recording_anti_alias({"scenario": scenario.to_mapping()}, sample_rate_hz)
+    return {"anti_alias": aa.to_mapping()} if aa is not None else {}
+
+
 def simulated_mapping(scenario, run, data_dir: Path, tram: SimulatedTram, config_path: str | None) -> dict:
     """The configuration mapping (the TOML's tables) of `simulated_config`: what a daemon
     in a process of its own reads from a file (the tram's ADC then on its serial pty)."""
@@ -256,7 +264,8 @@ def simulated_mapping(scenario, run, data_dir: Path, tram: SimulatedTram, config
     mapping = {
         **base,
         "vehicle": {"id": scenario.run.vehicle_id},
-        "sources": {"adc": {**adc, "sample_rate_hz": float(run.sample_rate_hz), "adc_id": 0},
+        "sources": {"adc": {**adc, "sample_rate_hz": float(run.sample_rate_hz), "adc_id": 0,
+                            **_simulated_anti_alias(scenario, float(run.sample_rate_hz))},
                     "gps": {"port": tram.pty.slave_path, "baud": int(scenario.gps.baud)}},
         "channels": [{"id": i, "axle_box": c.axle_box, "side": c.rail, "sensor_id": scenario.run.sensor_id}
                      for i, c in enumerate(scenario.acquisition.channels)],

@@ -79,13 +79,14 @@ def test_one_exception_root_and_no_problems_attached_at_run_time():
     from edge.formats.rawlog import RawFormatError
     from edge.service.config import ConfigError
     from edge.upload import CredentialError, FileRejected, HashMismatch, OutboxLocked, TransportError, UploadError
+    from hil.guest import GuestError
     from hil.netns import NetnsError
     from hil.rigs import RigUnavailable
     from sim.scenario import ScenarioError
 
     classes = [DriverError, SourceStateError, UnknownSourceError, ParameterError, SampleRateError, RouteError,
                AggregateError, CalibrationError, PlotError, RawFormatError, ConfigError, CredentialError, FileRejected, HashMismatch,
-               OutboxLocked, TransportError, UploadError, NetnsError, RigUnavailable, ScenarioError]
+               OutboxLocked, TransportError, UploadError, GuestError, NetnsError, RigUnavailable, ScenarioError]
     for cls in classes:
         assert issubclass(cls, RoughlogError), cls
         assert cls.__name__ in edge.errors.__doc__, f"{cls.__name__} is not in edge.errors' table"

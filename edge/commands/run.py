@@ -48,7 +48,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
                              "its derivation/vehicle_track/storage/upload tables are used)")
     parser.add_argument("--simulate", nargs="?", const=DEFAULT_SCENARIO, metavar="SCENARIO",
                         help=f"run on the built-in simulated tram: a built-in scenario name or a scenario "
-                             f"TOML file (default {DEFAULT_SCENARIO!r})")
+                             f"TOML file (default {DEFAULT_SCENARIO!r}); a service day (e.g. service-day) "
+                             "plays its passes one after the other")
     parser.add_argument("--data-dir", metavar="DIR",
                         help="data directory (default: the configuration's; ./roughlog-data with --simulate)")
     parser.add_argument("--speedup", type=float, default=DEFAULT_SPEEDUP,
@@ -56,13 +57,19 @@ def configure(parser: argparse.ArgumentParser) -> None:
                              f"(default {DEFAULT_SPEEDUP:g})")
     parser.add_argument("--loop", action="store_true",
                         help="with --simulate: keep driving (one run after the other) until stopped")
+    parser.add_argument("--passes", type=int, default=None, metavar="K",
+                        help="with --simulate of a service day: play only its first K passes")
     parser.add_argument("--quiet", action="store_true", help="only warnings and errors in the log")
 
 
 def _setup_logging(quiet: bool) -> None:
-    # journald stamps time and unit: keep lines short; stderr is line buffered
-    logging.basicConfig(stream=sys.stderr, level=logging.WARNING if quiet else logging.INFO,
-                        format="%(levelname)s %(name)s: %(message)s", force=True)
+    # journald stamps time and unit: keep lines short; stderr is line buffered. Under
+    # systemd (JOURNAL_STREAM is our stderr) each line carries its <N> priority
+    from edge.service.journal import formatter_for
+
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(formatter_for(sys.stderr, "%(levelname)s %(name)s: %(message)s"))
+    logging.basicConfig(handlers=[handler], level=logging.WARNING if quiet else logging.INFO, force=True)
 
 
 def _config_error(exc) -> int:
@@ -73,13 +80,13 @@ def _config_error(exc) -> int:
 def run(args: argparse.Namespace) -> int:
     _setup_logging(args.quiet)
     if args.simulate is None:
-        for opt in ("loop",):
+        for opt in ("loop", "passes"):
             if getattr(args, opt):
                 print(f"roughlog run: --{opt} needs --simulate", file=sys.stderr)
                 return 2
         return _run_service(args)
     return run_simulated(args.simulate, data_dir=Path(args.data_dir or "roughlog-data"), speedup=args.speedup,
-                         loop=args.loop, config_path=args.config)
+                         loop=args.loop, config_path=args.config, passes=args.passes)
 
 
 def _run_service(args: argparse.Namespace) -> int:
@@ -101,15 +108,25 @@ def _run_service(args: argparse.Namespace) -> int:
 
 
 def run_simulated(scenario_name: str, data_dir: Path, speedup: float = DEFAULT_SPEEDUP, loop: bool = False,
-                  config_path: str | None = None, out=sys.stdout) -> int:
-    from edge.service.config import ConfigError
-    from edge.service.daemon import Daemon
-    from edge.progress import Progress, stream_is_terminal
-    from hil.tram import SimulatedTram, load_simulated_run, place_truth_csv, simulated_config
+                  config_path: str | None = None, out=sys.stdout, passes: int | None = None) -> int:
+    from hil.tram import load_simulated_run
     from sim.scenario import ScenarioError, load_scenario
 
     if not (speedup > 0 and math.isfinite(speedup)):
         print(f"roughlog run: --speedup must be > 0, got {speedup}", file=sys.stderr)
+        return 2
+    from sim.day import is_day_file
+
+    if is_day_file(scenario_name):
+        if loop:
+            print("roughlog run: --loop is for a single-run scenario (a service day plays its passes)", file=sys.stderr)
+            return 2
+        if passes is not None and passes < 1:
+            print(f"roughlog run: --passes must be >= 1, got {passes}", file=sys.stderr)
+            return 2
+        return run_simulated_day(scenario_name, data_dir, speedup, config_path, out, passes)
+    if passes is not None:
+        print("roughlog run: --passes is for a service-day scenario", file=sys.stderr)
         return 2
     try:
         scenario = load_scenario(scenario_name)
@@ -117,12 +134,57 @@ def run_simulated(scenario_name: str, data_dir: Path, speedup: float = DEFAULT_S
         print(f"roughlog run: scenario {scenario_name!r}: {exc}", file=sys.stderr)
         return 2
     data_dir.mkdir(parents=True, exist_ok=True)
+    # said at once: simulating (or reading the cache) takes seconds to a minute
+    print(f"roughlog: preparing the simulated tram, scenario {scenario.run.name!r} ...", file=out, flush=True)
     # ROUGHLOG_SIM_CACHE: where simulated runs are kept (tests share one); default DATA_DIR/.simcache
     cache_dir = Path(os.environ.get("ROUGHLOG_SIM_CACHE") or data_dir / ".simcache")
     run = load_simulated_run(scenario, cache_dir)
+    return _play(scenario, run, data_dir, speedup, loop, config_path, out, cache_dir)
+
+
+def run_simulated_day(name: str, data_dir: Path, speedup: float, config_path: str | None, out=sys.stdout,
+                      passes: int | None = None) -> int:
+    """A service day (docs/scenario.md): its passes played one after the other, each its own run.
+
+    Each pass is simulated when it is reached (sim.day.DaySimulator.pass_run) and played
+    through the daemon as a run of its own (its own run id, raw file and truth CSV
+    DATA_DIR/truth/<day>-passNN.csv); the exit status is the worst of the passes'.
+    """
+    from sim.day import DaySimulator, load_day
+    from sim.scenario import ScenarioError
+
+    try:
+        day = load_day(name)
+    except (ScenarioError, OSError) as exc:
+        print(f"roughlog run: scenario {name!r}: {exc}", file=sys.stderr)
+        return 2
+    if passes is not None:
+        day = day.with_passes(passes)
+    data_dir.mkdir(parents=True, exist_ok=True)
+    sim = DaySimulator(day)
+    print(f"roughlog: service day {day.run.name!r}: {len(sim.plans)} passes played in sequence", file=out, flush=True)
+    worst = 0
+    for plan in sim.plans:
+        run = sim.pass_run(plan)
+        worst = max(worst, _play(run.scenario, run, data_dir, speedup, False, config_path, out, None))
+    return worst
+
+
+def _play(scenario, run, data_dir: Path, speedup: float, loop: bool, config_path: str | None, out,
+          cache_dir: Path | None) -> int:
+    """Play one simulated run through the daemon (see run_simulated); cache_dir None: not cached (a day's pass)."""
+    from edge.service.config import ConfigError
+    from edge.service.daemon import Daemon
+    from edge.progress import Progress, stream_is_terminal
+    from hil.tram import SimulatedTram, place_truth_csv, simulated_config
+    from sim.run import write_truth_csv
+
     truth = data_dir / "truth" / f"{scenario.run.name}.csv"
     truth.parent.mkdir(exist_ok=True)
-    place_truth_csv(scenario, run, cache_dir, truth)  # not rewritten from a warm cache
+    if cache_dir is not None:
+        place_truth_csv(scenario, run, cache_dir, truth)  # not rewritten from a warm cache
+    else:
+        write_truth_csv(truth, run.truth_distance_m, run.truth_roughness_m)
 
     tram = SimulatedTram(run, speedup, loop=loop)
     try:
@@ -153,12 +215,16 @@ def run_simulated(scenario_name: str, data_dir: Path, speedup: float = DEFAULT_S
     print(f"roughlog: simulated tram, scenario {scenario.run.name!r} ({scenario.run_length_m:.0f} m, "
           f"{tram.duration_s:.0f} s of run{', looping' if loop else ''}) at {speedup:g}x real time; "
           f"data in {data_dir}", file=out, flush=True)
+    print(f"roughlog: status socket {cfg.status.socket} (roughlog status finds it, or: roughlog status --socket "
+          f"{cfg.status.socket})", file=out, flush=True)
+    pointer = None
     try:
         try:
             daemon.start()
         except Exception:
             tram.stop()
             raise
+        pointer = publish_simulated_socket(cfg.status.socket)
         # the daemon's CAN bus and GPS port are open (READY): the tram sets off
         tram.start()
         total = None if loop else tram.duration_s
@@ -178,6 +244,8 @@ def run_simulated(scenario_name: str, data_dir: Path, speedup: float = DEFAULT_S
         ok = daemon.stop()
     finally:
         tram.stop()
+        if pointer is not None:
+            withdraw_simulated_socket(pointer, cfg.status.socket)
         for s, h in old.items():
             signal.signal(s, h)
     records = [r for r in _read_records(cfg.storage.summaries_dir, run_id)]
@@ -190,6 +258,41 @@ def run_simulated(scenario_name: str, data_dir: Path, speedup: float = DEFAULT_S
     if tram.errors():
         return 1
     return 0 if ok else 1
+
+
+def simulated_socket_pointer() -> Path:
+    """Where `roughlog run --simulate` leaves a symlink to its status socket for `roughlog status`.
+
+    ``$XDG_RUNTIME_DIR/roughlog-simulated.sock``, else ``/tmp/roughlog-<uid>-simulated.sock``.
+    """
+    runtime = os.environ.get("XDG_RUNTIME_DIR")
+    if runtime and os.path.isdir(runtime):
+        return Path(runtime) / "roughlog-simulated.sock"
+    return Path(f"/tmp/roughlog-{os.getuid()}-simulated.sock")
+
+
+def publish_simulated_socket(socket_path: Path) -> Path | None:
+    """Point the well-known name at this run's socket (the newest simulated run wins)."""
+    pointer = simulated_socket_pointer()
+    tmp = pointer.with_name(f"{pointer.name}.{os.getpid()}")
+    try:
+        if tmp.is_symlink():
+            tmp.unlink()
+        tmp.symlink_to(Path(socket_path).absolute())
+        os.replace(tmp, pointer)
+    except OSError as exc:
+        LOG.warning("cannot publish the status socket at %s: %s", pointer, exc)
+        return None
+    return pointer
+
+
+def withdraw_simulated_socket(pointer: Path, socket_path: Path) -> None:
+    """Remove the pointer if it still points at this run's socket."""
+    try:
+        if pointer.is_symlink() and Path(os.readlink(pointer)) == Path(socket_path).absolute():
+            pointer.unlink()
+    except OSError:
+        pass
 
 
 # The simulated tram (hil.tram) is imported when --simulate asks for it: the service does

@@ -34,13 +34,14 @@ from edge.core.bands import (EXTENSIONS, BandGrid, band_edges, exact_centres_cpm
                         level_db, nominal_wavelengths_m)
 from edge.core.lazy import lazy_module
 
+from edge.core.quality import band_uncertainty_db, band_variance_factors, section_flags
 from edge.core.inverse import StreamingPrewhitener, cell_means, design_prewhitening, identity_prewhitening
 from edge.core.params import ParameterError, SampleRateError, VehicleTrack, min_sample_rate_hz
 from edge.core.receptance import transfer
 from edge.core.segmenter import DISCARD_REASONS, segment_kinematics
 from edge.core.spectra import SegmentSpectra, one_sided_density_scale
 from edge.core.utc import utc_iso
-from edge.core.wheel import harmonic_basis, harmonic_mean_squares, sync_harmonic_sums
+from edge.core.wheel import decimation_response, harmonic_basis, harmonic_mean_squares, sync_harmonic_sums
 
 sfft = lazy_module("scipy.fft")  # imported at first use: DerivationConfig alone stays cheap (docs/performance.md)
 
@@ -49,7 +50,7 @@ CALIBRATION_SCHEMA_VERSION = 2  # records carrying the `calibration` payload (do
 MODES = ("paper", "inverse")
 _EPS_M = 1e-9          # positions within 1 nm of a segment boundary count as on it
 _CHUNK = 8192          # most input samples processed at a time (bounds the buffer)
-_F_MISSING, _F_GPS, _F_REVERSE = 1, 2, 4
+_F_MISSING, _F_GPS, _F_REVERSE, _F_SETTLE = 1, 2, 4, 8
 _STRETCHES = 32        # inverse mode: stretches of a segment with their own speed in the response
 _BATCH = 16            # inverse mode: most segments resampled and transformed together (bounds memory)
 
@@ -457,11 +458,22 @@ class SectionDeriver:
     and at most ceil(K / (hop/step)) open section accumulators.
     """
 
-    def __init__(self, sample_rate_hz: float, config: DerivationConfig | None = None, n_channels: int = 1):
+    def __init__(self, sample_rate_hz: float, config: DerivationConfig | None = None, n_channels: int = 1,
+                 anti_alias=None):
         cfg = config if config is not None else DerivationConfig()
         if not isinstance(cfg, DerivationConfig):
             raise ValueError("config must be a DerivationConfig")
         check_sample_rate(sample_rate_hz, cfg)
+        # the ADC's anti-alias filter (edge.core.acquisition.AntiAliasFilter): divided out of
+        # the response within its pass band, the lines above the pass band not valid
+        self.anti_alias = anti_alias
+        if anti_alias is not None:
+            from dataclasses import replace
+
+            from edge.core.acquisition import effective_max_frequency_hz
+
+            cfg = replace(cfg, max_frequency_hz=effective_max_frequency_hz(cfg.max_frequency_hz, anti_alias,
+                                                                           float(sample_rate_hz)))
         if isinstance(n_channels, bool) or not isinstance(n_channels, (int, np.integer)) or n_channels < 1:
             raise ValueError(f"n_channels must be an integer >= 1, got {n_channels!r}")
         self.config = cfg
@@ -478,6 +490,7 @@ class SectionDeriver:
         self._n_lines = int(math.ceil(hi[-1] * l + 0.5)) + 1
         self._first_line = max(int(math.floor(lo[0] * l + 0.5)), 1)
         self._band_grid = BandGrid(self._n_lines, 1.0 / l, self._centres)
+        self._band_var = band_variance_factors(self._n_lines, 1.0 / l, self._centres)  # edge.core.quality
         self.limit_db = iso3095_limit_db(self.bands_m, cfg.iso3095_extension)
         if cfg.prewhiten:
             top = min(0.45 * self.fs, 2.0 * cfg.v_max_mps * hi[-1])
@@ -486,6 +499,10 @@ class SectionDeriver:
                                                     fir_duration_s=cfg.prewhiten_fir_s)
         else:
             self.prewhitening = identity_prewhitening(self.fs, cfg.vehicle_track)
+        if anti_alias is not None:
+            from edge.core.acquisition import compensated
+
+            self.prewhitening = compensated(self.prewhitening, anti_alias)
         self._spectra = SegmentSpectra(self.fs, l, self._n_lines, self._first_line, self.prewhitening,
                                        cfg.max_frequency_hz)
         self._pw = StreamingPrewhitener(self.prewhitening, self.n_channels)
@@ -523,7 +540,10 @@ class SectionDeriver:
                 k_hi = 1.0 / (cfg.band_lambda_min_m * 10 ** -0.05)
                 self._wheel_harmonics = int(math.floor(cfg.wheel_circumference_m * k_hi))
                 self._wheel_step_cells = int(round(self._step / self._dx))
-                self._wheel_basis = harmonic_basis(self._wheel_step_cells, self._dx, cfg.wheel_circumference_m,
+                # cells averaged in fours first (Nyquist 64 cycles/m > 56.2): a quarter of the work
+                self._wheel_dec = 4 if self._wheel_step_cells % 4 == 0 else 1
+                self._wheel_basis = harmonic_basis(self._wheel_step_cells // self._wheel_dec,
+                                                   self._dx * self._wheel_dec, cfg.wheel_circumference_m,
                                                    self._wheel_harmonics)
                 self._wheel_bins = self._wheel_harmonics
             from scipy import signal as _signal
@@ -733,7 +753,7 @@ class SectionDeriver:
             if self._gap_run > self._gap_free:
                 anchor[n - 1] = g0 + n - 1
             anchor = np.maximum(np.maximum.accumulate(anchor), self._last_bad)
-            flags = np.where(gidx - anchor <= self._settle, _F_MISSING, 0).astype(np.uint8)
+            flags = np.where(gidx - anchor <= self._settle, _F_SETTLE, 0).astype(np.uint8)
         if not np.all(v):
             flags[~v] |= _F_MISSING
         if last_bad is not None:
@@ -890,6 +910,8 @@ class SectionDeriver:
     def _reason_from_flags(f: int) -> str | None:
         if f & _F_MISSING:
             return "missing-samples"
+        if f & _F_SETTLE:
+            return "settling"  # the pre-whitening's memory after a start or a gap
         if f & _F_GPS:
             return "gps-gap"
         if f & _F_REVERSE:
@@ -1181,8 +1203,9 @@ class SectionDeriver:
         sync = None
         if self._wheel_bins:
             # the first step of each segment: the kept segments' cells without overlap
-            n_step = self._wheel_step_cells
-            sync = [sync_harmonic_sums(x[j, :, :n_step], pending[j][0] * self._step, dx,
+            n_step, q = self._wheel_step_cells, self._wheel_dec
+            sync = [sync_harmonic_sums(x[j, :, :n_step].reshape(n_ch, n_step // q, q).mean(axis=2),
+                                       pending[j][0] * self._step, dx * q,
                                        self.config.wheel_circumference_m, self._wheel_basis,
                                        taper_m=self.config.section_hop_m) for j in range(n_b)]
         x *= self._cell_window
@@ -1311,6 +1334,10 @@ class SectionDeriver:
         sp = acc.speeds
         vmin = float(min(sp)) if sp else None
         vmax = float(max(sp)) if sp else None
+        quality.extend(section_flags(
+            acc.used, self._k, vmax, cfg.v_max_mps,
+            band_uncertainty_db(self._band_var, acc.used, cfg.segment_overlap) if acc.used else None,
+            self.bands_m, np.isfinite(levels[0])))
         vmean = float(np.mean(acc.v_avgs)) if acc.v_avgs else None
         start = acc.index * cfg.section_hop_m
         wheel = None
@@ -1320,8 +1347,9 @@ class SectionDeriver:
             resp = (acc.sync_resp if acc.sync_resp is not None else np.ones(self._n_lines)) / acc.used
             k_h = np.arange(1, self._wheel_harmonics + 1) / cfg.wheel_circumference_m
             hm = hm / np.interp(k_h, np.arange(self._n_lines) / self._l, resp)[None, :]
+            hm = hm / decimation_response(k_h, self._dx, self._wheel_dec)[None, :]
             wheel = [{"circumference_m": float(cfg.wheel_circumference_m),
-                      "effective_length_m": float(acc.sync_u1 ** 2 / max(acc.sync_u2, 1e-300) * self._dx),
+                      "effective_length_m": float(acc.sync_u1 ** 2 / max(acc.sync_u2, 1e-300) * self._dx * self._wheel_dec),
                       "harmonic_ms_m2": [float(f"{v:.4g}") for v in hm[ch]]} for ch in range(c)]
         out = []
         for ch in range(c):

@@ -367,9 +367,12 @@ class Daemon:
         self.adc = AdcInput(cfg, self.timescale, bus=self._adc_bus)
         self.gps = GpsInput(cfg, self.timescale) if cfg.gps.enabled else None
         self.raw = RawStore(st, self.run_id, self._raw_metadata(self.adc.adc_config), on_closed=self._closed_file)
-        # the pipeline (its derivation imports scipy.signal, about 1 s) is built by the
-        # pipeline thread before its first block: the sources receive and queue meanwhile,
-        # so READY is not delayed by it (docs/performance.md, start-up)
+        # built here, before any thread of ours receives: building it imports scipy.signal
+        # (about 1 s), and done in the pipeline thread while the ADC thread receives, that
+        # import starved the receiving thread of the GIL on a loaded machine, its frames
+        # waited past the receive-time plausibility window and the clock fit went wrong
+        # (docs/performance.md, start-up)
+        self._pipeline_for(self.adc.adc_config)  # ready for the first fix; rebuilt if the ADC says otherwise
         # 6. threads
         for name, target in (("adc", self._adc_loop), ("pipeline", self._pipeline_loop),
                              ("storage", self._storage_loop)):
@@ -396,6 +399,8 @@ class Daemon:
         return bool(self.adc and self.adc.is_open and (self.gps is None or self.gps.is_open))
 
     def _raw_metadata(self, adc_config) -> rawlog.RunMetadata:
+        from edge.core.provenance import vehicle_track_values
+
         cfg = self.config
         chans = {c.id: c for c in cfg.channels}
         n = int(adc_config.n_channels)
@@ -407,7 +412,10 @@ class Daemon:
             channels=tuple(rawlog.ChannelInfo(i, chans[i].axle_box if i in chans else None,
                                               chans[i].side if i in chans else None,
                                               chans[i].sensor_id if i in chans else None) for i in range(n)),
-            extra={"config": cfg.source, **self._metadata_extra})
+            # the vehicle-track it derives with, so that a replay uses the same (edge.core.provenance)
+            extra={"config": cfg.source, "vehicle_track": vehicle_track_values(cfg.derivation.vehicle_track),
+                   **({"anti_alias": cfg.adc.anti_alias.to_mapping()} if cfg.adc.anti_alias is not None else {}),
+                   **self._metadata_extra})
 
     def _make_pipeline(self, sample_rate_hz: float, n_channels: int):
         from edge.core.pipeline import ChannelMeta, Pipeline, PipelineConfig, PipelineMeta
@@ -418,7 +426,8 @@ class Daemon:
         meta = PipelineMeta(vehicle_id=cfg.vehicle_id, sensor_id=sensor, run_id=self.run_id,
                             channels=tuple(ChannelMeta(c.id, c.axle_box, c.side) for c in cfg.channels))
         pcfg = PipelineConfig(derivation=cfg.derivation,
-                              timeline=TimelineConfig(min_rate_hz=cfg.min_sample_rate_hz))
+                              timeline=TimelineConfig(min_rate_hz=cfg.min_sample_rate_hz),
+                              anti_alias=cfg.adc.anti_alias)
         return Pipeline(meta, sample_rate_hz, n_channels, pcfg, route=cfg.route)
 
     def _pipeline_for(self, block):
@@ -501,11 +510,6 @@ class Daemon:
                            f"dropped so far; the sections they fall in are flagged queue-overflow")
 
     def _pipeline_loop(self) -> None:
-        if self.adc is not None:
-            try:  # ready for the first fix; rebuilt if the ADC says otherwise
-                self._pipeline_for(self.adc.adc_config)
-            except Exception as exc:  # noqa: BLE001 - the raw data is still recorded
-                self.error(f"pipeline: {type(exc).__name__}: {exc}")
         next_dog = 0.0
         next_status = time.monotonic() + STATUS_EVERY_S
         dog_every = self.notifier.watchdog_interval_s or 5.0
