@@ -6,6 +6,7 @@ so users' scripts (README, docs) and `mock.patch` through an old name keep worki
 
 from __future__ import annotations
 
+import functools
 import importlib
 import subprocess
 import sys
@@ -117,6 +118,7 @@ def _module_files() -> dict[str, Path]:
     return out
 
 
+@functools.lru_cache(maxsize=1)
 def _import_graph() -> dict[str, set[str]]:
     """module -> the project's modules it imports (anywhere in it, lazy imports too)."""
     import ast
