@@ -53,6 +53,8 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+from edge.errors import RoughlogError
+
 Log = Callable[[str], None]
 
 #: The project tree (shared read-write into the guest at this same path).
@@ -80,7 +82,7 @@ _INITRD_MODULES = ("virtio", "virtio_ring", "virtio_pci_modern_dev", "virtio_pci
 _PORTS = ("stdout", "stderr", "status")
 
 
-class GuestError(RuntimeError):
+class GuestError(RoughlogError, RuntimeError):
     """The guest could not be built or booted; the message says why."""
 
 

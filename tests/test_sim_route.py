@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import scipy.signal as sg
 
-from edge import bands
+from edge.core import bands
 from edge.core.params import ParameterError, VehicleTrack
 from edge.core.receptance import coupled_transfer, transfer_magnitude_sq
 from sim import route_model as rm

@@ -207,7 +207,7 @@ def _play(scenario, run, data_dir: Path, speedup: float, loop: bool, config_path
                     metadata_extra={"scenario": scenario.to_mapping()}, stop_when=played_out)
     stop_requested = threading.Event()
 
-    def on_signal(signum, frame):  # noqa: ARG001
+    def on_signal(signum, frame):
         stop_requested.set()
         daemon.request_stop()
 
