@@ -194,7 +194,7 @@ def test_run_chainage_and_other_schema_versions_are_left_out_unless_asked(tmp_pa
     lv = [1.0] * 5
     recs = [record("2026-12-10", 0, "a", "increasing", lv, 1.0),
             record("2026-12-10", 0, "b", "increasing", [3.0] * 5, 1.0, chainage_ref="run"),
-            dict(record("2026-12-10", 0, "c", "increasing", lv, 1.0), schema_version=2)]
+            dict(record("2026-12-10", 0, "c", "increasing", lv, 1.0), schema_version=99)]
     path = write(tmp_path / "s.jsonl", recs)
     warnings = tmp_path / "warn.txt"
     with open(warnings, "w") as w:
