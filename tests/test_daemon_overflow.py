@@ -74,7 +74,10 @@ def test_stalled_pipeline_overflows_the_queue_flags_sections_and_stops_the_watch
     assert any("adc queue overflow" in e for e in st["last_errors"])
     flagged = [r for r in daemon.last_records if "queue-overflow" in (r.get("quality") or [])]
     assert flagged and st["sections_overflow"] == len(flagged)
-    assert all(r["segments_discarded"].get("queue-overflow", 0) > 0 for r in flagged if r["segments_used"] < 10)
+    # a segment over the dropped samples says queue-overflow; those after the gap, while the
+    # pre-whitening settles on the new data, say settling (docs/derivation.md, segment checks)
+    assert all(r["segments_discarded"].get("queue-overflow", 0) + r["segments_discarded"].get("settling", 0) > 0
+               for r in flagged if r["segments_used"] < 10)
     assert len(flagged) < len(daemon.last_records), "only the sections over the gap are flagged"
     # the watchdog went quiet while the pipeline was stuck, and beat at 0.2 s otherwise
     t0 = stall["at"]
