@@ -22,6 +22,10 @@ from mcap.reader import make_reader
 
 
 
+#: the pre-whitening settles for 4.16 s after a start at the default configuration (docs/derivation.md)
+SETTLE_S = 4.2
+
+
 def _utc(text: str) -> float:
     return _dt.datetime.fromisoformat(text.replace("Z", "+00:00")).timestamp()
 
@@ -57,24 +61,43 @@ def powercut_run(tmp_path: Path, scenario_text: str | None, n_kills: int, seed: 
     gps = EmulatedGps.from_run(gps_pty, sim)
     duration_s = sim.counts.shape[0] / sim.true_sample_rate_hz
     rng = random.Random(seed)
-    spacing = (duration_s - 6.0) / n_kills
-    kills_run_s = sorted(3.0 + i * spacing + rng.uniform(0.5, spacing - 0.5) for i in range(n_kills))
+    kills_run_s: list[float] = []  # when each cut really happened, in run time
     try:
+        started = time.monotonic()
         daemon.start()
         assert notify.ready.wait(60), daemon.log_tail()
+        # Adapt to this machine's pace: a life must outlast the daemon's start-up, and two
+        # lives in the cruise outlast start-up + the pre-whitening's settling + a few
+        # sections, so that records from two lives are there to check (on a loaded machine
+        # the start-up alone took 6 s, and random 4 s lives then derived nothing at all).
+        ready_s = time.monotonic() - started
+        # the lives after the first two cuts (in the cruise) are long; the other cuts follow
+        # at random moments, never before the life they end has started
+        long_after = {0, 1}
+        first_cut_s = 10.0
+        rest_from_s = first_cut_s + 2 * (ready_s + SETTLE_S + 4.0)
+        spacing = max(ready_s + 0.5, (duration_s - 3.0 - rest_from_s) / max(1, n_kills - 2))
+        planned = [first_cut_s, first_cut_s + ready_s + SETTLE_S + 4.0]
+        planned += [rest_from_s + i * spacing + rng.uniform(0.25, 0.75) * spacing for i in range(n_kills - 2)]
         assert rig.wait_host_ready(10)
         t0 = time.monotonic()
         adc.start(t0)
         gps.start(t0)
-        for k_s in kills_run_s:
+        life_ready_s = 0.0
+        for i, k_s in enumerate(planned):
+            k_s = max(k_s, life_ready_s + 0.5)
+            if i - 1 in long_after:
+                k_s = max(k_s, life_ready_s + SETTLE_S + 4.0)
             while time.monotonic() - t0 < k_s:
                 time.sleep(0.01)
             assert daemon.alive(), daemon.log_tail()
+            kills_run_s.append(time.monotonic() - t0)
             daemon.kill()  # the power cut
             rig.host_closed()
             notify.expect_restart()
             daemon.start()
             assert notify.ready.wait(60), daemon.log_tail()
+            life_ready_s = time.monotonic() - t0
         assert adc.wait(duration_s + 30) and gps.wait(30)
         time.sleep(4.0)  # the last fixes and sections come through
         assert daemon.terminate(30) == 0, daemon.log_tail()
