@@ -237,6 +237,27 @@ def check_sources_live(rep: Report, live: dict, cfg) -> float | None:
     return None
 
 
+def measured_rate_hz(end_counters: list[int], receive_s: list[float], nominal_hz: float) -> float | None:
+    """The ADC's sample rate [Hz] from its blocks' sample counters against their receive times.
+
+    A block is received some non-negative delay after its last sample, so the receive
+    times lie above the line t = t0 + counter / rate: its slope is the lower envelope's
+    (`edge.core.timeline.envelope_line`, docs/timing.md), which a backlog read at once
+    after opening, or a late burst, does not bias as a count over the first-to-last
+    receive span does. None with fewer than two blocks or no counter span.
+    """
+    import numpy as np
+
+    from edge.core.timeline import envelope_line
+
+    if len(end_counters) < 2 or max(end_counters) <= min(end_counters):
+        return None
+    x = np.asarray(end_counters, dtype=np.float64)
+    x -= x[0]
+    _, s_per_sample = envelope_line(x, np.asarray(receive_s, dtype=np.float64), max_slope=10.0 / nominal_hz)
+    return 1.0 / s_per_sample if s_per_sample > 0 else None
+
+
 def check_sources_direct(rep: Report, cfg, duration_s: float) -> float | None:
     """Open the ADC and the GPS here (the daemon is not running) and listen for `duration_s`."""
     from edge.service.daemon import AdcInput, GpsInput, TimeScale
@@ -251,21 +272,22 @@ def check_sources_direct(rep: Report, cfg, duration_s: float) -> float | None:
         gps = GpsInput(cfg, ts) if cfg.gps.enabled else None
     except Exception as exc:  # noqa: BLE001
         rep.line(False, "gps", f"cannot open {cfg.gps.port}: {type(exc).__name__}: {exc}")
-    t_end = time.monotonic() + duration_s
-    first_t = last_t = None
-    n_valid = 0
+    t_start = time.monotonic()
+    ends: list[int] = []  # each block's end counter and receive time: the rate's evidence
+    rxs: list[float] = []
     fix = None
     try:
-        while time.monotonic() < t_end:
+        while True:
+            # listen `duration_s`; an ADC that has sent nothing yet (a transport that failed
+            # at open and is reopening with its backoff) gets up to three times as long, so a
+            # passing hiccup at open is not reported as a dead ADC
+            waited_s = time.monotonic() - t_start
+            if waited_s >= 3.0 * duration_s or (waited_s >= duration_s and (adc is None or len(ends) >= 2)):
+                break
             if adc is not None:
                 for b in adc.read(0.05):
-                    import numpy as np
-
-                    if first_t is None:
-                        first_t = b.receive_monotonic_s
-                    else:
-                        n_valid += int(np.count_nonzero(b.valid))
-                    last_t = b.receive_monotonic_s
+                    ends.append(int(b.end_counter))
+                    rxs.append(float(b.receive_monotonic_s))
             else:
                 time.sleep(0.05)
             if gps is not None:
@@ -280,11 +302,11 @@ def check_sources_direct(rep: Report, cfg, duration_s: float) -> float | None:
         if gps is not None:
             gps.close()
     if adc is not None:
-        rate = n_valid / (last_t - first_t) if first_t is not None and last_t > first_t else None
         acfg = adc.adc_config
+        rate = measured_rate_hz(ends, rxs, float(acfg.sample_rate_hz))
         ok, text = _rate_verdict(rate, float(acfg.sample_rate_hz), cfg.min_sample_rate_hz)
         rep.line(ok, "adc",
-                 f"{adc.description} (listened {duration_s:g} s): {text}, frames lost {lost}"
+                 f"{adc.description} (listened {waited_s:.0f} s): {text}, frames lost {lost}"
                  + (f", last error: {adc.last_error}" if adc.last_error else ""))
     if gps is not None:
         if fix is None:
