@@ -20,6 +20,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "adc": ("edge.commands.adc", "live ADC check: rate vs the method's minimum, lost/duplicated frames, clipping, its config frame"),
     "nmea": ("edge.commands.nmea", "parse a GPS capture or live port: the fixes and a tally of malformed sentences by reason"),
     "aggregate": ("edge.commands.aggregate", "average summaries over the passes of a day or week, per section and band"),
+    "depot": ("edge.commands.depot", "the depot's dataset: ingest uploaded summaries into Parquet; aggregate it with DuckDB or Spark"),
+    "report": ("edge.commands.report", "the network map: one HTML file, sections coloured by ISO 3095 exceedance or trend, click for spectrum"),
     "calibrate": ("edge.commands.calibrate", "fit the track (k', c' per stretch of chainage) to summaries from passes at several speeds"),
     "compare": ("edge.commands.compare", "derived band levels beside the true roughness's (same sections, segments, Welch): error per band"),
     "plot": ("edge.commands.plot", "PNG plots: a section's spectrum, levels along the line per day, derived vs actual"),

@@ -75,7 +75,10 @@ def test_one_exception_root_and_no_problems_attached_at_run_time():
     from edge.core.route import RouteError
     from edge.depot.aggregate import AggregateError
     from edge.depot.calibration import CalibrationError
+    from edge.depot.dataset import DatasetError
     from edge.depot.plots import PlotError
+    from edge.depot.query import EngineError
+    from edge.depot.report import ReportError
     from edge.errors import RoughlogError
     from edge.formats.rawlog import RawFormatError
     from edge.service.config import ConfigError
@@ -87,7 +90,8 @@ def test_one_exception_root_and_no_problems_attached_at_run_time():
 
     classes = [DriverError, SourceStateError, UnknownSourceError, ParameterError, SampleRateError, RouteError,
                AggregateError, CalibrationError, PlotError, RawFormatError, ConfigError, CredentialError, FileRejected, HashMismatch,
-               OutboxLocked, TransportError, UploadError, GuestError, NetnsError, RigUnavailable, ScenarioError]
+               OutboxLocked, TransportError, UploadError, GuestError, NetnsError, RigUnavailable, ScenarioError,
+               DatasetError, EngineError, ReportError]
     for cls in classes:
         assert issubclass(cls, RoughlogError), cls
         assert cls.__name__ in edge.errors.__doc__, f"{cls.__name__} is not in edge.errors' table"
