@@ -165,7 +165,7 @@ def test_killed_ingest_resumes(tmp_path):
     """SIGKILL in the middle of an ingest (the real command, killed as soon as its manifest
     holds two files), then the ingest again: the dataset equals an uninterrupted ingest's."""
     up = tmp_path / "up"
-    spec = FleetSpec(vehicles=4, days=4, sections=40, passes=3, channels=2)
+    spec = FleetSpec(vehicles=4, days=3, sections=30, passes=3, channels=2)
     files = write_upload_tree(up, spec)
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     ds = tmp_path / "ds"

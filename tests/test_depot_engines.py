@@ -1,0 +1,145 @@
+"""The query layer (edge/depot/query.py): DuckDB and Spark (local[2]) give the same
+aggregates over a dataset of several vehicles and days (to 1e-9 dB), and both equal
+the mean-square averages computed here with numpy from the records as generated, and
+`roughlog aggregate` over the uploaded files themselves (docs/depot.md)."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from edge.depot.aggregate import AggregateConfig, aggregate_files
+from edge.depot.dataset import ingest
+from edge.depot.query import DayRange, open_engine
+from sim.fleet import FleetSpec, fleet_day_records, write_upload_tree
+
+from conftest import require_module, require_tool
+
+ROOT = Path(__file__).resolve().parents[1]
+SPEC = FleetSpec(vehicles=3, days=3, sections=10, passes=2, channels=2, null_fraction=0.05)
+
+
+@pytest.fixture(scope="module")
+def fleet(tmp_path_factory):
+    require_module("pyarrow")
+    require_module("duckdb")
+    tmp = tmp_path_factory.mktemp("fleet")
+    files = write_upload_tree(tmp / "up", SPEC)
+    ingest(tmp / "up", tmp / "ds")
+    return tmp / "ds", files
+
+
+@pytest.fixture(scope="module")
+def spark():
+    require_module("pyspark")
+    require_tool("java")
+    engine = open_engine("spark", master="local[2]", conf={
+        # a small dataset: the JVM's start and the first plan cost more than the data, so
+        # a quick JIT, no code generation, no adaptive re-planning (results are the same)
+        "spark.sql.shuffle.partitions": "2", "spark.sql.codegen.wholeStage": "false",
+        "spark.sql.adaptive.enabled": "false", "spark.driver.memory": "512m",
+        "spark.driver.extraJavaOptions": "-XX:TieredStopAtLevel=1 -XX:+UseSerialGC"})
+    yield engine
+    engine.close()
+
+
+def _key(r: dict) -> tuple:
+    if r["kind"] == "section":
+        return ("section", r["period"], r["mode"], r["rail"], r["direction"], r["section"])
+    return ("rms", r["period"], r["rail"], r["direction"], r["rms_section"])
+
+
+def _assert_same(a: list[dict], b: list[dict], tol: float = 1e-9) -> None:
+    """Same records (matched by key), integers and strings equal, numbers to `tol`."""
+    ka, kb = {_key(r): r for r in a}, {_key(r): r for r in b}
+    assert len(ka) == len(a) and set(ka) == set(kb)
+
+    def same(x, y, where):
+        if isinstance(x, list):
+            assert isinstance(y, list) and len(x) == len(y), where
+            for i, (u, v) in enumerate(zip(x, y)):
+                same(u, v, f"{where}[{i}]")
+        elif isinstance(x, float) or isinstance(y, float):
+            assert x is not None and y is not None, where
+            assert abs(x - y) <= tol * max(1.0, abs(x)), (where, x, y)
+        else:
+            assert x == y, (where, x, y)
+
+    for k, r in ka.items():
+        assert set(r) == set(kb[k]), k
+        for name in r:
+            same(r[name], kb[k][name], (k, name))
+
+
+def test_duckdb_equals_numpy_and_aggregate(fleet):
+    """Per (day, rail, section, band): L = 10 lg(mean 10^(L_i/10)) over the valid passes,
+    computed here from the generated records; and `roughlog aggregate` over the files."""
+    ds, files = fleet
+    with open_engine("duckdb") as duck:
+        got = duck.aggregate(ds)
+    groups: dict[tuple, list[list]] = defaultdict(list)
+    for v in range(SPEC.vehicles):
+        for d in range(SPEC.days):
+            for rec in fleet_day_records(SPEC, v, d):
+                groups[(SPEC.day(d), rec["rail"], rec["section"])].append(rec["levels_db"])
+    sections = {(r["period"], r["rail"], r["section"]): r for r in got if r["kind"] == "section"}
+    assert set(sections) == set(groups)
+    for k, levels in groups.items():
+        arr = np.array([[np.nan if x is None else x for x in row] for row in levels])
+        for i in range(arr.shape[1]):
+            col = arr[:, i][np.isfinite(arr[:, i])]
+            want = 10 * math.log10(np.mean(10 ** (col / 10))) if col.size else None
+            have = sections[k]["levels_db"][i]
+            assert (want is None and have is None) or abs(have - want) < 1e-9, (k, i, have, want)
+            assert sections[k]["n_valid"][i] == col.size
+    # the same SQL over the same records: equal but for the order of floating-point sums
+    _assert_same(got, aggregate_files(files, progress=False), tol=1e-12)
+
+
+def test_spark_equals_duckdb(fleet, spark):
+    ds, _ = fleet
+    with open_engine("duckdb") as duck:
+        for config, days in [(AggregateConfig(by="day"), DayRange()),
+                             (AggregateConfig(by="week", split_direction=True, rms_section_m=30.0),
+                              DayRange(SPEC.day(1), None))]:
+            a = duck.aggregate(ds, config, days)
+            b = spark.aggregate(ds, config, days)
+            assert len(a) > 0
+            _assert_same(a, b, tol=1e-9)
+        assert spark.count(ds, DayRange(SPEC.day(1), SPEC.day(1))) == duck.count(ds, DayRange(SPEC.day(1),
+                                                                                             SPEC.day(1)))
+
+
+def test_day_range_reads_only_those_days(fleet):
+    ds, _ = fleet
+    with open_engine("duckdb") as duck:
+        recs = duck.aggregate(ds, days=DayRange(SPEC.day(1), SPEC.day(2)))
+        assert {r["period"] for r in recs} == {SPEC.day(1), SPEC.day(2)}
+        per_day = SPEC.vehicles * SPEC.passes * SPEC.sections * SPEC.channels
+        assert duck.count(ds, DayRange(SPEC.day(2))) == per_day
+    with pytest.raises(ValueError, match="after"):
+        DayRange(SPEC.day(2), SPEC.day(1))
+    with pytest.raises(ValueError, match="YYYY-MM-DD"):
+        DayRange("2026-12-7'")
+
+
+def test_depot_aggregate_command(fleet, tmp_path):
+    ds, files = fleet
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    out = tmp_path / "agg.jsonl"
+    run = subprocess.run([sys.executable, "-m", "edge.cli", "depot", "aggregate", "--dataset", str(ds),
+                          "--by", "week", "--out", str(out)], env=env, capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr
+    got = [json.loads(line) for line in out.read_text().splitlines()]
+    _assert_same(got, aggregate_files(files, AggregateConfig(by="week"), progress=False), tol=1e-12)
+    bad = subprocess.run([sys.executable, "-m", "edge.cli", "depot", "aggregate", "--dataset", str(tmp_path)],
+                         env=env, capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "no dataset here" in bad.stderr
