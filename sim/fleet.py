@@ -109,7 +109,7 @@ def fleet_day_records(spec: FleetSpec, vehicle_index: int, day_index: int) -> It
                     "speed_min_mps": 9.0, "speed_mean_mps": round(float(10 + rng.normal(0, 0.5)), 3),
                     "speed_max_mps": 11.5, "segments_used": 5, "segments_discarded": {},
                     "bands_m": bands, "levels_db": lv, "limit_db": [float(x) for x in limit],
-                    "exceedance_db": [None if v is None else round(v - m, 3) for v, m in zip(lv, limit)],
+                    "exceedance_db": [None if v is None else round(float(v - m), 3) for v, m in zip(lv, limit)],
                     "rms_accel_mps2": round(float(rng.uniform(1.0, 3.0)), 4), "quality": [],
                 }
                 if kappa:

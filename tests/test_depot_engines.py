@@ -143,3 +143,90 @@ def test_depot_aggregate_command(fleet, tmp_path):
     bad = subprocess.run([sys.executable, "-m", "edge.cli", "depot", "aggregate", "--dataset", str(tmp_path)],
                          env=env, capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "no dataset here" in bad.stderr
+
+
+def _doc_sql(engine: str, dataset: Path) -> list[str]:
+    """The analyst's statements for `engine` in docs/depot.md, on `dataset`."""
+    text = (ROOT / "docs" / "depot.md").read_text()
+    blocks = [b.split("```", 1)[0] for b in text.split("```sql\n")[1:]]
+    block = next(b for b in blocks if b.startswith(f"-- analyst: {engine}\n"))
+    block = block.replace("/srv/roughlog-dataset", str(dataset))
+    return [s.strip() for s in block.split(";\n") if s.strip()]
+
+
+def test_docs_analyst_queries_run_without_project_code(fleet, spark):
+    """docs/depot.md's DuckDB and Spark SQL, as printed there, give the sections over the
+    limit at 0.1 m that the query layer gives."""
+    import duckdb
+
+    ds, _ = fleet
+    duck_rows = duckdb.sql(_doc_sql("duckdb", ds)[-1]).fetchall()
+    stmts = _doc_sql("spark", ds)
+    for s in stmts[:-1]:
+        spark.session.sql(s)
+    spark_rows = [tuple(r) for r in spark.session.sql(stmts[-1]).collect()]
+    with open_engine("duckdb") as duck:
+        layer = duck.sections(ds)
+    i01 = layer[0]["bands_m"].index(0.1)
+    want = {(r["period"], r["rail"], r["section"]): (r["levels_db"][i01], r["n_valid"][i01]) for r in layer
+            if r["levels_db"][i01] is not None and r["levels_db"][i01] > r["limit_db"][i01]}
+    assert len(want) > 0
+    for rows in (duck_rows, spark_rows):
+        got = {(str(day), rail, section): (level, passes) for day, rail, section, _, level, _, passes in rows}
+        assert set(got) == set(want)
+        for k, (level, passes) in got.items():
+            assert abs(level - want[k][0]) < 1e-9 and passes == want[k][1], k
+
+
+@pytest.fixture(scope="module")
+def calibrated_fleet(tmp_path_factory):
+    """Schema-2 records (the calibration payload) of passes at four speeds over slab track
+    (sim.freqdomain through the true track's H, the real derivation), uploaded by two
+    trams on two days, ingested; and the calibration `roughlog calibrate` fits to them."""
+    from edge.core.derivation import DerivationConfig, derive_sections
+    from edge.core.params import VehicleTrack
+    from edge.depot.calibration import calibrate
+    from sim.freqdomain import constant_speed_record, random_profile
+
+    require_module("pyarrow")
+    tmp = tmp_path_factory.mktemp("calibrated")
+    base = VehicleTrack()
+    truth = VehicleTrack(**{**base.__dict__, "foundation_stiffness_n_per_m2": 300e6})
+    x, r = random_profile(length_m=120.0, dx_m=0.001, seed=3)
+    recs = []
+    for run, v in enumerate((6.0, 9.0, 12.0, 16.0)):
+        rec = constant_speed_record(x, r, v, 4000.0, params=truth, pad_m=5.0)
+        for s in derive_sections(rec.accel_mps2, 4000.0, rec.position_m, DerivationConfig(calibration_data=True)):
+            if s.segments_used == 10 and s.chainage_start_m >= 60.0 and s.chainage_end_m <= 115.0:
+                recs.append(json.loads(json.dumps(s.record(run_id=f"run{run}-{v}"))))
+    assert recs and all(r["schema_version"] == 2 for r in recs)
+    files = []
+    for vehicle, day in (("T000", "2026-12-07"), ("T001", "2026-12-08")):
+        path = tmp / "up" / vehicle / day / "summaries.jsonl"
+        path.parent.mkdir(parents=True)
+        path.write_text("".join(json.dumps(dict(r, chainage_ref="route", vehicle_id=vehicle,
+                                                time_start_utc=f"{day}T08:{n:02d}:00.000Z")) + "\n"
+                                for n, r in enumerate(recs)))
+        files.append(path)
+    ingest(tmp / "up", tmp / "ds")
+    stretches, _ = calibrate([dict(r, chainage_ref="route") for r in recs])
+    cal = tmp / "calibration.jsonl"
+    cal.write_text("".join(json.dumps(s) + "\n" for s in stretches))
+    return tmp / "ds", files, cal
+
+
+def test_calibration_over_the_dataset_both_engines(calibrated_fleet, spark):
+    """--calibration over the dataset: DuckDB equals `roughlog aggregate --calibration` over
+    the uploaded files, Spark equals DuckDB to 1e-9 dB, and the levels did change."""
+    ds, files, cal = calibrated_fleet
+    with open_engine("duckdb") as duck:
+        plain = duck.aggregate(ds)
+        got = duck.aggregate(ds, calibration=cal)
+    _assert_same(got, aggregate_files(files, progress=False, calibration=cal), tol=1e-12)
+    _assert_same(got, spark.aggregate(ds, calibration=cal), tol=1e-9)
+    secs = [r for r in got if r["kind"] == "section"]
+    assert secs and all(r["track"] and r["track"]["foundation_stiffness_n_per_m2"] > 200e6 for r in secs)
+    before = {(r["period"], r["section"]): r["levels_db"] for r in plain if r["kind"] == "section"}
+    moved = [abs(a - b) for r in secs for a, b in zip(r["levels_db"], before[(r["period"], r["section"])])
+             if a is not None and b is not None]
+    assert max(moved) > 3.0  # the default track's levels were off by several dB on slab track

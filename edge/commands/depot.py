@@ -35,6 +35,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     a.add_argument("--rms-section-m", type=float, default=50.0, metavar="M", help="RMS section length (default 50)")
     a.add_argument("--split-direction", action="store_true", help="the two directions of travel separately")
     a.add_argument("--include-run-chainage", action="store_true", help="also records on run chainage")
+    a.add_argument("--calibration", metavar="FILE", default=None,
+                   help="re-compensate every record with the fitted track of its stretch first "
+                        "(a `roughlog calibrate` file; docs/calibration.md)")
     a.add_argument("--out", metavar="FILE", default=None, help="write here (default: standard output)")
     a.set_defaults(_depot=_aggregate)
 
@@ -97,7 +100,7 @@ def _aggregate(args: argparse.Namespace) -> int:
         return 2
     try:
         with open_engine(args.engine, **engine_options(args)) as engine:
-            records = engine.aggregate(args.dataset, config, days)
+            records = engine.aggregate(args.dataset, config, days, calibration=args.calibration)
     except ImportError as exc:
         print(f"roughlog depot aggregate: {exc}", file=sys.stderr)
         return 3

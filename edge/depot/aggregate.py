@@ -411,8 +411,14 @@ def _aggregate_calibrated(paths: list[Path], config: AggregateConfig, warn: IO[s
         with open(cal_path, "w", encoding="utf-8") as f:
             write_jsonl(records, f)
         out = aggregate_files([cal_path], config, warn=warn, progress=progress)
+    return attach_tracks(out, stretches)
+
+
+def attach_tracks(records: list[dict], stretches: Sequence[dict]) -> list[dict]:
+    """Give each "section" aggregate the fitted track of the stretch holding its middle
+    (`track`: stretch_id, method and the VehicleTrack fields; null outside every stretch)."""
     by_id = {s.get("stretch_id"): s for s in stretches if s.get("kind") == "stretch"}
-    for rec in out:
+    for rec in records:
         if rec["kind"] != "section":
             continue
         mid = (rec["chainage_start_m"] + rec["chainage_end_m"]) / 2
@@ -420,7 +426,7 @@ def _aggregate_calibrated(paths: list[Path], config: AggregateConfig, warn: IO[s
                and s.get("chainage_ref") in (None, rec.get("chainage_ref"))]
         rec["track"] = ({"stretch_id": hit[0]["stretch_id"], "method": hit[0]["method"], **hit[0]["track"]}
                         if hit else None)
-    return out
+    return records
 
 
 def write_jsonl(records: Iterable[dict], out: IO[str]) -> int:

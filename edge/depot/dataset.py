@@ -41,7 +41,7 @@ import os
 import re
 import shutil
 import uuid
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
@@ -137,12 +137,14 @@ _JSON_COLUMNS = {"segments_discarded_json": "segments_discarded", "vehicle_track
                  "calibration_json": "calibration"}
 
 
-def arrow_schema():
-    """The Arrow schema of a part (RECORD_COLUMNS)."""
+def arrow_schema(partitions: bool = False):
+    """The Arrow schema of a part (RECORD_COLUMNS); with `partitions`, and the partition
+    keys as strings (a table of the whole dataset)."""
     pa, _ = _pa()
     types = {"int32": pa.int32(), "int64": pa.int64(), "double": pa.float64(), "string": pa.string(),
              "list<double>": pa.list_(pa.float64()), "list<string>": pa.list_(pa.string())}
-    return pa.schema([(k, types[v]) for k, v in RECORD_COLUMNS.items()])
+    return pa.schema([(k, types[v]) for k, v in RECORD_COLUMNS.items()]
+                     + ([(k, pa.string()) for k in PARTITION_KEYS] if partitions else []))
 
 
 def _is_num(v: Any) -> bool:
@@ -169,20 +171,23 @@ def _int(v: Any, key: str) -> int:
     return v
 
 
+_NONE = type(None)
+
+
 def _num_list(v: Any, key: str, allow_null: bool = True) -> list[float | None] | None:
+    # by the set of element types, not element by element: this is the ingest's inner loop
     if v is None:
         return None
-    if not isinstance(v, list):
+    if type(v) is not list:
         raise ValueError(f"{key} is not an array")
-    out: list[float | None] = []
-    for x in v:
-        if x is None and allow_null:
-            out.append(None)
-        elif _is_num(x):
-            out.append(float(x))
-        else:
-            raise ValueError(f"{key} holds {x!r}, not a number{' or null' if allow_null else ''}")
-    return out
+    allowed = {float, int, _NONE} if allow_null else {float, int}
+    kinds = set(map(type, v))
+    if not kinds <= allowed:
+        bad = next(x for x in v if type(x) not in allowed)
+        raise ValueError(f"{key} holds {bad!r}, not a number{' or null' if allow_null else ''}")
+    if float in kinds and not all(map(math.isfinite, (x for x in v if x is not None) if _NONE in kinds else v)):
+        raise ValueError(f"{key} holds a value that is not finite")
+    return v
 
 
 def day_of(time_utc: str) -> str:
@@ -279,6 +284,20 @@ def record_from_row(row: dict) -> dict:
     if row.get("psd_kappa_cpm") is not None:
         rec["psd"] = {"kappa_cpm": row["psd_kappa_cpm"], "roughness_m2_per_cpm": row["psd_roughness_m2_per_cpm"]}
     return rec
+
+
+def calibrated_rows(rows: Iterable[dict], stretches: Sequence[dict]) -> Iterator[dict]:
+    """Dataset rows re-compensated with a calibration (edge.depot.calibration.calibrate_records,
+    docs/calibration.md): each row as a record, calibrated, checked again; the source and
+    partition columns kept. One row at a time, so an engine can map it over partitions."""
+    from edge.depot.calibration import calibrate_records
+
+    for row in rows:
+        new = check_record(calibrate_records([record_from_row(row)], stretches)[0])
+        for k in ("source_file", "source_sha256", "source_line", *PARTITION_KEYS):
+            if k in row:
+                new[k] = row[k]
+        yield new
 
 
 # --- the upload root ---------------------------------------------------------------

@@ -115,32 +115,65 @@ def _check_dataset(dataset: str | Path) -> Path:
 
 
 class QueryEngine(abc.ABC):
-    """The aggregations over a depot dataset. Subclasses: DuckDBEngine, SparkEngine."""
+    """The aggregations over a depot dataset. Subclasses: DuckDBEngine, SparkEngine.
+
+    A subclass defines `summaries` (the dataset's days as a view), `_run` (one of the
+    two aggregations over it), `_calibrate` (the view replaced by its rows
+    re-compensated, edge.depot.dataset.calibrated_rows) and `_count`.
+    """
 
     name = "abstract"
 
     @abc.abstractmethod
-    def _query(self, dataset: Path, days: DayRange, config: AggregateConfig, which: str) -> list[dict]:
-        """Run the "section" or "rms" aggregation; records as in docs/aggregate.schema.json."""
+    def _view(self, dataset: Path, days: DayRange) -> None:
+        """Define the view `summaries`: the dataset's rows of the days `days`."""
+
+    @abc.abstractmethod
+    def _run(self, config: AggregateConfig, which: str) -> list[dict]:
+        """The "section" or "rms" aggregation over `summaries` (docs/aggregate.schema.json)."""
+
+    @abc.abstractmethod
+    def _calibrate(self, stretches: list[dict]) -> None:
+        """Replace `summaries` by its rows re-compensated with the calibration `stretches`."""
+
+    @abc.abstractmethod
+    def _count(self) -> int:
+        """The number of rows of `summaries`."""
 
     def aggregate(self, dataset: str | Path, config: AggregateConfig = AggregateConfig(),
-                  days: DayRange = DayRange()) -> list[dict]:
+                  days: DayRange = DayRange(), calibration: str | Path | None = None) -> list[dict]:
         """The "section" records then the "rms" records of the dataset's days `days`,
-        as `roughlog aggregate` writes them (docs/aggregate.md)."""
-        root = _check_dataset(dataset)
-        return self._query(root, days, config, "section") + self._query(root, days, config, "rms")
+        as `roughlog aggregate` writes them (docs/aggregate.md). With `calibration` (a
+        `roughlog calibrate` file) every record is first re-compensated with the track
+        of its stretch and each section record names it (`track`), as
+        `roughlog aggregate --calibration` does."""
+        self._view(_check_dataset(dataset), days)
+        stretches = None
+        if calibration is not None:
+            from edge.depot.calibration import CalibrationError, read_calibration
+
+            try:
+                stretches = read_calibration(calibration)
+            except CalibrationError as exc:
+                raise DatasetError(str(exc)) from None
+            self._calibrate(stretches)
+        out = self._run(config, "section") + self._run(config, "rms")
+        if stretches is not None:
+            from edge.depot.aggregate import attach_tracks
+
+            attach_tracks(out, stretches)
+        return out
 
     def sections(self, dataset: str | Path, config: AggregateConfig = AggregateConfig(),
                  days: DayRange = DayRange()) -> list[dict]:
         """The "section" records only."""
-        return self._query(_check_dataset(dataset), days, config, "section")
+        self._view(_check_dataset(dataset), days)
+        return self._run(config, "section")
 
     def count(self, dataset: str | Path, days: DayRange = DayRange()) -> int:
         """The number of summary records in the days `days`."""
-        return self._count(_check_dataset(dataset), days)
-
-    @abc.abstractmethod
-    def _count(self, dataset: Path, days: DayRange) -> int: ...
+        self._view(_check_dataset(dataset), days)
+        return self._count()
 
     def close(self) -> None:
         """Release the engine (the Spark session; DuckDB's connection)."""
@@ -166,6 +199,7 @@ class DuckDBEngine(QueryEngine):
 
         self._duckdb = import_duckdb()
         self._con = self._duckdb.connect()
+        self._con.execute("SET enable_progress_bar = false")  # it would write to our stdout
         if memory_limit is not None:
             self._con.execute(f"SET memory_limit = '{_plain(memory_limit)}'")
         if threads is not None:
@@ -174,18 +208,27 @@ class DuckDBEngine(QueryEngine):
     def _view(self, dataset: Path, days: DayRange) -> None:
         self._con.execute(
             "CREATE OR REPLACE TEMP VIEW summaries AS SELECT * FROM read_parquet("
-            f"'{_plain(parquet_glob(dataset))}', hive_partitioning = true, union_by_name = true, "
+            f"'{_plain(parquet_glob(dataset))}', hive_partitioning = true, "
             "hive_types = {'day': VARCHAR, 'vehicle': VARCHAR}) "
             f"WHERE {days.where()}")
 
-    def _count(self, dataset: Path, days: DayRange) -> int:
-        self._view(dataset, days)
+    def _count(self) -> int:
         return int(self._con.execute("SELECT count(*) FROM summaries").fetchone()[0])
 
-    def _query(self, dataset: Path, days: DayRange, config: AggregateConfig, which: str) -> list[dict]:
+    def _calibrate(self, stretches: list[dict]) -> None:
+        import pyarrow as pa
+
+        from edge.depot.dataset import arrow_schema, calibrated_rows
+
+        rows = self._con.sql("SELECT * FROM summaries").to_arrow_table().to_pylist()
+        self._calibrated = pa.Table.from_pylist(list(calibrated_rows(rows, stretches)),
+                                                schema=arrow_schema(partitions=True))
+        self._con.register("summaries_calibrated", self._calibrated)
+        self._con.execute("CREATE OR REPLACE TEMP VIEW summaries AS SELECT * FROM summaries_calibrated")
+
+    def _run(self, config: AggregateConfig, which: str) -> list[dict]:
         from edge.depot.aggregate import _set_variables
 
-        self._view(dataset, days)
         _set_variables(self._con, config)
         try:
             cur = self._con.execute(SECTION_SQL if which == "section" else RMS_SQL)
@@ -411,12 +454,25 @@ class SparkEngine(QueryEngine):
         df.createOrReplaceTempView("summaries_all")
         self._spark.sql(f"SELECT * FROM summaries_all WHERE {days.where()}").createOrReplaceTempView("summaries")
 
-    def _count(self, dataset: Path, days: DayRange) -> int:
-        self._view(dataset, days)
+    def _count(self) -> int:
         return int(self._spark.sql("SELECT count(*) FROM summaries").collect()[0][0])
 
-    def _query(self, dataset: Path, days: DayRange, config: AggregateConfig, which: str) -> list[dict]:
-        self._view(dataset, days)
+    def _calibrate(self, stretches: list[dict]) -> None:
+        # the re-compensation runs in Spark's Python workers, partition by partition
+        # (on a cluster, roughlog[depot] must be installed on the executors)
+        schema = _spark_schema()
+        names = schema.fieldNames()
+
+        def calibrate_partition(rows):
+            from edge.depot.dataset import calibrated_rows
+
+            for new in calibrated_rows((r.asDict() for r in rows), stretches):
+                yield tuple(new.get(n) for n in names)
+
+        rdd = self._spark.table("summaries").rdd.mapPartitions(calibrate_partition)
+        self._spark.createDataFrame(rdd, schema).createOrReplaceTempView("summaries")
+
+    def _run(self, config: AggregateConfig, which: str) -> list[dict]:
         df = self._spark.sql(spark_sql(which, config))
         names = df.columns
         return _records(names, (tuple(r) for r in df.collect()))
