@@ -1,16 +1,23 @@
-"""Settling of the pre-whitening after a start (or a break): how long, and at what cost.
+"""Settling of the pre-whitening after a start or a break: how long, and at what accuracy.
 
 The derivation discards the samples within the pre-whitening's settling time after a
-start, a restart or a break in the stream (discard reason "settling"; docs/derivation.md).
-The settling time follows the corner f_c of the leaky double integrator G_1
-(`prewhiten_corner_hz`, default 0.5 Hz): the envelope of its impulse response must fall
-to 1e-4 of its peak. For each corner this prints the settling time (s, and m at 20 m/s),
-the largest band-level difference of the first complete sections of a cold start from
-the same sections derived with a long run-in (a frequency-domain record, 10 kHz, 10 m/s,
-seed 3), and the lowest speed at which the 1 m band is still valid in inverse mode (its
-lower edge 0.891 cycles/m must be where |G H|^2 >= inverse_min_response = 0.7): the
-price of a higher corner.
-Run: python bench/settle.py [--corners 0.5,2.0]
+start, a restart or a break in the stream (discard reason "settling"; docs/derivation.md
+"Settling"). Two structures are compared, each at its own settling time:
+
+* ``fit 0``: today's until this change, the zero-state output waits for the envelope of
+  G_1's impulse response to fall to 1e-4 of its peak (4.16 s at the 0.5 Hz corner);
+* ``fit 1 s`` (the default, ``prewhiten_settle_fit_s = 1.0``): G_1's missing state is
+  estimated over the first second of output and taken off
+  (``edge.core.inverse.settle_initial_state``); the settling time is the FIR's length.
+
+For each, one-segment sections (4 m, hop 2 m, so that every segment is compared alone)
+of a frequency-domain record (10 kHz, random roughness, seed 3, a 9.81 m/s^2 offset) are
+derived after a cold start at 120 m, and after a 0.5 s break (samples fed as missing) in
+a run that started long before, and compared band by band with the same segments of a
+run with a long run-in and no break (the steady state: the independent reference). It
+prints the time from the start (or from the break's end) to the first kept segment, in
+s and in m, and the largest band-level difference over the first ten kept segments.
+Run: python bench/settle.py [--speeds 5,10,20]
 """
 
 from __future__ import annotations
@@ -27,42 +34,53 @@ import numpy as np
 from edge.core.derivation import DerivationConfig, SectionDeriver
 from sim.freqdomain import constant_speed_record, random_profile
 
-FS, V = 10000.0, 10.0
+FS = 10000.0
+START_M = 120.0
+BREAK_S = 0.5
 
 
-def derive(a, pos, i0, cfg):
+def derive(a, pos, cfg, i0=0, valid=None):
     d = SectionDeriver(FS, cfg, 1)
     out = []
     for k in range(i0, a.size, 2000):
-        out += d.feed(a[k:k + 2000], pos[k:k + 2000])
+        out += d.feed(a[k:k + 2000], pos[k:k + 2000], None if valid is None else valid[k:k + 2000])
     return {s.index: s for s in out + d.flush()}, d
+
+
+def first_kept(got, ref, t0_m, v):
+    rows = [((s.chainage_start_m - t0_m) / v, float(np.nanmax(np.abs(s.levels_db - ref[i].levels_db))))
+            for i, s in sorted(got.items()) if i in ref and s.segments_used == 1 and s.chainage_start_m >= t0_m]
+    return rows[:10]
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--corners", default="0.5,1.0,2.0,2.25")
+    ap.add_argument("--speeds", default="5,10,20")
     args = ap.parse_args()
     x, r = random_profile(260.0, 0.001, seed=3)
-    rec = constant_speed_record(x, r, V, FS, pad_m=20.0)
-    a, pos = rec.accel_mps2 + 9.81, rec.position_m
-    x0 = 120.0
-    i0 = int(np.searchsorted(pos, x0))
-    print(f"settling after a cold start at {x0:g} m, {FS:g} Hz, {V:g} m/s; load {os.getloadavg()[0]:.1f}")
-    for fc in (float(c) for c in args.corners.split(",")):
-        cfg = DerivationConfig(prewhiten_corner_hz=fc)
-        ref, d = derive(a, pos, 0, cfg)
-        got, _ = derive(a, pos, i0, cfg)
-        settle_s = d.prewhitening.settle_samples / FS
-        first = [(s.chainage_start_m, float(np.nanmax(np.abs(s.levels_db - ref[i].levels_db))))
-                 for i, s in sorted(got.items()) if s.segments_used == 10 and i in ref][:3]
-        f = np.linspace(0.5, 40.0, 4000)
-        ok = d.prewhitening.gh_magnitude_sq(f) >= cfg.inverse_min_response
-        f_low = float(f[np.argmax(ok)])
-        v_1m = f_low / (1.0 * 10 ** -0.05)
-        worst = max(e for _, e in first)
-        print(f"corner {fc:g} Hz: settling {settle_s:.2f} s ({settle_s * 20:.0f} m at 20 m/s); first complete "
-              f"sections at {', '.join(f'{(c - x0) / V:.1f} s' for c, _ in first)} after the start, "
-              f"max |dL| {worst:.3f} dB; 1 m band valid from {v_1m:.1f} m/s")
+    print(f"settling of the pre-whitening (corner 0.5 Hz), {FS:g} Hz, one-segment sections; "
+          f"load {os.getloadavg()[0]:.1f}")
+    for v in (float(s) for s in args.speeds.split(",")):
+        rec = constant_speed_record(x, r, v, FS, pad_m=20.0)
+        a, pos = rec.accel_mps2 + 9.81, rec.position_m
+        i0 = int(np.searchsorted(pos, START_M))
+        valid = np.ones(a.size, dtype=bool)
+        valid[i0: i0 + int(BREAK_S * FS)] = False
+        end_m = float(pos[i0 + int(BREAK_S * FS)])
+        for fit in (0.0, 1.0):
+            cfg = DerivationConfig(segments_per_section=1, section_hop_m=2.0, prewhiten_settle_fit_s=fit)
+            ref, d = derive(a, pos, cfg)
+            settle_s = d.prewhitening.settle_samples / FS
+            for what, got, t0 in (("start", derive(a, pos, cfg, i0=i0)[0], START_M),
+                                  (f"after a {BREAK_S:g} s break", derive(a, pos, cfg, valid=valid)[0], end_m)):
+                rows = first_kept(got, ref, t0, v)
+                if not rows:
+                    print(f"v {v:g} m/s, fit {fit:g} s, {what}: no kept segment")
+                    continue
+                t_first = rows[0][0]
+                print(f"v {v:g} m/s, fit {fit:g} s (settling {settle_s:.2f} s), {what}: first kept segment "
+                      f"{t_first:.2f} s ({t_first * v:.1f} m) after it, max |dL| over the first "
+                      f"{len(rows)} {max(e for _, e in rows):.3f} dB")
     return 0
 
 

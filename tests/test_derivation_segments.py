@@ -350,9 +350,10 @@ def test_antialias_cutoff_limits_bands(mode):
 @pytest.mark.parametrize("mode", ["paper", "inverse"])
 def test_a_gap_in_the_stream_discards_the_settling_after_it(mode):
     # 20 s at 10 m/s, 1 s of samples lost at 10 s (100-110 m), the rest fed as it came:
-    # with mark_gap() every segment within the pre-whitening's settling time after the
-    # gap is "missing-samples"; without it those sections would take the filter's
-    # transient over the gap for roughness
+    # with mark_gap() the segments within the pre-whitening's settling time after the gap
+    # (one FIR length: its state is estimated again after the gap, docs/derivation.md
+    # "Settling") are "settling", and the sections after it match the same sections of
+    # the run with nothing lost (the steady state)
     fs, v = 2000.0, 10.0
     t = np.arange(int(20 * fs)) / fs
     a, pos = noise(t.size), v * t
@@ -360,24 +361,27 @@ def test_a_gap_in_the_stream_discards_the_settling_after_it(mode):
     i_gap = int(np.argmax(lost))
     a_after, pos_after = a[~lost][i_gap:], pos[~lost][i_gap:]
 
-    def derive(mark):
+    def derive(mark, whole=False):
         d = SectionDeriver(fs, DerivationConfig(mode=mode), 1)
-        out = d.feed(a[:i_gap], pos[:i_gap])
-        if mark:
-            out += d.mark_gap()
-        out += d.feed(a_after, pos_after)
+        if whole:
+            out = d.feed(a, pos)
+        else:
+            out = d.feed(a[:i_gap], pos[:i_gap])
+            if mark:
+                out += d.mark_gap()
+            out += d.feed(a_after, pos_after)
         return d, {s.index: s for s in out + d.flush()}
 
     d, marked = derive(True)
-    _, unmarked = derive(False)
-    settled_m = 110.0 + d.prewhitening.settle_samples / fs * v  # 151.6 m
-    inside = [i for i, s in marked.items() if s.chainage_start_m >= 110.0 and s.chainage_end_m <= settled_m]
-    after = [i for i, s in marked.items() if s.chainage_start_m >= settled_m and s.chainage_end_m <= 190.0]
-    assert inside and after
-    for i in inside:
-        assert marked[i].segments_used == 0 and marked[i].segments_discarded == {"settling": 10}
-        assert unmarked[i].segments_used == 10  # what mark_gap prevents
+    _, whole = derive(False, whole=True)
+    settled_m = 110.0 + d.prewhitening.settle_samples / fs * v  # 111.0 m
+    assert settled_m <= 111.01
+    straddling = [s for s in marked.values() if s.chainage_start_m < settled_m < s.chainage_end_m]
+    assert straddling and all(s.segments_discarded.get("settling", 0) >= 1 for s in straddling)
+    after = [i for i, s in marked.items() if s.chainage_start_m >= settled_m and s.chainage_end_m <= 180.0]
+    assert after
     for i in after:
         assert marked[i].segments_used == 10
+        assert np.nanmax(np.abs(marked[i].levels_db - whole[i].levels_db)) <= 0.05
     before = [i for i, s in marked.items() if 45.0 <= s.chainage_start_m and s.chainage_end_m <= 100.0]
     assert before and all(marked[i].segments_used == 10 for i in before)

@@ -91,6 +91,10 @@ class DerivationConfig:
             paper's procedure exactly as written).
         prewhiten_corner_hz: corner of the leaky double integrator in G [Hz].
         prewhiten_fir_s: length of G's FIR part [s].
+        prewhiten_settle_fit_s: after a start or a break, G's missing state is estimated
+            over this much output and taken off, so that the output is usable one FIR
+            length later (docs/derivation.md "Settling") [s]; 0: not estimated, the
+            output waits for the envelope of G's impulse response (4.16 s at 0.5 Hz).
         max_frequency_hz: lines above it are not valid (an anti-alias filter's pass
             band edge), or None.
         position_jitter_m: backward steps of the position up to this are noise (held);
@@ -132,6 +136,7 @@ class DerivationConfig:
     prewhiten: bool = True
     prewhiten_corner_hz: float = 0.5
     prewhiten_fir_s: float = 0.1
+    prewhiten_settle_fit_s: float = 1.0
     max_frequency_hz: float | None = None
     position_jitter_m: float = 0.1
     position_jump_m: float = 0.1
@@ -167,6 +172,7 @@ class DerivationConfig:
         num("band_lambda_max_m", 0)
         num("prewhiten_corner_hz", 0)
         num("prewhiten_fir_s", 0)
+        num("prewhiten_settle_fit_s", 0, lo_open=False)
         num("position_jitter_m", 0, lo_open=False)
         num("position_jump_m", 0)
         num("inverse_v_min_mps", 0)
@@ -496,7 +502,8 @@ class SectionDeriver:
             top = min(0.45 * self.fs, 2.0 * cfg.v_max_mps * hi[-1])
             self.prewhitening = design_prewhitening(self.fs, cfg.vehicle_track, top_hz=top,
                                                     corner_hz=cfg.prewhiten_corner_hz,
-                                                    fir_duration_s=cfg.prewhiten_fir_s)
+                                                    fir_duration_s=cfg.prewhiten_fir_s,
+                                                    settle_fit_s=cfg.prewhiten_settle_fit_s)
         else:
             self.prewhitening = identity_prewhitening(self.fs, cfg.vehicle_track)
         if anti_alias is not None:
@@ -567,7 +574,8 @@ class SectionDeriver:
             self._stretch_cells = np.round(np.arange(_STRETCHES + 1) * (nc / _STRETCHES)).astype(np.intp)
         # samples staged before they are processed: about 0.8 s (bounded latency), at most _CHUNK
         self._chunk = int(min(_CHUNK, max(256, 1 << int(math.ceil(math.log2(0.8 * self.fs))))))
-        cap = self._cap_seg + 2 * self._chunk + self._pw._nfft + 16
+        # the pre-whitener holds up to K outputs back after a start or a break (settling)
+        cap = self._cap_seg + 2 * self._chunk + self._pw._nfft + self.prewhitening.fit_samples + 16
         self._cap = cap
         c = self.n_channels
         self._pos = np.zeros(cap)
@@ -584,6 +592,7 @@ class SectionDeriver:
         self._last_valid = None
         self._last_bad = -1   # global index ending the last long gap (the start counts as one)
         self._gap_run = 0     # length of a run of missing samples still open at the chunk end
+        self._resettle = False  # a break ended (or may end) before the next valid sample
         # runs of missing samples up to 50 ms are filled without waiting for G to settle:
         # measured, a 10 ms gap changes the following sections' levels by < 0.001 dB and a
         # 100 ms gap by 0.045 dB (docs/derivation.md)
@@ -682,6 +691,7 @@ class SectionDeriver:
             raise ValueError("mark_gap() after flush(): create a new SectionDeriver for a new run")
         out = self._ingest_stage()  # the samples before the gap are not flagged
         self._last_bad = max(self._last_bad, self._in)  # the first sample after the gap anchors the settling
+        self._resettle = True
         self._nw_fill = 0
         return out
 
@@ -793,7 +803,7 @@ class SectionDeriver:
         # pre-whiten (aligned output, with latency); one channel-first copy serves both the
         # filter and the raw buffer (transposed copies are the slow kind)
         a_cf = np.ascontiguousarray(a.T)
-        y = self._pw.process_cf(a_cf)
+        y = self._prewhiten(a_cf, v, long_ends)
         # store metadata for positioned samples (unpositioned samples before any fix are dropped)
         keep = np.isfinite(pe)
         if not np.all(keep):
@@ -816,6 +826,30 @@ class SectionDeriver:
             self._n += m
         self._store_y(y)
         return self._resolve_segments(final=False)
+
+    def _prewhiten(self, a_cf: np.ndarray, v: np.ndarray, long_ends: np.ndarray) -> np.ndarray:
+        """G over a chunk, its state estimated again from the first valid sample after each
+        long run of missing samples or lost block (StreamingPrewhitener.resettle_cf)."""
+        n = a_cf.shape[1]
+        cuts = {int(e) for e in long_ends if e < n}
+        if self._gap_run > self._gap_free:
+            self._resettle = True  # the run is still open: it ends in a later chunk
+            cuts.discard(n)
+        elif self._resettle and np.any(v):
+            cuts.add(int(np.argmax(v)))  # after mark_gap(), or a run that ended with the last chunk
+            self._resettle = False
+        if not cuts:
+            return self._pw.process_cf(a_cf)
+        parts = []
+        prev = 0
+        for c in sorted(cuts):
+            if c > prev:
+                parts.append(self._pw.process_cf(a_cf[:, prev:c]))
+            parts.append(self._pw.resettle_cf())
+            prev = c
+        if prev < n:
+            parts.append(self._pw.process_cf(a_cf[:, prev:]))
+        return np.concatenate(parts, axis=1)
 
     def _store_y(self, y) -> None:
         """Put channel-first pre-whitened samples (C, m) into the rows they belong to."""

@@ -19,6 +19,13 @@ G is the cascade of
     receptance only (no coupled resonance), so a short FIR (0.1 s) represents it.
 The FIR's delay D is removed exactly: output sample n is aligned with input sample n.
 
+After a start (or a break in the stream) G_1's state does not hold the unknown past, and
+the zero-state output misses a transient that decays only with 1/omega_c (0.32 s at
+0.5 Hz; the envelope needs 4.16 s to fall to 1e-4). That transient lies in the span of
+G_1's two free responses, so it is estimated from the first seconds of output and taken
+off (`settle_initial_state`, docs/derivation.md "Settling"): the output is usable after
+the FIR's length instead of the envelope's settling time.
+
 `prewhiten` is the one-shot reference; `StreamingPrewhitener` gives the same samples
 for any block sizes, in fixed memory (overlap-save FFT convolution).
 """
@@ -62,6 +69,9 @@ class Prewhitening:
         settle_samples: samples after a start or a gap during which the output is not trusted.
         corner_hz, top_hz: design corner of G_1 and top of the 1/Q design band [Hz].
         params: the VehicleTrack whose H the filter inverts.
+        fit_samples: K, the IIR outputs over which the state missing after a start or a
+            break is estimated and taken off (`settle_initial_state`); 0: not estimated
+            (the output then needs the envelope's settling time).
     """
 
     sample_rate_hz: float
@@ -74,6 +84,7 @@ class Prewhitening:
     params: VehicleTrack
     _table: np.ndarray = field(repr=False)
     _fast: tuple | None = field(default=None, repr=False)
+    fit_samples: int = 0
 
     def _tables(self) -> tuple:
         """Tables on the grid f_i = i f_s / 2^17 (built on first use, inverse mode only).
@@ -152,7 +163,8 @@ class Prewhitening:
 
 def design_prewhitening(sample_rate_hz: float, params: VehicleTrack = VehicleTrack(),
                         top_hz: float | None = None, corner_hz: float = 0.5,
-                        fir_duration_s: float = 0.1, settle_rel: float = 1e-4) -> Prewhitening:
+                        fir_duration_s: float = 0.1, settle_rel: float = 1e-4,
+                        settle_fit_s: float = 1.0) -> Prewhitening:
     """Design G ~ 1/H for a sample rate.
 
     Parameters
@@ -169,8 +181,13 @@ def design_prewhitening(sample_rate_hz: float, params: VehicleTrack = VehicleTra
     fir_duration_s : float
         Length of G_2 [s] (M = odd number of taps nearest to it).
     settle_rel : float
-        The settling time is where the envelope of G_1's impulse response stays below
-        settle_rel times its peak, plus the FIR length.
+        Without the state estimate (settle_fit_s = 0), the settling time is where the
+        envelope of G_1's impulse response stays below settle_rel times its peak, plus
+        the FIR length.
+    settle_fit_s : float
+        Length [s] of the IIR output after a start or a break over which G_1's missing
+        state is estimated and taken off (`settle_initial_state`); the settling time is
+        then the FIR's length (its half before and after a sample). 0: no estimate.
     """
     if not (math.isfinite(sample_rate_hz) and sample_rate_hz > 0):
         raise ValueError(f"sample_rate_hz must be finite and > 0, got {sample_rate_hz!r}")
@@ -183,6 +200,8 @@ def design_prewhitening(sample_rate_hz: float, params: VehicleTrack = VehicleTra
         raise ValueError(f"corner_hz must be in (0, top_hz/10), got {corner_hz!r}")
     if not (fir_duration_s > 0):
         raise ValueError(f"fir_duration_s must be > 0, got {fir_duration_s!r}")
+    if not (math.isfinite(settle_fit_s) and settle_fit_s >= 0):
+        raise ValueError(f"settle_fit_s must be finite and >= 0, got {settle_fit_s!r}")
     wc = 2 * np.pi * corner_hz
     z, p, k = signal.bilinear_zpk([], [-wc] * 2, 1.0, fs)
     sos = signal.zpk2sos(z, p, k)
@@ -212,6 +231,13 @@ def design_prewhitening(sample_rate_hz: float, params: VehicleTrack = VehicleTra
     env = np.abs(imp)
     above = np.nonzero(env > settle_rel * env.max())[0]
     settle = int(above[-1] + 1) + m
+    fit_n = int(round(settle_fit_s * fs))
+    if fit_n:
+        # measured (bench/settle.py): with the state estimated over 1 s, the segments from
+        # 0.2 s after a cold start are within 0.006 dB of a long run-in's; what is left
+        # is the FIR's reach into the past, one FIR length
+        fit_n = max(fit_n, 4 * m)
+        settle = m
 
     # table of |G_2 Q|^2, Q = H / (-omega^2), Q(0) = 1 (the magnitude does not depend on the delay)
     g2 = np.fft.rfft(taps, _TABLE_POINTS)
@@ -220,7 +246,57 @@ def design_prewhitening(sample_rate_hz: float, params: VehicleTrack = VehicleTra
     hq = transfer(2 * np.pi * ft[1:], params)
     q2[1:] = (hq.real ** 2 + hq.imag ** 2) / (2 * np.pi * ft[1:]) ** 4
     table = (g2.real ** 2 + g2.imag ** 2) * q2
-    return Prewhitening(fs, sos, taps, d, settle, float(corner_hz), float(top_hz), params, table)
+    return Prewhitening(fs, sos, taps, d, settle, float(corner_hz), float(top_hz), params, table,
+                        fit_samples=fit_n)
+
+
+def _zero_input_responses(sos: np.ndarray, n: int) -> np.ndarray:
+    """Phi (2 S, n): the output of the cascade `sos` (S sections) with no input, from each
+    unit state of its transposed direct form (scipy's zi layout, (S, 2), flattened)."""
+    n_s = sos.shape[0]
+    phi = np.empty((2 * n_s, n))
+    for j in range(2 * n_s):
+        zi = np.zeros((n_s, 2))
+        zi.flat[j] = 1.0
+        phi[j] = signal.sosfilt(sos, np.zeros(n), zi=zi)[0]
+    return phi
+
+
+def settle_initial_state(sos: np.ndarray, u: np.ndarray, n_fit: int) -> tuple[np.ndarray, np.ndarray]:
+    """The part of G_1's output that a start (or a break) left out, estimated from the output.
+
+    u (C, n) is the output of the cascade `sos` started at rest (or run through a break)
+    instead of from the state s the true input's past leaves. By linearity
+    u = u_true - Phi^T s, Phi the responses to the unit states (`_zero_input_responses`).
+    s is estimated by least squares over the first K = min(n_fit, n) samples, with a
+    constant c beside it (the sensor offset through G_1, which the segments' mean removal
+    takes out anyway):
+
+        (c, s_hat) = argmin sum_{k<K} (u_k - c - Phi_k^T s)^2,    u_settled = u - Phi^T s_hat
+
+    What s_hat leaves is the true output's own projection on Phi: slow content (below the
+    corner) that the steady output carries anyway. Returns (u_settled (C, n), dz (C, S, 2)):
+    dz is to be subtracted from the filter's state after the n samples (the same
+    correction carried on: the zero-input evolution of s_hat).
+    """
+    u = np.atleast_2d(np.asarray(u, dtype=float))
+    n = u.shape[1]
+    n_s = sos.shape[0]
+    k = min(int(n_fit), n)
+    dz = np.zeros((u.shape[0], n_s, 2))
+    if k < 2 * n_s + 2:  # too short to tell the modes from the constant: leave it
+        return u.copy(), dz
+    phi = _zero_input_responses(sos, n)
+    a = np.vstack([np.ones(k), phi[:, :k]]).T  # (K, 1 + 2S)
+    coef, *_ = np.linalg.lstsq(a, u[:, :k].T, rcond=None)
+    s_hat = coef[1:]  # (2S, C)
+    out = np.empty_like(u)
+    zeros = np.zeros(n)
+    for c in range(u.shape[0]):
+        # Phi^T s_hat and the state it ends in from one run, so that the two agree exactly
+        y, dz[c] = signal.sosfilt(sos, zeros, zi=s_hat[:, c].reshape(n_s, 2))
+        out[c] = u[c] - y
+    return out, dz
 
 
 def identity_prewhitening(sample_rate_hz: float, params: VehicleTrack = VehicleTrack()) -> Prewhitening:
@@ -236,7 +312,9 @@ def prewhiten(accel, design: Prewhitening) -> np.ndarray:
     The first sample a[0] is subtracted first (a sensor offset then makes neither a step
     nor a large constant whose rounding would swamp the weak lines; the difference,
     the constant G(0) a[0], is removed with each segment's mean), the input before the
-    start is taken as a[0] (zero state), and the last IIR output is held after the end.
+    start is taken as a[0] (zero state), the state that left out is estimated over the
+    first `design.fit_samples` outputs and taken off (`settle_initial_state`), the first
+    IIR output is held before the start and the last after the end.
     """
     a = np.asarray(accel, dtype=float)
     squeeze = a.ndim == 1
@@ -244,7 +322,18 @@ def prewhiten(accel, design: Prewhitening) -> np.ndarray:
         a = a[:, None]
     n = a.shape[0]
     a = a - a[0][None, :]  # G(a - a0) = G a - G(0) a0: a constant, removed with each segment's mean
-    u = signal.sosfilt(design.sos, a, axis=0)
+    if design.fit_samples and n:
+        # as the stream does it: the first K outputs settled, the rest from the corrected state
+        k = min(n, design.fit_samples)
+        u0, zf = signal.sosfilt(design.sos, a[:k], axis=0, zi=np.zeros((design.sos.shape[0], 2, a.shape[1])))
+        u0, dz = settle_initial_state(design.sos, u0.T, k)
+        if k < n:
+            u1 = signal.sosfilt(design.sos, a[k:], axis=0, zi=zf - np.moveaxis(dz, 0, 2))[0]
+            u = np.concatenate([u0.T, u1])
+        else:
+            u = u0.T
+    else:
+        u = signal.sosfilt(design.sos, a, axis=0)
     m, d = design.taps.size, design.delay_samples
     up = np.concatenate([np.repeat(u[:1], m - 1, axis=0), u, np.repeat(u[-1:], d, axis=0)])
     y = np.stack([np.convolve(up[:, c], design.taps)[m - 1 + d: m - 1 + d + n] for c in range(a.shape[1])], axis=1)
@@ -255,7 +344,9 @@ class StreamingPrewhitener:
     """Block-wise `prewhiten` in fixed memory: overlap-save FFT convolution after the IIR.
 
     `process(block)` takes (n, C) samples and returns the output samples complete so far,
-    in order (output k is G a at input k); the latency is D plus up to one FFT block.
+    in order (output k is G a at input k); the latency is D plus up to one FFT block,
+    and after the start and each `resettle_cf()` K = design.fit_samples more while G_1's
+    missing state is estimated (`settle_initial_state`).
     `flush()` returns the rest, holding the last IIR output after the end (as `prewhiten`).
     `process_cf` / `flush_cf` do the same on channel-first (C, n) arrays (no transposes).
     """
@@ -281,6 +372,13 @@ class StreamingPrewhitener:
         self._received = 0
         self._emitted = 0
         self._last_u = None
+        # settling (settle_initial_state): IIR outputs held back until K of them are in,
+        # after the start and after each `resettle_cf()`; K samples at most
+        self._fit_n = int(design.fit_samples)
+        self._held: list[np.ndarray] = []
+        self._n_held = 0
+        self._settling = self._fit_n > 0
+        self._started = False
 
     def _iir(self, at: np.ndarray) -> np.ndarray:
         if self._zi is None:
@@ -295,6 +393,32 @@ class StreamingPrewhitener:
         else:  # pragma: no cover - a scipy without the private kernel
             u, zi = signal.sosfilt(self._sos, u, axis=-1, zi=np.moveaxis(self._zi, 1, 0))
             self._zi = np.ascontiguousarray(np.moveaxis(zi, 0, 1))
+        return u
+
+    def resettle_cf(self) -> np.ndarray:
+        """A break in the stream ends before the next sample: estimate G_1's state error
+        again over the next K outputs (what the break left in the state is a transient in
+        the same span as at a start; the FIR's reach across the break is the caller's to
+        discard, one FIR length). Returns the outputs (C, m) this completes (those still
+        held from an earlier start or break, settled over what there is)."""
+        if not self._fit_n or self._identity:
+            return np.zeros((self.n_channels, 0))
+        outs = self._feed_fir(self._settle_held()) if self._held else []
+        self._settling = True
+        return self._collect(outs)
+
+    def _settle_held(self) -> np.ndarray:
+        """Estimate and take off the state error over the held outputs; returns them."""
+        if not self._held:
+            return np.zeros((self.n_channels, 0))
+        u = np.concatenate(self._held, axis=1) if len(self._held) > 1 else self._held[0]
+        self._held, self._n_held = [], 0
+        u, dz = settle_initial_state(self._sos, u, self._fit_n)
+        self._zi -= dz
+        if not self._started:
+            # before the start the FIR sees the first settled output held (as `prewhiten`)
+            self._buf[:, : self._fill] = u[:, :1]
+        self._settling = False
         return u
 
     def _run_fir(self) -> np.ndarray:
@@ -343,16 +467,37 @@ class StreamingPrewhitener:
         if self._identity:
             self._emitted += a.shape[1]
             return a.copy()
-        u = self._iir(np.ascontiguousarray(a))
+        outs: list = []
+        if self._settling:
+            # exactly K outputs are held and settled (as `prewhiten` does): the rest of the
+            # block is filtered from the corrected state
+            need = self._fit_n - self._n_held
+            self._held.append(self._iir(np.ascontiguousarray(a[:, :need])))
+            self._n_held += min(need, a.shape[1])
+            if self._n_held < self._fit_n:
+                return np.zeros((self.n_channels, 0))
+            outs = self._feed_fir(self._settle_held())
+            a = a[:, need:]
+        if a.shape[1]:
+            outs += self._feed_fir(self._iir(np.ascontiguousarray(a)))
+        return self._collect(outs)
+
+    def _feed_fir(self, u: np.ndarray) -> list:
+        self._started = True
         self._last_u = u[:, -1].copy()
-        return self._collect(self._push(u))
+        return self._push(u)
 
     def flush_cf(self) -> np.ndarray:
         """`flush` returning channel-first (C, m)."""
-        if self._identity or self._last_u is None:
+        if self._identity:
+            return np.zeros((self.n_channels, 0))
+        outs = []
+        if self._held:  # a run shorter than K: settled over what there is
+            outs = self._feed_fir(self._settle_held())
+        if self._last_u is None:
             return np.zeros((self.n_channels, 0))
         hold = np.repeat(self._last_u[:, None], self.design.delay_samples, axis=1)
-        outs = self._push(hold)
+        outs += self._push(hold)
         if self._fill > self._m - 1:
             outs.append(self._run_fir())
         return self._collect(outs, limit=self._received)
