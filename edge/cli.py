@@ -24,6 +24,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "compare": ("edge.commands.compare", "derived band levels beside the true roughness's (same sections, segments, Welch): error per band"),
     "plot": ("edge.commands.plot", "PNG plots: a section's spectrum, levels along the line per day, derived vs actual"),
     "replay": ("edge.commands.replay", "derive summaries from raw MCAP recordings offline, as the daemon does: DIR/summaries.jsonl"),
+    "convert": ("edge.commands.convert", "copy a raw recording with its accel blocks as protobuf (any MCAP tool decodes them) or binary"),
     "hil": ("edge.commands.hil", "hardware in the loop: play a simulated run over CAN + a GPS pty to the real daemon, check it, report"),
     "sim": ("edge.commands.sim", "simulate a run from a scenario: DIR/raw.mcap (as the daemon writes) + DIR/truth.csv"),
     "upload": ("edge.commands.upload", "send closed summaries/raw files to the depot server (verified, exactly once)"),

@@ -172,6 +172,6 @@ def test_bad_values_refused_by_name(tmp_path):
             w.write_accel(0, np.full((10, 2), 40000, np.int32), 0, 0)
     with pytest.raises(RawFormatError, match="bytes"):
         rawlog.decode_accel_block(b"\x28\x00\x02\x00\x05\x00\x00\x00" + b"\x00" * 32)  # says 5 rows, has none
-    bad = dict(_meta().to_json(), format_version=2)
+    bad = dict(_meta().to_json(), format_version=3)  # 1 and 2 are read (2: accel_encoding)
     with pytest.raises(RawFormatError, match="format_version"):
         RunMetadata.from_json(bad)

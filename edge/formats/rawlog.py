@@ -1,4 +1,4 @@
-"""Raw MCAP recordings, format version 1: the one writer and the one reader.
+"""Raw MCAP recordings, format versions 1 and 2: the one writer and the one reader.
 
 The simulator (`roughlog sim`), the daemon (`roughlog run`) and the replay
 (`roughlog replay`) all go through this module, so a simulated run and a run
@@ -9,6 +9,8 @@ Channels (all little-endian, times in integer nanoseconds):
 
     /roughlog/metadata   JSON   roughlog.RunMetadata   first message of every file
     /roughlog/accel      binary roughlog.AccelBlock    int16 ADC counts + counter
+                         (or protobuf roughlog.AccelBlock: format version 2 with
+                         accel_encoding "protobuf", edge.formats.accel_proto)
     /roughlog/gps/fix    JSON   foxglove.LocationFix   so Foxglove draws the route
     /roughlog/gps/nmea   JSON   roughlog.NmeaSentence  every line as received
     /roughlog/summary    JSON   roughlog.SectionSummary  the shared summary record
@@ -28,6 +30,7 @@ cut loses at most the last interval. The reader streams the file with
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import json
 import os
@@ -42,9 +45,14 @@ from mcap.reader import NonSeekingReader
 from mcap.writer import CompressionType, Writer
 
 from edge.errors import RoughlogError
+from edge.formats import accel_proto
 
 FORMAT_NAME = "roughlog-raw"
 FORMAT_VERSION = 1
+# version 2 is version 1 with the metadata's `accel_encoding` ("binary" or "protobuf");
+# a binary file is still written as version 1, byte for byte what it was
+FORMAT_VERSIONS_READ = (1, 2)
+ACCEL_ENCODINGS = ("binary", "protobuf")
 PROFILE = ""  # no ROS profile: our own channels plus a Foxglove well-known schema
 LIBRARY = f"roughlog edge.rawlog format {FORMAT_VERSION}"
 
@@ -144,6 +152,7 @@ METADATA_SCHEMA: dict[str, Any] = {
         "start_utc": {"type": ["string", "null"]},
         "file_index": {"type": "integer"},
         "extra": {"type": "object"},
+        "accel_encoding": {"enum": ["binary", "protobuf"], "description": "format version 2: /roughlog/accel's encoding"},
     },
     "required": ["format", "format_version", "sample_rate_hz", "n_channels", "scale_mps2_per_count"],
 }
@@ -203,6 +212,8 @@ class RunMetadata:
         source: "sim", "daemon", "hil", ...
         file_index: position of this file in a rotated series (0 first).
         extra: free-form JSON object (e.g. the scenario for simulated runs).
+        accel_encoding: "binary" (format version 1, the default) or "protobuf" (format
+            version 2: /roughlog/accel decodes with any MCAP protobuf decoder).
     """
 
     sample_rate_hz: float
@@ -218,8 +229,14 @@ class RunMetadata:
     file_index: int = 0
     extra: Mapping[str, Any] = field(default_factory=dict)
     format_version: int = FORMAT_VERSION
+    accel_encoding: str = "binary"
 
     def __post_init__(self) -> None:
+        if self.accel_encoding not in ACCEL_ENCODINGS:
+            raise RawFormatError(f"metadata accel_encoding must be one of {ACCEL_ENCODINGS}, "
+                                 f"got {self.accel_encoding!r}")
+        if self.accel_encoding != "binary" and self.format_version < 2:
+            object.__setattr__(self, "format_version", 2)  # what says so to an old reader
         if not (np.isfinite(self.sample_rate_hz) and self.sample_rate_hz > 0):
             raise RawFormatError(f"metadata sample_rate_hz must be > 0, got {self.sample_rate_hz!r}")
         if len(self.scale_mps2_per_count) == 0:
@@ -263,6 +280,8 @@ class RunMetadata:
                 "start_utc": self.start_utc,
                 "file_index": int(self.file_index),
                 "extra": dict(self.extra),
+                # version 1 has no such key: a binary file's metadata stays what it was
+                **({"accel_encoding": self.accel_encoding} if self.format_version >= 2 else {}),
             }
         )
 
@@ -271,8 +290,12 @@ class RunMetadata:
         if obj.get("format") != FORMAT_NAME:
             raise RawFormatError(f"metadata format is {obj.get('format')!r}, expected {FORMAT_NAME!r}")
         version = obj.get("format_version")
-        if version != FORMAT_VERSION:
-            raise RawFormatError(f"raw format_version {version!r} is not supported (this reader: {FORMAT_VERSION})")
+        if version not in FORMAT_VERSIONS_READ:
+            raise RawFormatError(f"raw format_version {version!r} is not supported (this reader: "
+                                 f"{', '.join(map(str, FORMAT_VERSIONS_READ))})")
+        encoding = obj.get("accel_encoding", "binary") if version >= 2 else "binary"
+        if encoding not in ACCEL_ENCODINGS:
+            raise RawFormatError(f"metadata accel_encoding {encoding!r} is not known (this reader: {ACCEL_ENCODINGS})")
         try:
             channels = tuple(
                 ChannelInfo(int(c["channel"]), c.get("axle_box"), c.get("rail"), c.get("name"))
@@ -292,6 +315,7 @@ class RunMetadata:
                 file_index=int(obj.get("file_index", 0)),
                 extra=dict(obj.get("extra") or {}),
                 format_version=int(version),
+                accel_encoding=str(encoding),
             )
         except (KeyError, TypeError, ValueError) as exc:
             if isinstance(exc, RawFormatError):
@@ -393,8 +417,10 @@ def encode_accel_block(
     scale_mps2_per_count: Sequence[float],
     sample_rate_hz: float,
     receive_monotonic_ns: int,
+    encoding: str = "binary",
 ) -> bytes:
-    """Encode one accel block (layout in ACCEL_SCHEMA_TEXT). Raises RawFormatError on bad input."""
+    """Encode one accel block: "binary" (layout in ACCEL_SCHEMA_TEXT) or "protobuf"
+    (edge.formats.accel_proto). Raises RawFormatError on bad input."""
     counts = np.asarray(counts)
     if counts.ndim == 1:
         counts = counts[:, None]
@@ -411,14 +437,24 @@ def encode_accel_block(
         raise RawFormatError(f"{scale.size} scales for {c} channels")
     if first_counter < 0 or first_counter >= 2**64:
         raise RawFormatError(f"first_counter {first_counter} outside 0..2^64-1")
+    if encoding == "protobuf":
+        return accel_proto.encode(first_counter, counts, scale, sample_rate_hz, receive_monotonic_ns)
+    if encoding != "binary":
+        raise RawFormatError(f"accel encoding must be one of {ACCEL_ENCODINGS}, got {encoding!r}")
     header = _ACCEL_FIXED.pack(
         ACCEL_HEADER_FIXED_BYTES + 4 * c, c, n, int(first_counter), int(receive_monotonic_ns), float(sample_rate_hz)
     )
     return header + scale.astype("<f4").tobytes() + np.ascontiguousarray(counts, dtype="<i2").tobytes()
 
 
-def decode_accel_block(data: bytes, log_time_ns: int = 0) -> AccelBlock:
-    """Decode one accel block; RawFormatError if its sizes do not add up."""
+def decode_accel_block(data: bytes, log_time_ns: int = 0, encoding: str = "binary") -> AccelBlock:
+    """Decode one accel block ("binary" or "protobuf"); RawFormatError if it does not add up."""
+    if encoding == "protobuf":
+        try:
+            first, counts, scale, rate, mono = accel_proto.decode(data)
+        except ValueError as exc:
+            raise RawFormatError(str(exc)) from exc
+        return AccelBlock(first, counts, scale, rate, mono, int(log_time_ns))
     if len(data) < ACCEL_HEADER_FIXED_BYTES:
         raise RawFormatError(f"accel block of {len(data)} bytes is shorter than its header")
     header_bytes, c, n, first, mono, rate = _ACCEL_FIXED.unpack_from(data, 0)
@@ -434,7 +470,8 @@ def decode_accel_block(data: bytes, log_time_ns: int = 0) -> AccelBlock:
 
 
 class RawWriter:
-    """Write a raw MCAP v1 file.
+    """Write a raw MCAP file: format version 1, or 2 when metadata.accel_encoding is
+    "protobuf" (the accel blocks then decode with any MCAP protobuf decoder).
 
     Parameters:
         path_or_stream: file path (opened "wb") or a binary stream we do not own.
@@ -491,9 +528,14 @@ class RawWriter:
         self._w.start(profile=PROFILE, library=LIBRARY)
         js = "jsonschema"
         self._ch_meta = self._channel(TOPIC_METADATA, "roughlog.RunMetadata", js, _json_bytes(METADATA_SCHEMA), "json")
-        self._ch_accel = self._channel(
-            TOPIC_ACCEL, ACCEL_SCHEMA_NAME, ACCEL_SCHEMA_ENCODING, ACCEL_SCHEMA_TEXT.encode(), ACCEL_ENCODING
-        )
+        self._proto = metadata.accel_encoding == "protobuf"
+        if self._proto:
+            self._ch_accel = self._channel(TOPIC_ACCEL, accel_proto.SCHEMA_NAME, accel_proto.SCHEMA_ENCODING,
+                                           accel_proto.schema_data(), accel_proto.MESSAGE_ENCODING)
+        else:
+            self._ch_accel = self._channel(
+                TOPIC_ACCEL, ACCEL_SCHEMA_NAME, ACCEL_SCHEMA_ENCODING, ACCEL_SCHEMA_TEXT.encode(), ACCEL_ENCODING
+            )
         self._ch_fix = self._channel(TOPIC_FIX, "foxglove.LocationFix", js, _json_bytes(LOCATION_FIX_SCHEMA), "json")
         self._ch_nmea = self._channel(TOPIC_NMEA, "roughlog.NmeaSentence", js, _json_bytes(NMEA_SCHEMA), "json")
         self._ch_summary = self._channel(
@@ -503,7 +545,7 @@ class RawWriter:
         # the metadata's log time: the host's now, or (a simulated run) the same clock its data use
         now_ns = time.time_ns() if start_time_ns is None else int(start_time_ns)
         self._add(self._ch_meta, _json_bytes(metadata.to_json()), now_ns, now_ns)
-        self._w.add_metadata("roughlog", {"format": FORMAT_NAME, "format_version": str(FORMAT_VERSION),
+        self._w.add_metadata("roughlog", {"format": FORMAT_NAME, "format_version": str(metadata.format_version),
                                           "metadata_json": json.dumps(metadata.to_json())})
         self.flush(fsync=fsync_interval_s is not None)
 
@@ -569,8 +611,27 @@ class RawWriter:
             self.metadata.scale_mps2_per_count if scale_mps2_per_count is None else scale_mps2_per_count,
             self.metadata.sample_rate_hz if sample_rate_hz is None else sample_rate_hz,
             receive_monotonic_ns,
+            encoding=self.metadata.accel_encoding,
         )
         self._add(self._ch_accel, data, log_time_ns, log_time_ns)
+
+    def write_item(self, item: Any) -> None:
+        """Append an item as RawReader yields it (a repeated RunMetadata is skipped: the
+        file's own is already its header). Copies a recording message for message."""
+        if isinstance(item, AccelBlock):
+            self.write_accel(item.first_counter, item.counts, item.receive_monotonic_ns, item.log_time_ns,
+                             scale_mps2_per_count=item.scale_mps2_per_count.tolist(),
+                             sample_rate_hz=item.sample_rate_hz)
+        elif isinstance(item, NmeaMessage):
+            self.write_nmea(item.text, item.receive_monotonic_ns, item.log_time_ns, source=item.source)
+        elif isinstance(item, FixMessage):
+            self.write_fix(item.latitude_deg, item.longitude_deg, item.fix_time_ns, item.log_time_ns,
+                           altitude_m=item.altitude_m, horizontal_variance_m2=item.horizontal_variance_m2)
+        elif isinstance(item, JsonMessage):
+            if item.topic == TOPIC_SUMMARY:
+                self.write_summary(item.record, item.log_time_ns)
+            else:
+                self.write_status(item.record, item.log_time_ns)
 
     def write_sample_block(self, block: Any, log_time_ns: int) -> int:
         """Append a `drivers.types.SampleBlock`: each run of valid rows becomes one accel block.
@@ -711,7 +772,7 @@ class RawReader:
             try:
                 reader = NonSeekingReader(f, validate_crcs=True)
                 for schema, channel, message in reader.iter_messages(log_time_order=False):
-                    item = self._decode(channel.topic, message)
+                    item = self._decode(channel.topic, message, channel.message_encoding)
                     if item is not None:
                         self.messages_read += 1
                         yield item
@@ -723,9 +784,14 @@ class RawReader:
         if self.metadata is None:
             raise RawFormatError(f"{self.path}: no {TOPIC_METADATA} record: not a roughlog raw file (or torn before it)")
 
-    def _decode(self, topic: str, message: Any) -> Any:
+    def _decode(self, topic: str, message: Any, message_encoding: str = ACCEL_ENCODING) -> Any:
         try:
             if topic == TOPIC_ACCEL:
+                if message_encoding == accel_proto.MESSAGE_ENCODING:
+                    return decode_accel_block(message.data, message.log_time, encoding="protobuf")
+                if message_encoding != ACCEL_ENCODING:
+                    raise RawFormatError(f"{TOPIC_ACCEL} message encoding {message_encoding!r} is not known "
+                                         f"(this reader: {ACCEL_ENCODING!r}, {accel_proto.MESSAGE_ENCODING!r})")
                 return decode_accel_block(message.data, message.log_time)
             if topic == TOPIC_METADATA:
                 meta = RunMetadata.from_json(json.loads(message.data))
@@ -755,6 +821,32 @@ class RawReader:
                 raise RawFormatError(f"{self.path}: malformed {topic} message: {exc!r}") from exc
             self.malformed += 1
             return None
+
+
+def convert(src: str | os.PathLike, dst: str | os.PathLike, accel_encoding: str, compression: str = "zstd") -> int:
+    """Copy the recording `src` to `dst` with its accel blocks in `accel_encoding`
+    ("binary": format version 1; "protobuf": version 2). Every message is kept, with its
+    times; a torn `src` gives what its complete chunks hold and raises RawFormatError
+    after writing it (so that nothing is lost silently). Returns the messages written."""
+    if accel_encoding not in ACCEL_ENCODINGS:
+        raise RawFormatError(f"accel encoding must be one of {ACCEL_ENCODINGS}, got {accel_encoding!r}")
+    reader = RawReader(src)
+    items = iter(reader)
+    meta = next(items)
+    out = dataclasses.replace(meta, accel_encoding=accel_encoding,
+                              format_version=2 if accel_encoding != "binary" else FORMAT_VERSION)
+    first = next(items, None)
+    # the metadata's log time: the first message's, so that every time stays on the source's clock
+    start_ns = getattr(first, "log_time_ns", None)
+    with RawWriter(dst, out, flush_interval_s=None, compression=compression, start_time_ns=start_ns) as w:
+        if first is not None:
+            w.write_item(first)
+        for item in items:
+            w.write_item(item)
+        n = w.messages_written
+    if reader.torn:
+        raise RawFormatError(f"{src} is torn ({reader.error}): {dst} holds its {n} complete messages")
+    return n
 
 
 def read_metadata(path: str | os.PathLike) -> RunMetadata:

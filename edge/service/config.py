@@ -113,6 +113,7 @@ class StorageConfig:
     quota_bytes: int = 8 * GiB
     reserve_bytes: int = 256 * MiB
     compression: str = "zstd"
+    accel_encoding: str = "binary"
 
     @property
     def raw_dir(self) -> Path:
@@ -483,6 +484,7 @@ def config_from_mapping(mapping: dict, source: str = "configuration") -> DaemonC
         quota_bytes=st.integer("quota_bytes", StorageConfig.quota_bytes, lo=1 * MiB, unit="bytes"),
         reserve_bytes=st.integer("reserve_bytes", StorageConfig.reserve_bytes, lo=0, unit="bytes"),
         compression=st.string("compression", StorageConfig.compression, choices=("zstd", "lz4", "none")),
+        accel_encoding=st.string("accel_encoding", StorageConfig.accel_encoding, choices=("binary", "protobuf")),
     )
     st.finish()
 

@@ -412,6 +412,7 @@ class Daemon:
             channels=tuple(rawlog.ChannelInfo(i, chans[i].axle_box if i in chans else None,
                                               chans[i].side if i in chans else None,
                                               chans[i].sensor_id if i in chans else None) for i in range(n)),
+            accel_encoding=cfg.storage.accel_encoding,
             # the vehicle-track it derives with, so that a replay uses the same (edge.core.provenance)
             extra={"config": cfg.source, "vehicle_track": vehicle_track_values(cfg.derivation.vehicle_track),
                    **({"anti_alias": cfg.adc.anti_alias.to_mapping()} if cfg.adc.anti_alias is not None else {}),

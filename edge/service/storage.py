@@ -46,7 +46,7 @@ import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterable
+from typing import Callable, Iterable
 
 import numpy as np
 
@@ -123,7 +123,7 @@ def recover_raw_file(partial: Path, compression: str = "zstd", chunk_size_bytes:
                               fsync_interval_s=None, compression=compression)
     try:
         for item in items:
-            _rewrite(writer, item)
+            writer.write_item(item)
             n += 1
     finally:
         writer.close()
@@ -132,23 +132,6 @@ def recover_raw_file(partial: Path, compression: str = "zstd", chunk_size_bytes:
     fsync_dir(partial.parent)
     return RecoveryReport(str(partial), "raw", "recovered", messages=n, torn=reader.torn, detail=reader.error or "",
                           output=str(final))
-
-
-def _rewrite(writer: rawlog.RawWriter, item: Any) -> None:
-    if isinstance(item, rawlog.AccelBlock):
-        writer.write_accel(item.first_counter, item.counts, item.receive_monotonic_ns, item.log_time_ns,
-                           scale_mps2_per_count=item.scale_mps2_per_count.tolist(), sample_rate_hz=item.sample_rate_hz)
-    elif isinstance(item, rawlog.NmeaMessage):
-        writer.write_nmea(item.text, item.receive_monotonic_ns, item.log_time_ns, source=item.source)
-    elif isinstance(item, rawlog.FixMessage):
-        writer.write_fix(item.latitude_deg, item.longitude_deg, item.fix_time_ns, item.log_time_ns,
-                         altitude_m=item.altitude_m, horizontal_variance_m2=item.horizontal_variance_m2)
-    elif isinstance(item, rawlog.JsonMessage):
-        if item.topic == rawlog.TOPIC_SUMMARY:
-            writer.write_summary(item.record, item.log_time_ns)
-        else:
-            writer.write_status(item.record, item.log_time_ns)
-    # a repeated RunMetadata (none is written today) is already in the new file's header
 
 
 def recover_summaries_file(partial: Path, torn_dir: Path) -> RecoveryReport:
