@@ -718,10 +718,14 @@ class Daemon:
         if not self._raw_recording():
             self.raw_skipped_full += 1
             return
+        taken = self.raw.messages_accepted
         try:
             self._store_raw(kind, item)
         except OSError as exc:
-            self.raw_skipped_full += 1
+            # skipped only if no writer took it: a failed fsync or close comes after the
+            # writer took the message, and the given-up file accounts for it (salvage)
+            if self.raw.messages_accepted == taken:
+                self.raw_skipped_full += 1
             self._raw_write_failed(exc)
         else:
             self._raw_backoff_s = 0.0

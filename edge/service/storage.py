@@ -433,6 +433,15 @@ class RawStore:
         self.files_abandoned = 0
         self._abandoned_messages: dict[Path, int] = {}
         self.messages_lost = 0  # raw messages written to a file given up and not in its salvaged copy
+        self._accepted_done = 0  # messages the writers of closed and given-up files took
+
+    @property
+    def messages_accepted(self) -> int:
+        """Messages (less the metadata) handed to a writer so far, in every file of the run: a
+        message taken before a write error is the given-up file's to account for (its
+        salvaged copy, or `messages_lost`), not the caller's to count as skipped."""
+        current = max(0, self._writer.messages_written - 1) if self._writer is not None else 0
+        return self._accepted_done + current
 
     @property
     def path(self) -> Path | None:
@@ -491,6 +500,7 @@ class RawStore:
         except (OSError, rawlog.RawFormatError):
             self.abandon()
             raise
+        self._accepted_done += max(0, writer.messages_written - 1)
         self._writer = None
         self._path = None
         self._index += 1
@@ -539,6 +549,7 @@ class RawStore:
                         pass
         self._broken.append(path)
         self._abandoned_messages[path] = max(0, writer.messages_written - 1)  # less its metadata message
+        self._accepted_done += self._abandoned_messages[path]
         return path
 
     def salvage(self) -> list[RecoveryReport]:
