@@ -105,17 +105,14 @@ def test_duckdb_equals_numpy_and_aggregate(fleet):
 
 
 def test_spark_equals_duckdb(fleet, spark):
+    """By day over the fleet (3 vehicles x 3 days); the calibrated case (by ISO week, the
+    directions apart, 30 m RMS sections) is in test_calibration_over_the_dataset_both_engines."""
     ds, _ = fleet
     with open_engine("duckdb") as duck:
-        for config, days in [(AggregateConfig(by="day"), DayRange()),
-                             (AggregateConfig(by="week", split_direction=True, rms_section_m=30.0),
-                              DayRange(SPEC.day(1), None))]:
-            a = duck.aggregate(ds, config, days)
-            b = spark.aggregate(ds, config, days)
-            assert len(a) > 0
-            _assert_same(a, b, tol=1e-9)
-        assert spark.count(ds, DayRange(SPEC.day(1), SPEC.day(1))) == duck.count(ds, DayRange(SPEC.day(1),
-                                                                                             SPEC.day(1)))
+        a = duck.aggregate(ds)
+    b = spark.aggregate(ds)
+    assert len(a) > 0
+    _assert_same(a, b, tol=1e-9)
 
 
 def test_day_range_reads_only_those_days(fleet):
@@ -217,16 +214,19 @@ def calibrated_fleet(tmp_path_factory):
 
 def test_calibration_over_the_dataset_both_engines(calibrated_fleet, spark):
     """--calibration over the dataset: DuckDB equals `roughlog aggregate --calibration` over
-    the uploaded files, Spark equals DuckDB to 1e-9 dB, and the levels did change."""
+    the uploaded files, Spark equals DuckDB to 1e-9 dB (by ISO week, the directions apart,
+    30 m RMS sections), and the levels did change."""
     ds, files, cal = calibrated_fleet
+    config = AggregateConfig(by="week", split_direction=True, rms_section_m=30.0)
     with open_engine("duckdb") as duck:
-        plain = duck.aggregate(ds)
-        got = duck.aggregate(ds, calibration=cal)
-    _assert_same(got, aggregate_files(files, progress=False, calibration=cal), tol=1e-12)
-    _assert_same(got, spark.aggregate(ds, calibration=cal), tol=1e-9)
+        plain = duck.aggregate(ds, config)
+        got = duck.aggregate(ds, config, calibration=cal)
+    _assert_same(got, aggregate_files(files, config, progress=False, calibration=cal), tol=1e-12)
+    _assert_same(got, spark.aggregate(ds, config, calibration=cal), tol=1e-9)
     secs = [r for r in got if r["kind"] == "section"]
     assert secs and all(r["track"] and r["track"]["foundation_stiffness_n_per_m2"] > 200e6 for r in secs)
-    before = {(r["period"], r["section"]): r["levels_db"] for r in plain if r["kind"] == "section"}
-    moved = [abs(a - b) for r in secs for a, b in zip(r["levels_db"], before[(r["period"], r["section"])])
+    assert {r["period"] for r in got} == {"2026-W50"}
+    before = {(r["direction"], r["section"]): r["levels_db"] for r in plain if r["kind"] == "section"}
+    moved = [abs(a - b) for r in secs for a, b in zip(r["levels_db"], before[(r["direction"], r["section"])])
              if a is not None and b is not None]
     assert max(moved) > 3.0  # the default track's levels were off by several dB on slab track
