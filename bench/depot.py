@@ -3,10 +3,12 @@
 The fleet is synthetic (sim/fleet.py), generated here: `--vehicles` trams (100) with
 `--channels` axle boxes (4) each, every day `--passes` passes over a route of
 `--sections` sections. A real tram writes some 15,000 sections a day per channel;
-this machine (2 shared cores, a 15-minute budget) cannot hold 30 days of that, so the
-route is shortened (default 50 sections x 2 passes = 100 section records a channel a
-day, 1/150 of the real count) and the figures are extrapolated linearly in records
-from the slope between 10 and 30 days, which the table shows.
+this machine (2 cores shared with three other engineers, a 15-minute budget, Spark
+local[2] at about 2 ms a record under that load) cannot hold 30 days of that, so the
+route is shortened (default 10 sections x 2 passes = 20 section records a channel a
+day, 1/750 of the real count; 8,000 records a fleet-day) and the figures are
+extrapolated linearly in records from the slope between 10 and 30 days, which the
+table shows.
 
 1. Day 1 is written as the uploader leaves it on the depot server
    ({vehicle}/{date}/{name}.jsonl, one file per tram) and ingested by
@@ -88,7 +90,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--vehicles", type=int, default=100)
     ap.add_argument("--channels", type=int, default=4)
-    ap.add_argument("--sections", type=int, default=50)
+    ap.add_argument("--sections", type=int, default=10)
     ap.add_argument("--passes", type=int, default=2)
     ap.add_argument("--days", default="1,10,30", help="the sizes measured, days (the largest is generated)")
     ap.add_argument("--duckdb-memory", default="2GB", help="DuckDB memory_limit (default 2GB)")
@@ -184,6 +186,19 @@ def main() -> int:
               f"at the measured wall rate, {real_day * ingest_cpu_s / r.records / 60:.0f} CPU min (one process); a day's aggregation by DuckDB {real_day * duck_slope:.0f} s, "
               f"30 days {30 * real_day * duck_slope / 60:.0f} min, a year {365 * real_day * duck_slope / 3600:.1f} h; "
               f"a year of Parquet {365 * real_day * mb_per_record / 1e6:.2f} TB")
+        ram_mb = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 1e6
+        if rss_slope > 0:
+            fit = b["records"] + (0.8 * ram_mb - b["duck_rss_mb"]) / rss_slope
+            print(f"one machine: DuckDB's peak RSS reaches 80 % of this machine's {ram_mb / 1e3:.0f} GB at about "
+                  f"{fit / 1e6:.0f} million records = {fit / real_day:.1f} days of the real fleet; beyond that it "
+                  f"must spill to disk (--memory-limit) and a year ({365 * real_day / 1e9:.1f} billion records) "
+                  f"is {365 * real_day / fit:.0f} x that")
+        if "spark_s" in b and duck_slope > 0:
+            ratio = spark_slope / duck_slope
+            print(f"Spark local[2] costs {ratio:.1f} x DuckDB per record on the same 2 cores: a cluster pays only "
+                  f"beyond one machine's memory or time, and then needs about {ratio:.0f} such 2-core executors "
+                  f"to match one DuckDB process per 2 cores; a year's re-aggregation in 1 h needs "
+                  f"{365 * real_day * spark_slope / 3600:.0f} local[2]-sized executors")
     finally:
         if not args.keep:
             shutil.rmtree(work, ignore_errors=True)
