@@ -161,7 +161,7 @@ function setup() {
   for (const d of D.days) if (d < D.day) $('since').add(new Option(d, d, false, d === D.since));
   if (!$('since').options.length) $('since').add(new Option(D.day, D.day));
   for (const r of D.rails) $('rail').add(new Option(r, r));
-  $('title').textContent = `${D.day}: ${D.sections.length} sections, ${D.vehicles.length} vehicles, ${D.n_passes} passes`;
+  $('title').textContent = `${D.day}: ${D.sections.length} sections, ${D.vehicles.length} vehicles, ${D.n_passes} passes over sections`;
   for (const id of ['band', 'colour', 'since', 'rail']) $(id).addEventListener('change', draw);
   draw();
 }
