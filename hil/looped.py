@@ -87,7 +87,10 @@ class LoopedDaemon:
 
     @property
     def pid(self) -> int:
-        return self.daemon.proc.pid
+        proc = self.daemon.proc
+        if proc is None:
+            raise RuntimeError("the daemon has not been started")
+        return proc.pid
 
     @property
     def played_s(self) -> float:

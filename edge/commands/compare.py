@@ -64,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
     records = [r for r in records if int(r["segments_used"]) >= args.min_segments]
     comps = compare_records(records, dist, rough, args.segment_length_m, args.overlap, args.offset_m)
     ok = [c for c in comps if c.comparable and c.worst_abs_error_db is not None]
-    worst = max(ok, key=lambda c: c.worst_abs_error_db) if ok else None
+    worst = max(ok, key=lambda c: float(c.worst_abs_error_db or 0.0)) if ok else None
     if args.json:
         print(json.dumps({
             "sections": [asdict(c) for c in comps],

@@ -85,7 +85,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"{lam:<9g}{cells}{actual[b]:7.1f}{show[0].limit_db[b]:8.1f}")
     print("used    " + "".join(f"{s.segments_used:>7d}" for s in show))
     print("v (m/s) " + "".join(f"{s.speed_mean_mps:7.2f}" if s.speed_mean_mps else f"{'--':>7}" for s in show))
-    disc = {}
+    disc: dict[str, int] = {}
     for s in sections:
         for k, v in s.segments_discarded.items():
             disc[k] = disc.get(k, 0) + v

@@ -34,6 +34,7 @@ def run(args: argparse.Namespace) -> int:
     except ConfigError as exc:
         print(f"roughlog status: {exc}", file=sys.stderr)
         return 2
+    status: dict | None
     try:
         status = query_status(path)
     except (OSError, ValueError) as exc:

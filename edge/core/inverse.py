@@ -103,6 +103,7 @@ class Prewhitening:
             np.divide(gh, h2, out=g2, where=h2 > 0)
             g2[0] = g2[1]  # H(0) = 0: the limit from above (never used below G's corner)
             object.__setattr__(self, "_fast", (gh, gh * s4, g2 * s4))
+        assert self._fast is not None
         return self._fast
 
     def response_fast(self, freq_hz, noise: bool = False):
@@ -363,7 +364,7 @@ class StreamingPrewhitener:
         self._taps_f = sfft.rfft(design.taps, self._nfft)[None, :]
         self._sos = np.ascontiguousarray(design.sos, dtype=float)
         self._kernel = _load_sosfilt_kernel()
-        self._zi = None
+        self._zi: np.ndarray | None = None
         # FIR input window (channel-first): the last M-1 IIR outputs, then up to `block` new ones
         self._buf = np.zeros((self.n_channels, self._nfft))
         self._fill = m - 1
@@ -371,7 +372,7 @@ class StreamingPrewhitener:
         self._identity = design.is_identity
         self._received = 0
         self._emitted = 0
-        self._last_u = None
+        self._last_u: np.ndarray | None = None
         # settling (settle_initial_state): IIR outputs held back until K of them are in,
         # after the start and after each `resettle_cf()`; K samples at most
         self._fit_n = int(design.fit_samples)
