@@ -43,8 +43,10 @@ def spark():
     require_tool("java")
     engine = open_engine("spark", master="local[2]", conf={
         # a small dataset: the JVM's start and the first plan cost more than the data, so
-        # a quick JIT, no code generation, no adaptive re-planning (results are the same)
+        # a quick JIT, no code generation (expressions interpreted: the first query in
+        # about half the time), no adaptive re-planning; the results are the same
         "spark.sql.shuffle.partitions": "2", "spark.sql.codegen.wholeStage": "false",
+        "spark.sql.codegen.factoryMode": "NO_CODEGEN",
         "spark.sql.adaptive.enabled": "false", "spark.driver.memory": "512m",
         "spark.driver.extraJavaOptions": "-XX:TieredStopAtLevel=1 -XX:+UseSerialGC"})
     yield engine
