@@ -81,7 +81,7 @@ def pass_signal(path: str) -> tuple[np.ndarray, float]:
 def day(args) -> int:
     from edge.core.derivation import DerivationConfig, derive_sections
     from edge.core.params import VehicleTrack
-    from edge.depot.calibration import calibrate, calibrate_records, p2_frequency_hz
+    from edge.depot.calibration import FitConfig, calibrate, calibrate_records, combine_passes, p2_frequency_hz
     from edge.depot.compare import truth_levels_db
     from sim.run import read_truth_csv
     from sim.speed import SpeedTable
@@ -98,10 +98,26 @@ def day(args) -> int:
         passes = [p for p in passes if p["pass"] == args.only_pass]
     elif args.passes:
         passes = passes[: args.passes]
-    cfg = DerivationConfig(calibration_data=True, wheel_circumference_m=circ)
+    spacing = float(args.axle_spacing) if args.axle_spacing is not None else 0.0
+    cfg = DerivationConfig(calibration_data=True, wheel_circumference_m=circ,
+                           axle_spacing_m=spacing if (spacing and args.derive_coupled) else None)
     recs = []
     t0 = time.process_time()
+    cache = None
+    if args.records:
+        cache = args.records
+        if os.path.exists(cache):
+            with open(cache, encoding="utf-8") as f:
+                allr = [json.loads(line) for line in f if line.strip()]
+            want = {f"pass-{p['pass']:02d}" for p in passes}
+            recs = [r for r in allr if r["run_id"] in want]
+            passes_done = {r["run_id"] for r in recs}
+            passes = [p for p in passes if f"pass-{p['pass']:02d}" in passes_done] + \
+                [p for p in passes if f"pass-{p['pass']:02d}" not in passes_done]
+    done = {r["run_id"] for r in recs}
     for p in passes:
+        if f"pass-{p['pass']:02d}" in done:
+            continue
         acc, fs = pass_signal(os.path.join(args.dir, p["raw"]))
         sp = SpeedTable(points=tuple(tuple(x) for x in p["speed_points"]), against="time")
         s = np.asarray(sp.state(np.arange(len(acc)) / fs)[0], float)
@@ -116,13 +132,23 @@ def day(args) -> int:
             rec.update(chainage_start_m=lo, chainage_end_m=hi, section=round(lo * 10))
             recs.append(rec)
     t_derive = time.process_time() - t0
+    if cache is not None:
+        with open(cache, "w", encoding="utf-8") as f:
+            for r in recs:
+                f.write(json.dumps(r) + "\n")
+    if args.today_only:
+        return today(recs, rx, rr, track, cfg)
     t1 = time.process_time()
-    out, _ = calibrate(recs)
+    out, _ = calibrate(recs, config=FitConfig(axle_spacing_m=spacing))
     t_fit = time.process_time() - t1
-    cal = calibrate_records(recs, out)
+    # as roughlog aggregate: the rail without the wheel published where the average over
+    # the section's passes is sure enough (combine_passes, by the span as below)
+    cal = combine_passes(calibrate_records(recs, out))
     t_all = time.process_time() - t1
     print(f"{len(passes)} passes, {len(recs)} section records derived in {t_derive:.1f} s cpu "
-          f"(DerivationConfig(calibration_data=True, wheel_circumference_m={circ:.4f}), Table 2 everywhere)")
+          f"(DerivationConfig(calibration_data=True, wheel_circumference_m={circ:.4f}"
+          f"{f', axle_spacing_m={spacing}' if cfg.axle_spacing_m else ''}), Table 2 everywhere); "
+          f"fit: {'coupled H, axle spacing %.2f m' % spacing if spacing else 'single-wheel H'}")
     print(f"depot: calibrate {t_fit:.1f} s cpu, + re-compensation {t_all - t_fit:.1f} s: "
           f"{1000 * t_all / max(len(passes), 1):.0f} s cpu per 1,000 passes of this length "
           f"({sum(p['end_chainage_m'] - p['start_chainage_m'] for p in passes) / max(len(passes), 1):+.0f} m each)")
@@ -205,6 +231,37 @@ def day(args) -> int:
     return 0
 
 
+def today(recs, rx, rr, track, cfg) -> int:
+    """Today's error (the derivation's levels against the rail's truth, nothing calibrated or
+    removed) per kind of track and band: per section span the mean square over its passes."""
+    from edge.depot.compare import truth_levels_db
+
+    print(f"today's derivation ({'coupled H, axle spacing %.2f m' % cfg.axle_spacing_m if cfg.axle_spacing_m else 'single-wheel H'}, "
+          "Table 2 everywhere), levels - rail truth, per section the mean square over its passes:")
+    spans: dict[tuple, list[dict]] = {}
+    for r in recs:
+        spans.setdefault((round(r["chainage_start_m"], 3), round(r["chainage_end_m"], 3)), []).append(r)
+    bands = np.array(recs[0]["bands_m"])
+    per_kind: dict[str, list] = {}
+    for (lo, hi), rows in sorted(spans.items()):
+        kind = _kind_of(lo, hi, track)
+        if kind is None:
+            continue
+        truth, n = truth_levels_db(rx, rr, lo, hi, bands, cfg.segment_length_m, cfg.segment_overlap)
+        if n == 0:
+            continue
+        lv = np.array([[np.nan if v is None else v for v in r["levels_db"]] for r in rows], float)
+        with np.errstate(all="ignore"):
+            per_kind.setdefault(kind, []).append(10 * np.log10(np.nanmean(10 ** (lv / 10), axis=0)) - truth)
+    print("kind     " + " ".join(f"{b:6.3f}" for b in bands))
+    for kind in ("street", "ballast", "slab"):
+        if kind in per_kind:
+            e = np.array(per_kind[kind])
+            with np.errstate(all="ignore"):
+                print(f"{kind:8s} " + " ".join(f"{v:+6.2f}" for v in np.nanmean(e, axis=0)))
+    return 0
+
+
 def vehicle(args) -> int:
     from edge.core.derivation import DerivationConfig, SectionDeriver
     from sim.freqdomain import constant_speed_record, random_profile
@@ -245,6 +302,14 @@ def main(argv=None) -> int:
     ap.add_argument("dir", nargs="?")
     ap.add_argument("--passes", type=int, default=None)
     ap.add_argument("--only-pass", type=int, default=None)
+    ap.add_argument("--records", default=None,
+                    help="JSON Lines of derived section records: read the passes it holds, derive and add the rest")
+    ap.add_argument("--axle-spacing", type=float, default=None,
+                    help="fit with the coupled H of two wheels this far apart (FitConfig.axle_spacing_m)")
+    ap.add_argument("--derive-coupled", action="store_true",
+                    help="with --axle-spacing: derive with it too (DerivationConfig.axle_spacing_m)")
+    ap.add_argument("--today-only", action="store_true",
+                    help="print today's error per kind and band (derivation only, no calibration)")
     ap.add_argument("--vehicle", action="store_true")
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--rounds", type=int, default=3)

@@ -265,7 +265,7 @@ def test_wheel_separated_and_removed(wheel_level):
     3 dB of its truth wherever it is within 10 dB of the rail; the rail without it within
     2 dB of the rail's truth wherever reported, and (smoother wheel) at least 80 % of the
     bands reported; where the wheel is the rougher, the bands not reported are listed."""
-    from edge.depot.calibration import calibrate, calibrate_records
+    from edge.depot.calibration import calibrate, calibrate_records, combine_passes
 
     truth = _track(300e6, 0.5)
     x, r = random_profile(length_m=200.0, dx_m=0.001, seed=21)
@@ -303,8 +303,9 @@ def test_wheel_separated_and_removed(wheel_level):
     # wherever reported, within 3 dB; where the wheel is within 3 dB of the rail, reported
     assert np.all(np.isfinite(wl[wheel_true >= rail_true - 3]))
     assert np.all(np.abs(err[np.isfinite(err)]) <= 3.0), "\n".join(" ".join(f"{v:6.1f}" for v in row) for row in (wheel_true, rail_true, wl))
-    cal = calibrate_records(recs, out)
-    # the product: per section, the mean square over the passes (as roughlog aggregate)
+    # the product: per section, the mean square over the passes (as roughlog aggregate,
+    # which publishes the rail where that average is sure enough: combine_passes)
+    cal = combine_passes(calibrate_records(recs, out))
     by_sec: dict = {}
     for c in cal:
         by_sec.setdefault(c["section"], []).append(c)

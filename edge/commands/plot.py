@@ -1,4 +1,4 @@
-"""`roughlog plot spectrum|track|compare`: PNG pictures of summaries and aggregates."""
+"""`roughlog plot spectrum|track|compare|calibration`: PNG pictures of summaries, aggregates and calibrations."""
 
 from __future__ import annotations
 
@@ -41,6 +41,14 @@ def configure(parser: argparse.ArgumentParser) -> None:
     cp.add_argument("--offset-m", type=float, default=0.0, help="truth distance = chainage + offset (default 0)")
     cp.add_argument("--out", metavar="FILE", help="output file (default compare.png)")
 
+    kp = sub.add_parser("calibration", help="the fitted P2 frequency and k' along the route (from roughlog calibrate)",
+                        description="The fitted track per stretch along the chainage, from a `roughlog "
+                                    "calibrate` file: P2 frequency and k' with their uncertainty, the "
+                                    "per-section fits as markers, transitions shaded.")
+    kp.add_argument("calibration", metavar="CALIBRATION", help="calibration JSON Lines file")
+    kp.add_argument("--chainage-ref", default=None, help="route or run (default: the first in the file)")
+    kp.add_argument("--out", metavar="FILE", help="output file (default calibration.png)")
+
 
 def run(args: argparse.Namespace) -> int:
     from edge.depot.aggregate import AggregateError, read_aggregate, read_summaries
@@ -59,6 +67,11 @@ def run(args: argparse.Namespace) -> int:
             out = args.out or ("track-rms.png" if args.rms else f"track-band-{args.band:g}.png")
             result = plots.plot_track(records, out, band_m=args.band, rms=args.rms,
                                       from_date=args.from_date, to_date=args.to_date)
+        elif args.plot_kind == "calibration":
+            from edge.depot.calibration import read_calibration
+
+            result = plots.plot_calibration(read_calibration(args.calibration), args.out or "calibration.png",
+                                            chainage_ref=args.chainage_ref)
         else:
             records = read_summaries([args.summaries])
             out = args.out or "compare.png"

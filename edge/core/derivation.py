@@ -26,7 +26,7 @@ holds at most one segment at the lowest accepted speed plus one input chunk);
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 
@@ -37,7 +37,7 @@ from edge.core.lazy import lazy_module
 from edge.core.quality import band_uncertainty_db, band_variance_factors, section_flags
 from edge.core.inverse import StreamingPrewhitener, cell_means, design_prewhitening, identity_prewhitening
 from edge.core.params import ParameterError, SampleRateError, VehicleTrack, min_sample_rate_hz
-from edge.core.receptance import transfer
+from edge.core.receptance import transfer_magnitude_sq
 from edge.core.segmenter import DISCARD_REASONS, segment_kinematics
 from edge.core.spectra import SegmentSpectra, one_sided_density_scale
 from edge.core.utc import utc_iso
@@ -107,7 +107,10 @@ class DerivationConfig:
             average of the compensated roughness over each section, modulo this
             circumference, its harmonics' mean squares in the payload (`wheel`;
             edge.core.wheel, docs/calibration.md). None: not computed.
-        vehicle_track: the vehicle-track parameters of H.
+        axle_spacing_m: the bogie's other axle this far from the measured one on the same
+            rail: the rail is compensated with the coupled |H_c|^2 = |T00|^2 + |T01|^2
+            (edge.core.receptance.transfer_magnitude_sq, docs/calibration.md "Wheel-to-wheel
+            coupling"). None (default): the single wheel's H, the paper's case.
         sample_rate_hz: if given, checked against the sampling-rate rule.
     """
 
@@ -139,6 +142,7 @@ class DerivationConfig:
     include_psd: bool = False
     calibration_data: bool = False
     wheel_circumference_m: float | None = None
+    axle_spacing_m: float | None = None
     vehicle_track: VehicleTrack = field(default_factory=VehicleTrack)
     sample_rate_hz: float | None = None
 
@@ -180,6 +184,8 @@ class DerivationConfig:
             if self.mode != "inverse" or not self.calibration_data:
                 raise ParameterError("derivation parameter wheel_circumference_m needs mode = \"inverse\" "
                                      "and calibration_data = true")
+        if self.axle_spacing_m is not None:
+            num("axle_spacing_m", 0)
         if self.noise_from_standstill not in (None, True, False):
             raise ParameterError(f"derivation parameter noise_from_standstill must be true, false or unset, "
                                  f"got {self.noise_from_standstill!r}")
@@ -323,6 +329,7 @@ class Section:
     vehicle_track: VehicleTrack | None = None
     line_spacing_cpm: float = 0.25
     wheel: dict | None = None
+    axle_spacing_m: float = 0.0
 
     @property
     def exceedance_db(self) -> np.ndarray:
@@ -408,6 +415,8 @@ class Section:
         }
         if self.wheel is not None:
             out["wheel"] = self.wheel
+        if self.axle_spacing_m:
+            out["axle_spacing_m"] = float(self.axle_spacing_m)
         return out
 
 
@@ -468,8 +477,6 @@ class SectionDeriver:
         # the response within its pass band, the lines above the pass band not valid
         self.anti_alias = anti_alias
         if anti_alias is not None:
-            from dataclasses import replace
-
             from edge.core.acquisition import effective_max_frequency_hz
 
             cfg = replace(cfg, max_frequency_hz=effective_max_frequency_hz(cfg.max_frequency_hz, anti_alias,
@@ -499,6 +506,8 @@ class SectionDeriver:
                                                     fir_duration_s=cfg.prewhiten_fir_s)
         else:
             self.prewhitening = identity_prewhitening(self.fs, cfg.vehicle_track)
+        if cfg.axle_spacing_m:
+            self.prewhitening = replace(self.prewhitening, axle_spacing_m=float(cfg.axle_spacing_m), _fast=None)
         if anti_alias is not None:
             from edge.core.acquisition import compensated
 
@@ -542,9 +551,13 @@ class SectionDeriver:
                 self._wheel_step_cells = int(round(self._step / self._dx))
                 # cells averaged in fours first (Nyquist 64 cycles/m > 56.2): a quarter of the work
                 self._wheel_dec = 4 if self._wheel_step_cells % 4 == 0 else 1
+                # the harmonics n = 1 .. N and the half orders n + 1/2 = 1/2 .. N + 1/2 between
+                # them: the rail's leak measured beside each harmonic (docs/calibration.md)
+                self._wheel_orders = np.concatenate([np.arange(1, self._wheel_harmonics + 1),
+                                                     np.arange(self._wheel_harmonics + 1) + 0.5])
                 self._wheel_basis = harmonic_basis(self._wheel_step_cells // self._wheel_dec,
                                                    self._dx * self._wheel_dec, cfg.wheel_circumference_m,
-                                                   self._wheel_harmonics)
+                                                   self._wheel_harmonics, orders=self._wheel_orders)
                 self._wheel_bins = self._wheel_harmonics
             from scipy import signal as _signal
             self._cell_window = _signal.get_window("hann", nc)
@@ -1125,8 +1138,8 @@ class SectionDeriver:
         k = np.nonzero(valid)[0]
         if k.size:
             f = k * v / self._l
-            h = transfer(2 * np.pi * f, self.config.vehicle_track)
-            out[:, k] = v * self._noise_at(f) / (h.real ** 2 + h.imag ** 2)
+            h2 = transfer_magnitude_sq(f, self.config.vehicle_track, self.config.axle_spacing_m or 0.0)
+            out[:, k] = v * self._noise_at(f) / h2
         return out
 
     def _inverse_cells(self, pending) -> tuple[np.ndarray, np.ndarray, int]:
@@ -1207,7 +1220,8 @@ class SectionDeriver:
             sync = [sync_harmonic_sums(x[j, :, :n_step].reshape(n_ch, n_step // q, q).mean(axis=2),
                                        pending[j][0] * self._step, dx * q,
                                        self.config.wheel_circumference_m, self._wheel_basis,
-                                       taper_m=self.config.section_hop_m) for j in range(n_b)]
+                                       taper_m=self.config.section_hop_m, orders=self._wheel_orders)
+                    for j in range(n_b)]
         x *= self._cell_window
         cl = self._cell_lines
         spec = sfft.rfft(x, axis=-1)[..., :cl]
@@ -1345,12 +1359,14 @@ class SectionDeriver:
             hm = harmonic_mean_squares(acc.sync_sum, acc.sync_u1)
             # the cells carry the response |G H|^2 sinc^4 sinc^2 (as the segment spectra)
             resp = (acc.sync_resp if acc.sync_resp is not None else np.ones(self._n_lines)) / acc.used
-            k_h = np.arange(1, self._wheel_harmonics + 1) / cfg.wheel_circumference_m
+            k_h = self._wheel_orders / cfg.wheel_circumference_m
             hm = hm / np.interp(k_h, np.arange(self._n_lines) / self._l, resp)[None, :]
             hm = hm / decimation_response(k_h, self._dx, self._wheel_dec)[None, :]
+            n_h = self._wheel_harmonics
             wheel = [{"circumference_m": float(cfg.wheel_circumference_m),
                       "effective_length_m": float(acc.sync_u1 ** 2 / max(acc.sync_u2, 1e-300) * self._dx * self._wheel_dec),
-                      "harmonic_ms_m2": [float(f"{v:.4g}") for v in hm[ch]]} for ch in range(c)]
+                      "harmonic_ms_m2": [float(f"{v:.4g}") for v in hm[ch, :n_h]],
+                      "between_ms_m2": [float(f"{v:.4g}") for v in hm[ch, n_h:]]} for ch in range(c)]
         out = []
         for ch in range(c):
             out.append(Section(
@@ -1370,6 +1386,7 @@ class SectionDeriver:
                 kept_speeds_mps=tuple(acc.kept_v),
                 vehicle_track=cfg.vehicle_track if cfg.calibration_data else None,
                 wheel=None if wheel is None else wheel[ch],
+                axle_spacing_m=float(cfg.axle_spacing_m or 0.0),
                 line_spacing_cpm=1.0 / self._l))
         return out
 

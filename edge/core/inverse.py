@@ -32,7 +32,7 @@ import numpy as np
 
 from edge.core.lazy import lazy_module
 from edge.core.params import VehicleTrack
-from edge.core.receptance import transfer
+from edge.core.receptance import transfer, transfer_magnitude_sq
 
 # imported at first use: importing this module (DerivationConfig's) stays cheap at start-up
 sfft = lazy_module("scipy.fft")
@@ -62,6 +62,8 @@ class Prewhitening:
         settle_samples: samples after a start or a gap during which the output is not trusted.
         corner_hz, top_hz: design corner of G_1 and top of the 1/Q design band [Hz].
         params: the VehicleTrack whose H the filter inverts.
+        axle_spacing_m: > 0: the response the cells carry uses the rail's coupled transfer
+            with a second wheel that far (receptance.transfer_magnitude_sq); G is unchanged.
     """
 
     sample_rate_hz: float
@@ -74,6 +76,7 @@ class Prewhitening:
     params: VehicleTrack
     _table: np.ndarray = field(repr=False)
     _fast: tuple | None = field(default=None, repr=False)
+    axle_spacing_m: float = 0.0
 
     def _tables(self) -> tuple:
         """Tables on the grid f_i = i f_s / 2^17 (built on first use, inverse mode only).
@@ -84,8 +87,7 @@ class Prewhitening:
         """
         if self._fast is None:
             ft = np.arange(_TABLE_POINTS // 2 + 1) * self.sample_rate_hz / _TABLE_POINTS
-            h = transfer(2 * np.pi * ft, self.params)
-            h2 = h.real ** 2 + h.imag ** 2
+            h2 = transfer_magnitude_sq(ft, self.params, self.axle_spacing_m)
             gh = self.gh_magnitude_sq(ft)
             s4 = np.sinc(ft / self.sample_rate_hz) ** 4
             g2 = np.empty_like(gh)
@@ -147,6 +149,11 @@ class Prewhitening:
             df = self.sample_rate_hz / _TABLE_POINTS
             w2 = (2 * np.pi * f1) ** 2
             out = g1sq * (w2 * w2) * np.interp(f1 / df, np.arange(self._table.size), self._table)
+        if self.axle_spacing_m:
+            # the rail's coupled |H_c|^2 in place of |H|^2 (transfer_magnitude_sq): G still inverts H
+            h1 = transfer_magnitude_sq(f1, self.params)
+            hc = transfer_magnitude_sq(f1, self.params, self.axle_spacing_m)
+            out = out * np.divide(hc, h1, out=np.ones_like(hc), where=h1 > 0)
         return out.reshape(f.shape)
 
 

@@ -122,7 +122,44 @@ def transfer(omega_rad_s, params: VehicleTrack = VehicleTrack()) -> np.ndarray:
     return out
 
 
-def transfer_magnitude_sq(freq_hz, params: VehicleTrack = VehicleTrack()) -> np.ndarray:
-    """|H(2 pi f)|^2 [(m/s^2)^2 / m^2] at frequencies f in Hz."""
-    h = transfer(2 * np.pi * np.asarray(freq_hz, dtype=float), params)
-    return (h * np.conj(h)).real
+def transfer_magnitude_sq(freq_hz, params: VehicleTrack = VehicleTrack(), axle_spacing_m: float = 0.0) -> np.ndarray:
+    """|H(2 pi f)|^2 [(m/s^2)^2 / m^2] at frequencies f in Hz.
+
+    axle_spacing_m = a > 0: the rail's band-averaged transfer to the measured wheel with a
+    second wheel a metres away on the same rail (a bogie's other axle; docs/calibration.md,
+    "Wheel-to-wheel coupling"). The measured wheel's acceleration is T00 delta_0 + T01 delta_1
+    (coupled_transfer), and the other wheel runs over the same rail a metres later, so for a
+    rail roughness of wavenumber kappa, delta_1 = delta_0 e^{-+2 pi i kappa a} and
+
+        |H_c|^2 = |T00 + T01 e^{-+2 pi i kappa a}|^2 -> |T00|^2 + |T01|^2
+
+    averaged over the phase 2 pi kappa a (one period per 1/a = 0.56 cycle/m at 1.8 m: a
+    one-third-octave band above 2.4 cycle/m spans one or more; below, |T01 / T00| < -30 dB
+    where f = kappa v < 30 Hz). The wheel's own roughness (under the measured wheel only)
+    sees |T00|^2: wheel_transfer_magnitude_sq. 0: the single wheel, method eq. (3).
+    """
+    f = np.asarray(freq_hz, dtype=float)
+    if not axle_spacing_m:
+        h = transfer(2 * np.pi * f, params)
+        return (h * np.conj(h)).real
+    t = _coupled_pair(f, params, float(axle_spacing_m))
+    return np.abs(t[..., 0, 0]) ** 2 + np.abs(t[..., 0, 1]) ** 2
+
+
+def wheel_transfer_magnitude_sq(freq_hz, params: VehicleTrack = VehicleTrack(),
+                                axle_spacing_m: float = 0.0) -> np.ndarray:
+    """|T00(2 pi f)|^2: the measured wheel's own roughness to its acceleration with a second
+    wheel axle_spacing_m away (coupled_transfer); |H|^2 for 0 [(m/s^2)^2 / m^2]."""
+    f = np.asarray(freq_hz, dtype=float)
+    if not axle_spacing_m:
+        return transfer_magnitude_sq(f, params)
+    return np.abs(_coupled_pair(f, params, float(axle_spacing_m))[..., 0, 0]) ** 2
+
+
+def _coupled_pair(f: np.ndarray, params: VehicleTrack, spacing_m: float) -> np.ndarray:
+    """coupled_transfer at 2 pi f for wheels at 0 and -spacing; zero at f = 0 (as transfer)."""
+    out = np.zeros(f.shape + (2, 2), dtype=complex)
+    nz = f != 0
+    if np.any(nz):
+        out[nz] = coupled_transfer(2 * np.pi * f[nz], [0.0, -spacing_m], params)
+    return out

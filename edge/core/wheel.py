@@ -18,6 +18,8 @@ length; docs/calibration.md derives both). Pure functions; the derivation keeps 
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 __all__ = ["decimation_response", "harmonic_basis", "harmonic_mean_squares", "sync_harmonic_sums"]
@@ -37,25 +39,30 @@ def decimation_response(kappa_cpm, cell_m: float, factor: int) -> np.ndarray:
     return r * r
 
 
-def harmonic_basis(n_cells: int, cell_m: float, circumference_m: float, n_harmonics: int) -> np.ndarray:
-    """E[i, n-1] = exp(-2 pi i n (i + 1/2) cell / C), n = 1 .. n_harmonics, as real and
-    imaginary parts side by side: (n_cells, 2 n_harmonics) float (a real matrix product
-    is some 20 times faster than a complex one here)."""
+def harmonic_basis(n_cells: int, cell_m: float, circumference_m: float, n_harmonics: int,
+                   orders=None) -> np.ndarray:
+    """E[i, k] = exp(-2 pi i n_k (i + 1/2) cell / C), n_k = 1 .. n_harmonics (or the given
+    orders, e.g. the half orders n + 1/2 between the harmonics, where the wheel is absent
+    and the sum measures the rail's leak), as real and imaginary parts side by side:
+    (n_cells, 2 len(orders)) float (a real matrix product is some 20 times faster than a
+    complex one here)."""
     if not (circumference_m > 0 and cell_m > 0 and n_cells > 0 and n_harmonics > 0):
         raise ValueError(f"harmonic_basis needs positive sizes, got n_cells {n_cells}, cell_m {cell_m}, "
                          f"circumference_m {circumference_m}, n_harmonics {n_harmonics}")
     x = (np.arange(n_cells) + 0.5) * cell_m
-    n = np.arange(1, n_harmonics + 1)
+    n = np.arange(1, n_harmonics + 1) if orders is None else np.asarray(orders, dtype=float)
     e = np.exp(-2j * np.pi * np.outer(x, n) / circumference_m)
     return np.ascontiguousarray(np.hstack([e.real, e.imag]))
 
 
 def sync_harmonic_sums(cells: np.ndarray, x0_m: float, cell_m: float, circumference_m: float,
-                       basis: np.ndarray, taper_m: float | None = None) -> tuple[np.ndarray, float, float]:
+                       basis: np.ndarray, taper_m: float | None = None,
+                       orders=None) -> tuple[np.ndarray, float, float]:
     """The sums of eq. (1) for cells (C, m) whose centres are x0 + (i + 1/2) cell_m.
 
-    basis: harmonic_basis(m, cell_m, C, n_h). taper_m: the taper's period (the section
-    hop); None: u = 1. Returns (sum u y e^{..} (C, n_h) complex, sum u, sum u^2).
+    basis: harmonic_basis(m, cell_m, C, n_h[, orders]) (the same orders here; default
+    1 .. n_h). taper_m: the taper's period (the section hop); None: u = 1. Returns
+    (sum u y e^{..} (C, n_h) complex, sum u, sum u^2).
     """
     c = np.atleast_2d(np.asarray(cells, dtype=float))
     m = c.shape[1]
@@ -64,8 +71,12 @@ def sync_harmonic_sums(cells: np.ndarray, x0_m: float, cell_m: float, circumfere
     x = x0_m + (np.arange(m) + 0.5) * cell_m
     u = np.ones(m) if taper_m is None else np.sin(np.pi * np.mod(x, taper_m) / taper_m) ** 2
     n_h = basis.shape[1] // 2
-    n = np.arange(1, n_h + 1)
-    phase = np.exp(-2j * np.pi * n * (x0_m % circumference_m) / circumference_m)
+    n = np.arange(1, n_h + 1) if orders is None else np.asarray(orders, dtype=float)
+    # x0 modulo 2C keeps the phase exact for whole and half orders (e^{-2 pi i n 2C / C} = 1)
+    # and the argument small; other orders take x0 as it is
+    period = 2 * circumference_m if np.all(np.mod(2 * n, 1) == 0) else math.inf
+    x0 = x0_m % period if math.isfinite(period) else x0_m
+    phase = np.exp(-2j * np.pi * n * x0 / circumference_m)
     # einsum's own loop, not BLAS: a threaded GEMM of this size costs more than it saves
     ri = np.einsum("ci,ih->ch", c * u, basis, optimize=False)
     sums = (ri[:, :n_h] + 1j * ri[:, n_h:]) * phase[None, :]

@@ -28,6 +28,7 @@ is computed: the vehicle never needs it.
 
 from __future__ import annotations
 
+import datetime as _dt
 import json
 import math
 import sys
@@ -399,11 +400,24 @@ def _aggregate_calibrated(paths: list[Path], config: AggregateConfig, warn: IO[s
     """aggregate_files over the records re-compensated with a calibration file."""
     import tempfile
 
-    from edge.depot.calibration import CalibrationError, calibrate_records, read_calibration
+    from edge.depot.calibration import CalibrationError, calibrate_records, combine_passes, read_calibration
+
+    def group(r: dict) -> tuple:
+        # the section query's GROUP BY (SECTION_SQL): the passes averaged into one level
+        t = str(r.get("time_start_utc") or "")
+        try:
+            d = _dt.datetime.fromisoformat(t.replace("Z", "+00:00")).astimezone(_dt.timezone.utc).date()
+            period = d.isoformat() if config.by == "day" else "%d-W%02d" % d.isocalendar()[:2]
+        except ValueError:
+            period = t
+        return (period, r.get("mode"), r.get("chainage_ref"), r.get("rail") or "",
+                (r.get("direction") or "") if config.split_direction else "", r.get("section"),
+                r.get("chainage_start_m"), r.get("chainage_end_m"))
 
     try:
         stretches = read_calibration(calibration)
-        records = calibrate_records(read_summaries(paths, warn=warn), stretches)
+        # the rail without the wheel is surer averaged over a day's passes than in any one
+        records = combine_passes(calibrate_records(read_summaries(paths, warn=warn), stretches), key=group)
     except CalibrationError as exc:
         raise AggregateError(str(exc)) from None
     with tempfile.TemporaryDirectory(prefix="roughlog-calibrated-") as tmp:

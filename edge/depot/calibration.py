@@ -47,7 +47,7 @@ from scipy.optimize import least_squares
 
 from edge.core.bands import BandGrid, exact_centres_cpm
 from edge.core.params import VehicleTrack
-from edge.core.receptance import transfer, transfer_magnitude_sq
+from edge.core.receptance import transfer, transfer_magnitude_sq, wheel_transfer_magnitude_sq
 from edge.errors import RoughlogError
 
 __all__ = [
@@ -96,6 +96,13 @@ class FitConfig:
         chi^2 of the per-section parameter estimates.
     max_sigma_db: a re-compensated band whose level uncertainty (propagated from the
         parameter covariance) exceeds it is not published.
+    min_stretch_m: a stretch found shorter than this (about two sections) is not fitted
+        on its own: at either end of the route it joins its neighbour, between two
+        stretches it is a transition (method "transition": a section holding two tracks,
+        not calibrated).
+    axle_spacing_m: > 0: the model's H_theta is the rail's coupled transfer with the
+        bogie's other wheel that far (edge.core.receptance.transfer_magnitude_sq); 0: the
+        single wheel.
     """
 
     kappa_min_cpm: float = 1.0 / 1.122
@@ -105,6 +112,8 @@ class FitConfig:
     min_passes: int = 2
     penalty: float = 25.0
     max_sigma_db: float = 1.0
+    axle_spacing_m: float = 0.0
+    min_stretch_m: float = 50.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -129,6 +138,7 @@ class Observation:
     track: VehicleTrack
     line0: int
     dkappa_cpm: float
+    axle_spacing_m: float = 0.0
 
 
 def track_from_mapping(values: dict) -> VehicleTrack:
@@ -159,6 +169,7 @@ def observations_from_records(records: Iterable[dict]) -> tuple[list[Observation
             dk = float(cal["dkappa_cpm"])
             speeds = np.array([float(v) for v in cal["segment_speeds_mps"]])
             track = track_from_mapping(cal["track"])
+            spacing = float(cal.get("axle_spacing_m") or 0.0)
         except (KeyError, TypeError, ValueError) as exc:
             raise CalibrationError(f"{where}: malformed calibration payload ({exc})") from None
         if not (dk > 0 and line0 >= 0) or np.any(~np.isfinite(speeds)) or np.any(speeds <= 0):
@@ -173,22 +184,29 @@ def observations_from_records(records: Iterable[dict]) -> tuple[list[Observation
                                chainage_start_m=float(rec["chainage_start_m"]),
                                chainage_end_m=float(rec["chainage_end_m"]), run_id=rec.get("run_id"),
                                kappa_cpm=kappa, psd=vals, speeds_mps=speeds, track=track,
-                               line0=line0, dkappa_cpm=dk))
+                               line0=line0, dkappa_cpm=dk, axle_spacing_m=spacing))
     return out, skipped
 
 
 @lru_cache(maxsize=256)
-def _log_h2_table(track: VehicleTrack) -> np.ndarray:
-    """ln |H(2 pi f)|^2 on _TABLE_F (edge.receptance.transfer_magnitude_sq); read-only."""
-    t = np.log(transfer_magnitude_sq(_TABLE_F, track))
+def _log_h2_table(track: VehicleTrack, axle_spacing_m: float = 0.0) -> np.ndarray:
+    """ln |H(2 pi f)|^2 on _TABLE_F (edge.receptance.transfer_magnitude_sq, the rail's coupled
+    transfer for axle_spacing_m > 0); read-only."""
+    t = np.log(np.maximum(transfer_magnitude_sq(_TABLE_F, track, axle_spacing_m), 1e-300))
     t.flags.writeable = False
     return t
 
 
-def _speed_classes(speeds_mps) -> tuple[np.ndarray, np.ndarray]:
-    """Speeds merged within 0.1 % (a steady pass has one), with their weights (sum 1)."""
+SPEED_CLASS_REL = 0.01
+
+
+def _speed_classes(speeds_mps, rel: float = SPEED_CLASS_REL) -> tuple[np.ndarray, np.ndarray]:
+    """Speeds merged in classes of `rel` in ln v (1 %: a steady pass has one or two), each
+    at its mean speed, with their weights (sum 1). The mean of |H(kappa v)|^2 over a class
+    differs from |H| at its mean speed in second order only: (rel x d ln|H|^2/d ln f)^2 / 24,
+    below 0.1 % for a slope of 10 (a P2 peak of zeta 0.1)."""
     v = np.asarray(speeds_mps, dtype=float)
-    q = np.round(np.log(v) / 1e-3)
+    q = np.round(np.log(v) / rel)
     keys, inv = np.unique(q, return_inverse=True)
     w = np.bincount(inv).astype(float)
     vals = np.bincount(inv, weights=v) / w
@@ -196,16 +214,20 @@ def _speed_classes(speeds_mps) -> tuple[np.ndarray, np.ndarray]:
     return vals, w / w.sum()
 
 
-def recompensation_ratio(kappa_cpm, speeds_mps, used: VehicleTrack, new: VehicleTrack) -> np.ndarray:
+def recompensation_ratio(kappa_cpm, speeds_mps, used: VehicleTrack, new: VehicleTrack,
+                         used_spacing_m: float = 0.0, new_spacing_m: float = 0.0, wheel: bool = False) -> np.ndarray:
     """rho(kappa) = (1/M) sum_m |H_new(kappa v_m)|^2 / |H_used(kappa v_m)|^2, eq. (2).
 
     A PSD compensated with H_used divided by rho is the PSD compensated with H_new
-    (exact at constant speed within each segment). Dimensionless, per line.
+    (exact at constant speed within each segment). Dimensionless, per line. The spacings:
+    the coupled transfers (transfer_magnitude_sq); wheel: H_new is the wheel's own
+    |T00|^2 (wheel_transfer_magnitude_sq), for the wheel's harmonics.
     """
     k = np.asarray(kappa_cpm, dtype=float)
     v = np.asarray(speeds_mps, dtype=float)
     f = v[:, None] * k[None, :]
-    ratio = transfer_magnitude_sq(f, new) / transfer_magnitude_sq(f, used)
+    num = wheel_transfer_magnitude_sq(f, new, new_spacing_m) if wheel else transfer_magnitude_sq(f, new, new_spacing_m)
+    ratio = num / transfer_magnitude_sq(f, used, used_spacing_m)
     return ratio.mean(axis=0)
 
 
@@ -230,7 +252,8 @@ _KERNEL = _hann_kernel(_KERNEL_D)
 
 
 def leaky_recompensation_ratio(kappa_cpm, roughness_est, speeds_mps, used: VehicleTrack, new: VehicleTrack,
-                               dkappa_cpm: float) -> np.ndarray:
+                               dkappa_cpm: float, used_spacing_m: float = 0.0,
+                               new_spacing_m: float = 0.0) -> np.ndarray:
     """rho_eff(kappa_j): eq. (2) seen through the segment window's leakage.
 
     A line of a windowed periodogram is the spectrum around it weighted by the Hann
@@ -245,20 +268,31 @@ def leaky_recompensation_ratio(kappa_cpm, roughness_est, speeds_mps, used: Vehic
     true track far from the configured one) this differs from rho(kappa_j) by dB.
     """
     k = np.asarray(kappa_cpm, dtype=float)
-    r = np.asarray(roughness_est, dtype=float)
-    ks = k[:, None] + _KERNEL_D[None, :] * dkappa_cpm
-    ks = np.maximum(ks, 1e-6)
-    rs = np.exp(np.interp(ks, k, np.log(np.maximum(r, 1e-300))))
+    ks, rho = _rho_on_kernel(k, speeds_mps, used, new, dkappa_cpm, used_spacing_m, new_spacing_m)
+    return _leaky_weighting(k, ks, rho, roughness_est)
+
+
+def _rho_on_kernel(k: np.ndarray, speeds_mps, used: VehicleTrack, new: VehicleTrack, dkappa_cpm: float,
+                   used_spacing_m: float, new_spacing_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """(kappa_j + u dk, rho there): eq. (2) on the leakage kernel's sub-lines (lines, 97)."""
+    ks = np.maximum(k[:, None] + _KERNEL_D[None, :] * dkappa_cpm, 1e-6)
     v, wv = _speed_classes(speeds_mps)
     lf = np.log(v[:, None] * ks.ravel()[None, :])
-    lh = np.interp(lf, _LOG_TABLE_F, _log_h2_table(new)) - np.interp(lf, _LOG_TABLE_F, _log_h2_table(used))
-    rho = (wv[:, None] * np.exp(lh)).sum(axis=0).reshape(ks.shape)
+    lh = np.interp(lf, _LOG_TABLE_F, _log_h2_table(new, new_spacing_m)) \
+        - np.interp(lf, _LOG_TABLE_F, _log_h2_table(used, used_spacing_m))
+    return ks, (wv[:, None] * np.exp(lh)).sum(axis=0).reshape(ks.shape)
+
+
+def _leaky_weighting(k: np.ndarray, ks: np.ndarray, rho: np.ndarray, roughness_est) -> np.ndarray:
+    """sum_u K R rho / sum_u K R on the sub-lines, R interpolated log-linearly (held at the ends)."""
+    r = np.asarray(roughness_est, dtype=float)
+    rs = np.exp(np.interp(ks, k, np.log(np.maximum(r, 1e-300))))
     wr = _KERNEL[None, :] * rs
     return (wr * rho).sum(axis=1) / wr.sum(axis=1)
 
 
 def recompensated_psd(kappa_cpm, psd, speeds_mps, used: VehicleTrack, new: VehicleTrack, dkappa_cpm: float,
-                      iterations: int = 3) -> np.ndarray:
+                      iterations: int = 3, used_spacing_m: float = 0.0, new_spacing_m: float = 0.0) -> np.ndarray:
     """The PSD compensated with H_used turned into the PSD compensated with H_new.
 
     R_0 = psd / rho (eq. 2), then R_{n+1} = psd / rho_eff(R_n) (leakage_aware; three
@@ -270,9 +304,12 @@ def recompensated_psd(kappa_cpm, psd, speeds_mps, used: VehicleTrack, new: Vehic
     ok = np.isfinite(p) & (p > 0)
     if not ok.any():
         return out
-    r = p[ok] / recompensation_ratio(k[ok], speeds_mps, used, new)
+    ko = k[ok]
+    # rho on the sub-lines does not depend on the estimate: once, then only the weights
+    ks, rho = _rho_on_kernel(ko, speeds_mps, used, new, dkappa_cpm, used_spacing_m, new_spacing_m)
+    r = p[ok] / rho[:, _KERNEL_D.size // 2]
     for _ in range(iterations):
-        r = p[ok] / leaky_recompensation_ratio(k[ok], r, speeds_mps, used, new, dkappa_cpm)
+        r = p[ok] / _leaky_weighting(ko, ks, rho, r)
     out[ok] = r
     return out
 
@@ -332,6 +369,7 @@ class TrackFit:
     rms_residual_db: float | None
     chi2_per_dof: float | None
     flags: tuple = ()
+    axle_spacing_m: float = 0.0
 
     def sigma_rel(self, name: str) -> float:
         return self.sigma_ln[self.names.index(name)] if name in self.names else 0.0
@@ -343,10 +381,11 @@ class _Problem:
     def __init__(self, obs: Sequence[Observation], prior: VehicleTrack, names: tuple, cfg: FitConfig,
                  mode: str):
         self.prior, self.names, self.mode = prior, names, mode
+        self.spacing = float(cfg.axle_spacing_m)
         self.theta0 = np.log([getattr(prior, n) for n in names])
         rows_y, rows_line, rows_obs = [], [], []
         ent_logf, ent_row, ent_w = [], [], []
-        lh_used_cache: dict[VehicleTrack, np.ndarray] = {}
+        lh_used_cache: dict[tuple, np.ndarray] = {}
         lh_used_parts = []
         self.segments = []
         row = 0
@@ -363,13 +402,15 @@ class _Problem:
             # group-line id: the same key and line index -> the same unknown ln R
             rows_line.append(base * 100000 + (o.line0 + np.flatnonzero(sel)))
             rows_obs.append(np.full(n_l, o_i))
-            lf = np.log(o.speeds_mps[:, None] * k[None, :])             # (M, lines)
+            vc, wc = _speed_classes(o.speeds_mps)
+            lf = np.log(vc[:, None] * k[None, :])                       # (classes, lines)
             ent_logf.append(lf.ravel())
-            ent_row.append(np.tile(np.arange(row, row + n_l), o.speeds_mps.size))
-            ent_w.append(np.full(lf.size, 1.0 / o.speeds_mps.size))
-            if o.track not in lh_used_cache:
-                lh_used_cache[o.track] = _log_h2_table(o.track)
-            lh_used_parts.append(np.interp(lf.ravel(), _LOG_TABLE_F, lh_used_cache[o.track]))
+            ent_row.append(np.tile(np.arange(row, row + n_l), vc.size))
+            ent_w.append(np.repeat(wc, n_l))
+            used_key = (o.track, o.axle_spacing_m)
+            if used_key not in lh_used_cache:
+                lh_used_cache[used_key] = _log_h2_table(*used_key)
+            lh_used_parts.append(np.interp(lf.ravel(), _LOG_TABLE_F, lh_used_cache[used_key]))
             self.segments.append(o.speeds_mps.size)
             row += n_l
         if row == 0:
@@ -404,7 +445,7 @@ class _Problem:
 
     def y_of(self, theta: np.ndarray) -> np.ndarray:
         """Eq. (2) per row: ln r_0 - ln rho(theta)."""
-        lh = np.interp(self.logf, _LOG_TABLE_F, _log_h2_table(self.track_of(theta)))
+        lh = np.interp(self.logf, _LOG_TABLE_F, _log_h2_table(self.track_of(theta), self.spacing))
         rho = np.bincount(self.ent_row, weights=self.ent_w * np.exp(lh - self.lh_used), minlength=self.n_rows)
         return self.y - np.log(rho)
 
@@ -533,7 +574,7 @@ def fit_track(obs: Sequence[Observation], prior: VehicleTrack | None = None,
         p2_sigma_hz=p2_sigma, n_observations=len(use), n_passes=len(passes),
         n_groups=len({o.key for o in use}), speed_min_mps=v_lo, speed_max_mps=v_hi,
         rms_residual_db=float(10 / math.log(10) * math.sqrt(np.mean(e * e))),
-        chi2_per_dof=float(s2 / expected), flags=tuple(flags))
+        chi2_per_dof=float(s2 / expected), flags=tuple(flags), axle_spacing_m=float(config.axle_spacing_m))
 
 
 def _partition(theta: np.ndarray, w: np.ndarray, penalty: float) -> list[tuple[int, int]]:
@@ -612,18 +653,49 @@ def fit_route(obs: Sequence[Observation], prior: VehicleTrack | None = None,
     if not fitted_secs:
         raise CalibrationError("no section could be fitted")
     parts = _partition(np.array(est), np.array(wts), config.penalty)
-    stretches = []
-    for n_part, (a, b) in enumerate(parts):
+    span_of = {s: (min(o.chainage_start_m for o in by_section[s]), max(o.chainage_end_m for o in by_section[s]))
+               for s in secs}
+
+    def members_of(n_part: int, a: int, b: int, n_parts: int) -> list[int]:
         lo_s = fitted_secs[a] if n_part > 0 else secs[0]
         hi_s = fitted_secs[b] if b < len(fitted_secs) else secs[-1] + 1
-        members = [s for s in secs if lo_s <= s < hi_s]
+        return [s for s in secs if lo_s <= s < hi_s]
+
+    def length(members: list[int]) -> float:
+        return max(span_of[s][1] for s in members) - min(span_of[s][0] for s in members)
+
+    # a short stretch at an end of the route joins its neighbour
+    while len(parts) > 1 and length(members_of(0, *parts[0], len(parts))) < config.min_stretch_m:
+        parts[:2] = [(parts[0][0], parts[1][1])]
+    while len(parts) > 1 and length(members_of(len(parts) - 1, *parts[-1], len(parts))) < config.min_stretch_m:
+        parts[-2:] = [(parts[-2][0], parts[-1][1])]
+    stretches = []
+    for n_part, (a, b) in enumerate(parts):
+        members = members_of(n_part, a, b, len(parts))
         o_all = [o for s in members for o in by_section[s]]
-        f = fit_track(o_all, prior, config)
+        if length(members) < config.min_stretch_m and 0 < n_part < len(parts) - 1:
+            f = _transition_fit(o_all, prior or o_all[0].track, config)
+        else:
+            f = fit_track(o_all, prior, config)
         stretches.append(Stretch(chainage_start_m=min(o.chainage_start_m for o in o_all),
                                  chainage_end_m=max(o.chainage_end_m for o in o_all),
                                  sections=tuple(members), fit=f,
                                  section_fits={s: fits[s] for s in members if s in fits}))
     return stretches
+
+
+def _transition_fit(obs: Sequence[Observation], prior: VehicleTrack, config: FitConfig) -> TrackFit:
+    """A transition: a stretch too short to be a track of its own between two others (a
+    section that holds the end of one track and the start of the next). Not fitted: the
+    prior is kept, method "transition", and calibrate_record publishes no level there."""
+    names = _FIT_NAMES if config.fit_contact else _FIT_NAMES[:2]
+    v_lo, v_hi = _speed_span(obs)
+    return TrackFit(track=prior, names=names, sigma_ln=tuple(math.inf for _ in names),
+                    cov_ln=tuple(tuple(0.0 for _ in names) for _ in names), method="transition",
+                    p2_hz=p2_frequency_hz(prior), p2_sigma_hz=math.inf, n_observations=len(obs),
+                    n_passes=len({(o.run_id, o.key[1:]) for o in obs}), n_groups=len({o.key for o in obs}),
+                    speed_min_mps=v_lo, speed_max_mps=v_hi, rms_residual_db=None, chi2_per_dof=None,
+                    flags=("transition",), axle_spacing_m=float(config.axle_spacing_m))
 
 
 def _track_dict(track: VehicleTrack) -> dict:
@@ -633,13 +705,14 @@ def _track_dict(track: VehicleTrack) -> dict:
 def stretch_record(stretch: Stretch, stretch_id: str, chainage_ref: str | None = None) -> dict:
     """The JSON Lines record of one stretch (docs/calibration.schema.json, kind "stretch")."""
     f = stretch.fit
-    sig = {n: f.sigma_ln[i] for i, n in enumerate(f.names)}
+    sig = {n: f.sigma_ln[i] for i, n in enumerate(f.names) if math.isfinite(f.sigma_ln[i])}
     return {
         "schema_version": CALIBRATION_SCHEMA_VERSION, "kind": "stretch", "stretch_id": stretch_id,
         "chainage_ref": chainage_ref,
         "chainage_start_m": stretch.chainage_start_m, "chainage_end_m": stretch.chainage_end_m,
         "sections": [int(s) for s in stretch.sections],
         "method": f.method, "track": _track_dict(f.track), "fitted": list(f.names),
+        "axle_spacing_m": f.axle_spacing_m,
         "sigma_rel": sig,
         "cov_ln": [list(r) for r in f.cov_ln],
         "p2_hz": f.p2_hz, "p2_sigma_hz": f.p2_sigma_hz if math.isfinite(f.p2_sigma_hz) else None,
@@ -703,7 +776,20 @@ def calibrate_record(rec: dict, stretch: dict, max_sigma_db: float = 1.0) -> dic
         out["quality"] = list(rec.get("quality", [])) + ["uncalibrated"]
         return out
     o = obs[0]
+    if stretch.get("method") == "transition":
+        # a section holding two tracks: no one track re-compensates it (docs/calibration.md)
+        bands_t = [float(b) for b, v in zip(rec["bands_m"], rec["levels_db"]) if v is not None]
+        out["levels_uncalibrated_db"] = rec["levels_db"]
+        out["levels_db"] = [None] * len(rec["levels_db"])
+        out["exceedance_db"] = [None] * len(rec["levels_db"])
+        out["calibration_sigma_db"] = [None] * len(rec["levels_db"])
+        out["calibration_unsure_bands_m"] = bands_t
+        out["quality"] = list(rec.get("quality", [])) + ["transition"]
+        out["track_calibrated"] = {"stretch_id": stretch.get("stretch_id"), "method": "transition",
+                                   **{k: float(v) for k, v in stretch["track"].items()}}
+        return out
     new = track_from_mapping(stretch["track"])
+    new_spacing = float(stretch.get("axle_spacing_m") or 0.0)
     names = list(stretch["fitted"])
     cov = np.array(stretch["cov_ln"], dtype=float)
     bands = np.array(rec["bands_m"], dtype=float)
@@ -716,7 +802,8 @@ def calibrate_record(rec: dict, stretch: dict, max_sigma_db: float = 1.0) -> dic
     ms_used = grid.mean_squares(full)
 
     def correction(track: VehicleTrack) -> np.ndarray:
-        r = recompensated_psd(kappa, full, o.speeds_mps, o.track, track, o.dkappa_cpm)
+        r = recompensated_psd(kappa, full, o.speeds_mps, o.track, track, o.dkappa_cpm,
+                              used_spacing_m=o.axle_spacing_m, new_spacing_m=new_spacing)
         return 10 * np.log10(grid.mean_squares(r) / ms_used)
 
     corr = correction(new)
@@ -740,6 +827,8 @@ def calibrate_record(rec: dict, stretch: dict, max_sigma_db: float = 1.0) -> dic
     out["calibration_unsure_bands_m"] = [float(b) for b in bands[unsure]]
     out["track_calibrated"] = {"stretch_id": stretch.get("stretch_id"), "method": stretch.get("method"),
                                **{k: float(v) for k, v in stretch["track"].items()}}
+    if new_spacing:
+        out["track_calibrated"]["axle_spacing_m"] = new_spacing
     return out
 
 
@@ -823,6 +912,12 @@ def wheel_spectra(records: Sequence[dict], stretches: Sequence[dict] = (), min_s
 
         W_n = (M_n - T(n/C) / L) / (1 - C / L)                                          (4)
 
+    or, where the record carries the sums at the half orders n + 1/2 (`between_ms_m2`,
+    where the wheel has no line and the sum holds the rail's leak alone), with the leak
+    measured beside the harmonic: W_n = (M_n - leak_n) / rho_wheel, leak_n the mean of the
+    two neighbours times T0(n/C) / mean(T0((n -+ 1/2)/C)) (the PSD's curvature), in the
+    units the record was derived in (docs/calibration.md, eq. W3); then max_leak does not
+    apply (the leak is measured, not modelled),
     and W_n is averaged over the passes of each section, then over the sensor's sections
     (independent stretches of rail: the standard error is over them). Band mean squares are the sums of W_n
     over the harmonics in each band; a band is reported only where its mean exceeds
@@ -847,6 +942,7 @@ def wheel_spectra(records: Sequence[dict], stretches: Sequence[dict] = (), min_s
         hi = centres * 10 ** 0.05
         per_section: list[tuple[int, np.ndarray]] = []
         leak: list[np.ndarray] = []
+        modelled = 0
         rail_band = []
         for rec in recs:
             obs, _ = observations_from_records([rec])
@@ -866,18 +962,53 @@ def wheel_spectra(records: Sequence[dict], stretches: Sequence[dict] = (), min_s
             if not ok.any():
                 continue
             st = stretch_for(rec, stretches)
+            if st is not None and st.get("method") == "transition":
+                continue
             t = o.psd
+            rho_w = np.ones(kh.size)
             if st is not None:
                 new = track_from_mapping(st["track"])
-                t = recompensated_psd(o.kappa_cpm, o.psd, o.speeds_mps, o.track, new, o.dkappa_cpm)
-                m = m / recompensation_ratio(kh, o.speeds_mps, o.track, new)
+                sp_new = float(st.get("axle_spacing_m") or 0.0)
+                t = recompensated_psd(o.kappa_cpm, o.psd, o.speeds_mps, o.track, new, o.dkappa_cpm,
+                                      used_spacing_m=o.axle_spacing_m, new_spacing_m=sp_new)
+                # the wheel's own roughness runs under the measured wheel only: |T00|^2
+                rho_w = recompensation_ratio(kh, o.speeds_mps, o.track, new, o.axle_spacing_m, sp_new, wheel=True)
             # only inside the PSD's valid lines (below them G does not invert H: the
             # cells' response there is not known)
             inside = (kh >= o.kappa_cpm[ok][0]) & (kh <= o.kappa_cpm[ok][-1])
             t_h = np.exp(np.interp(kh, o.kappa_cpm[ok], np.log(t[ok])))
-            wn = np.where(inside, (m - t_h / length) / (1 - circ / length), np.nan)
+            between = w.get("between_ms_m2")
+            if between is not None and len(between) == m.size + 1:
+                # the leak measured beside each harmonic (eq. W3): the sums at the half orders
+                # n -+ 1/2, where the wheel has no line, in the units the record was derived
+                # in; their mean corrected for the curvature of the section's PSD T0
+                b = np.array(between, dtype=float)
+                p0 = o.psd[ok]
+                k0 = o.kappa_cpm[ok]
+
+                def t0(k: np.ndarray) -> np.ndarray:
+                    return np.exp(np.interp(k, k0, np.log(p0)))
+
+                kb = (np.arange(m.size + 1) + 0.5) / circ
+                b_in = (kb >= k0[0]) & (kb <= k0[-1]) & np.isfinite(b)
+                lo_in, hi_in = b_in[:-1], b_in[1:]
+                wl_, wh_ = lo_in.astype(float), hi_in.astype(float)
+                # both neighbours where both lie in the PSD's valid lines, else the one that does
+                with np.errstate(invalid="ignore", divide="ignore"):
+                    num = wl_ * np.where(lo_in, b[:-1], 0.0) + wh_ * np.where(hi_in, b[1:], 0.0)
+                    den = wl_ * t0(kb[:-1]) + wh_ * t0(kb[1:])
+                    lk_used = num / den * t0(kh)
+                inside &= lo_in | hi_in
+                wn = np.where(inside, (m - lk_used) / rho_w, np.nan)
+                lk_new = lk_used / recompensation_ratio(kh, o.speeds_mps, o.track, new, o.axle_spacing_m, sp_new) \
+                    if st is not None else lk_used
+                leak.append(np.where(inside, lk_new, np.nan))
+            else:
+                # schema 2 records of the first stop: the leak from the model (W2)
+                modelled += 1
+                wn = np.where(inside, (m / rho_w - t_h / length) / (1 - circ / length), np.nan)
+                leak.append(np.where(inside, t_h / length, np.nan))
             per_section.append((int(rec["section"]), wn))
-            leak.append(np.where(inside, t_h / length, np.nan))
             # the rail's band mean squares in the same section: PSD minus the wheel's density
             rail_band.append((t, o.kappa_cpm, ok))
         if len(per_section) < 1:
@@ -887,23 +1018,37 @@ def wheel_spectra(records: Sequence[dict], stretches: Sequence[dict] = (), min_s
         by_sec: dict[int, list[np.ndarray]] = {}
         for sec, wn in per_section:
             by_sec.setdefault(sec, []).append(wn)
-        wmat = np.array([np.mean(v, axis=0) for _, v in sorted(by_sec.items())])  # (sections, harmonics)
-        kh = np.arange(1, wmat.shape[1] + 1) / circ
-        band_ms = np.stack([np.nansum(np.where((kh >= a) & (kh < b), wmat, 0.0), axis=1)
-                            for a, b in zip(lo, hi)], axis=1)           # (sections, bands)
-        has = np.array([np.all(np.isfinite(wmat[:, (kh >= a) & (kh < b)])) and np.any((kh >= a) & (kh < b))
-                        for a, b in zip(lo, hi)])
-        n_s = band_ms.shape[0]
-        mean = band_ms.mean(axis=0)
-        sem = band_ms.std(axis=0, ddof=1) / math.sqrt(n_s) if n_s > 1 else np.full(mean.shape, np.inf)
         with np.errstate(all="ignore"), warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)  # a harmonic outside every PSD: NaN, said as null
+            # a pass whose PSD does not reach a harmonic (a low speed, a short wavelength) leaves it to the others
+            wmat = np.array([np.nanmean(v, axis=0) for _, v in sorted(by_sec.items())])  # (sections, harmonics)
+            kh = np.arange(1, wmat.shape[1] + 1) / circ
+            mean = np.full(lo.size, np.nan)
+            sem = np.full(lo.size, np.inf)
+            n_b = np.zeros(lo.size, dtype=int)
+            for b_i, (a, b) in enumerate(zip(lo, hi)):
+                inb = (kh >= a) & (kh < b)
+                if not inb.any():
+                    continue
+                # the sections that saw every harmonic of the band
+                rows = np.all(np.isfinite(wmat[:, inb]), axis=1)
+                n_b[b_i] = int(rows.sum())
+                if n_b[b_i] == 0:
+                    continue
+                bm = wmat[rows][:, inb].sum(axis=1)
+                mean[b_i] = bm.mean()
+                if n_b[b_i] > 1:
+                    sem[b_i] = bm.std(ddof=1) / math.sqrt(n_b[b_i])
+            has = n_b >= min_sections
+            n_s = wmat.shape[0]
             lk = np.nanmean(np.array(leak), axis=0)
             h_mean = np.nanmean(wmat, axis=0)
         leak_ms = np.array([np.nansum(lk[(kh >= a) & (kh < b)]) for a, b in zip(lo, hi)])
         # the rail's residue in the average must not exceed the wheel: where it does, the
         # estimate rests on the leak model (eq. 4) more than on the wheel
-        ok_b = has & (n_s >= min_sections) & (mean > min_snr * sem) & (mean > 0) & (mean >= max_leak * leak_ms)
+        ok_b = has & (mean > min_snr * sem) & (mean > 0)
+        if modelled:
+            ok_b &= mean >= max_leak * leak_ms
         with np.errstate(divide="ignore", invalid="ignore"):
             levels = np.where(ok_b, 10 * np.log10(mean / 1e-12), np.nan)
             sig_db = np.where(ok_b, 10 / math.log(10) * sem / mean, np.nan)
@@ -919,6 +1064,7 @@ def wheel_spectra(records: Sequence[dict], stretches: Sequence[dict] = (), min_s
             "rail_leak_mean_square_m2": [float(v) if math.isfinite(v) else None for v in leak_ms],
             "upper_mean_square_m2": [float(v) if (math.isfinite(v) and h) else None
                                      for v, h in zip(np.maximum(mean, 0.0) + 2 * sem, has)],
+            "n_sections_per_band": [int(v) for v in n_b],
             "harmonic_ms_m2": [float(v) if math.isfinite(v) else None for v in h_mean],
         })
     return out
@@ -950,24 +1096,37 @@ def wheel_band_ms_in_psd(harmonic_ms: Sequence[float], circumference_m: float, b
     return BandGrid(n_lines, dkappa_cpm, exact_centres_cpm(np.asarray(bands_m, dtype=float))).mean_squares(psd)
 
 
-def remove_wheel(rec: dict, wheel: dict, max_error_db: float = 1.5) -> dict:
+def wheel_harmonics_per_band(circumference_m: float, bands_m: Sequence[float]) -> np.ndarray:
+    """The number of wheel harmonics n / C inside each EN 15610 band (at least 1: a band
+    narrower than 1 / C still shares the nearest harmonic's lines)."""
+    centres = exact_centres_cpm(np.asarray(bands_m, dtype=float))
+    lo, hi = centres * 10 ** -0.05, centres * 10 ** 0.05
+    return np.maximum(np.floor(hi * circumference_m) - np.floor(lo * circumference_m), 1.0)
+
+
+def remove_wheel(rec: dict, wheel: dict, max_error_db: float = 1.5, cross_factor: float = 4.0) -> dict:
     """The rail's band levels of a (calibrated) record without the wheel's roughness.
 
     Mean squares add (rail and wheel are uncorrelated): ms_rail = ms - ms_wheel, with the
-    wheel's band mean squares as the section PSD holds them (wheel_band_ms_in_psd). A band is
-    published only where the wheel is known there and the rail's relative uncertainty
+    wheel's band mean squares as the section PSD holds them (wheel_band_ms_in_psd). With
+    x = ms_wheel / ms_rail, the rail's relative uncertainty has two parts:
 
-        sigma_rel(rail) = sqrt( ((ms_wheel / ms_rail) sigma_rel(wheel))^2
-                               + 4 (ms_wheel / ms_rail) / K )
+        systematic  s_sys  = x sigma_rel(wheel)      (the same wheel in every pass)
+        random      s_rand = sqrt(cross_factor x / (K N_h))
 
-    (the wheel's uncertainty carried into the difference, and the cross term 2 Re(R W*)
-    of the K averaged segment periodograms, which does not average out within a pass) is
-    at most 10^(max_error_db/10) - 1; otherwise null and listed in
-    `wheel_unsure_bands_m`. A band where the wheel is not determined (null in the wheel
-    record: not told from the rail) keeps the record's level where the wheel's upper bound
-    (`upper_mean_square_m2`: mean + 2 standard errors) would bias it by at most
-    max_error_db, listed in `wheel_not_removed_bands_m`; else null and listed in
-    `wheel_unsure_bands_m`.
+    the second the cross term 2 Re(R W*) of the K averaged segment periodograms at the
+    band's N_h wheel harmonics (wheel_harmonics_per_band), which does not average out
+    within a pass but does over passes (the wheel meets the rail at another angle every
+    pass; docs/calibration.md, eq. 6). The record's own level is published where
+    sqrt(s_sys^2 + s_rand^2) <= 10^(max_error_db/10) - 1, else null and listed in
+    `wheel_unsure_bands_m`; the estimate itself is kept in `rail_levels_db` with
+    `rail_sigma_random_rel` and `rail_sigma_systematic_rel`, for combine_passes (an
+    average over passes is surer than any of them). A band where the wheel is not
+    determined (null in the wheel record: its mean not 2 standard errors above 0) has the
+    harmonics' means (at least 0) taken off all the same, with half the distance to the
+    upper bound (`upper_mean_square_m2`, mean + 2 standard errors) as its 1 sigma, and is
+    listed in `wheel_not_determined_bands_m`; a band the wheel record has no data for is
+    null.
     """
     out = dict(rec)
     levels = np.array([np.nan if v is None else v for v in rec["levels_db"]], dtype=float)
@@ -976,31 +1135,108 @@ def remove_wheel(rec: dict, wheel: dict, max_error_db: float = 1.5) -> dict:
         raise CalibrationError("wheel record and summary record have different bands")
     ms = 10 ** (levels / 10)
     dk = float((rec.get("calibration") or {}).get("dkappa_cpm", 0.25))
-    msw = np.where(np.isfinite(wl), wheel_band_ms_in_psd(wheel["harmonic_ms_m2"], wheel["circumference_m"],
-                                                         rec["bands_m"], dk) / 1e-12, np.nan)
-    rail = ms - np.where(np.isfinite(msw), msw, 0.0)
+    # the wheel's band mean squares as the PSD holds them, from the harmonics' means (at
+    # least 0): where the wheel record reports the band, and where it does not (not told
+    # from the rail: the mean is not 2 standard errors above 0) with that uncertainty
+    msw = wheel_band_ms_in_psd(wheel["harmonic_ms_m2"], wheel["circumference_m"], rec["bands_m"], dk) / 1e-12
+    known = np.isfinite(wl)
     tol = 10 ** (max_error_db / 10) - 1
-    sig_rel = np.array([np.inf if v is None else v for v in (wheel.get("sigma_db") or [None] * len(levels))],
-                       dtype=float) * math.log(10) / 10
-    # a systematic part the sections' scatter does not show (the rail's leak into the
-    # average, the wheel's lines in the section PSD): 1 dB, docs/calibration.md
-    sig_rel = np.hypot(sig_rel, 10 ** 0.1 - 1)
+    sig_w = np.array([np.inf if v is None else v for v in (wheel.get("sigma_db") or [None] * len(levels))],
+                     dtype=float) * math.log(10) / 10
+    # a systematic part the sections' scatter does not show (the leak's curvature, the
+    # wheel's lines in the section PSD): 1 dB, docs/calibration.md
+    sig_w = np.hypot(sig_w, 10 ** 0.1 - 1)
+    n_h = wheel_harmonics_per_band(float(wheel["circumference_m"]), rec["bands_m"])
+    k_seg = max(int(rec.get("segments_used") or 1), 1)
+
+    def opt(name: str) -> np.ndarray:
+        return np.array([np.nan if v is None else v for v in (wheel.get(name) or [None] * len(levels))],
+                        dtype=float) / 1e-12
+
+    upper, mean_w = opt("upper_mean_square_m2"), opt("mean_square_m2")
+    seen = known | np.isfinite(upper)
     with np.errstate(divide="ignore", invalid="ignore"):
-        x = msw / rail
-        k_seg = max(int(rec.get("segments_used") or 1), 1)
-        sig_rail = np.sqrt((x * sig_rel) ** 2 + 4 * x / k_seg)
-        unsure = np.isfinite(levels) & np.isfinite(msw) & ~((rail > 0) & (sig_rail <= tol))
-    upper = np.array([np.inf if v is None else v for v in (wheel.get("upper_mean_square_m2") or [None] * len(levels))],
-                     dtype=float) / 1e-12
-    unsure |= np.isfinite(levels) & ~np.isfinite(msw) & ~(upper <= tol * ms)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        new = np.where(unsure, np.nan, 10 * np.log10(np.maximum(rail, 1e-300)))
-    new = np.where(np.isfinite(levels), new, np.nan)
+        # 1 sigma of the wheel taken off: relative where reported, else half the way to its upper bound
+        sig_abs = np.where(known, msw * sig_w,
+                           np.hypot(0.5 * (upper - np.maximum(mean_w, 0.0)), msw * (10 ** 0.1 - 1)))
+        rail = ms - np.where(seen, msw, 0.0)
+        x = np.where(seen, msw / rail, 0.0)
+        s_sys = sig_abs / rail
+        s_rand = np.sqrt(cross_factor * np.maximum(x, 0.0) / (k_seg * n_h))
+        good = np.isfinite(levels) & (rail > 0) & seen & np.isfinite(s_sys)
+        est = np.where(good, 10 * np.log10(np.maximum(rail, 1e-300)), np.nan)
+    sig = np.hypot(s_sys, s_rand)
+    own = good & (sig <= tol)
+    unsure = np.isfinite(levels) & ~own
+    new = np.where(own, est, np.nan)
     bands = np.array(rec["bands_m"], dtype=float)
     limit = np.array([np.nan if v is None else v for v in rec["limit_db"]], dtype=float)
+
+    def nn(a: np.ndarray) -> list[Any]:
+        return [None if not math.isfinite(v) else float(v) for v in a]
+
     out["levels_with_wheel_db"] = rec["levels_db"]
-    out["levels_db"] = [None if not math.isfinite(v) else float(v) for v in new]
-    out["exceedance_db"] = [None if not math.isfinite(v) else float(v) for v in new - limit]
+    out["levels_db"] = nn(new)
+    out["exceedance_db"] = nn(new - limit)
+    out["rail_levels_db"] = nn(est)
+    out["rail_sigma_random_rel"] = nn(np.where(good, s_rand, np.nan))
+    out["rail_sigma_systematic_rel"] = nn(np.where(good, s_sys, np.nan))
     out["wheel_unsure_bands_m"] = [float(b) for b in bands[unsure]]
-    out["wheel_not_removed_bands_m"] = [float(b) for b in bands[np.isfinite(levels) & ~np.isfinite(msw) & ~unsure]]
+    out["wheel_not_determined_bands_m"] = [float(b) for b in bands[np.isfinite(levels) & ~known & good]]
+    return out
+
+
+def combine_passes(records: Sequence[dict], key=None, max_error_db: float = 1.5) -> list[dict]:
+    """Publish the rail where the average over a group's passes is sure enough.
+
+    Records of the same rail (key: by default section, span, chainage_ref, vehicle,
+    sensor, channel; roughlog aggregate passes its own grouping, the period with it) are
+    averaged in mean square. A band's estimate ms_i (`rail_levels_db`, remove_wheel) in
+    n passes has, relative, the uncertainty
+
+        s^2 = sum_i ms_i^2 s_rand,i^2 / (sum_i ms_i)^2 + (sum_i ms_i s_sys,i / sum_i ms_i)^2
+
+    (the cross terms independent between passes, the wheel's error common to them all).
+    Where s <= 10^(max_error_db/10) - 1 every pass's estimate is published in `levels_db`
+    (the band joins `combined_bands_m`); elsewhere the records keep their own levels.
+    Records without `rail_levels_db` pass unchanged. Returns new records, same order.
+    """
+    tol = 10 ** (max_error_db / 10) - 1
+    if key is None:
+        def key(r: dict) -> tuple:
+            return (r.get("section"), round(float(r.get("chainage_start_m") or 0.0), 3),
+                    round(float(r.get("chainage_end_m") or 0.0), 3), r.get("chainage_ref"),
+                    r.get("vehicle_id"), r.get("sensor_id"), r.get("channel"))
+    groups: dict[Any, list[int]] = {}
+    for i, r in enumerate(records):
+        if r.get("rail_levels_db") is not None:
+            groups.setdefault(key(r), []).append(i)
+    out = [dict(r) for r in records]
+
+    def arr(r: dict, name: str) -> np.ndarray:
+        return np.array([np.nan if v is None else v for v in r[name]], dtype=float)
+
+    for idx in groups.values():
+        est = np.array([arr(records[i], "rail_levels_db") for i in idx])
+        sr = np.array([arr(records[i], "rail_sigma_random_rel") for i in idx])
+        ss = np.array([arr(records[i], "rail_sigma_systematic_rel") for i in idx])
+        ms = np.where(np.isfinite(est), 10 ** (est / 10), 0.0)
+        tot = ms.sum(axis=0)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s_rand2 = np.nansum((ms * sr) ** 2, axis=0) / tot ** 2
+            s_sys = np.nansum(ms * ss, axis=0) / tot
+            ok = (tot > 0) & (np.sqrt(s_rand2 + s_sys ** 2) <= tol)
+        for i in idx:
+            r = out[i]
+            e = arr(records[i], "rail_levels_db")
+            lv = arr(records[i], "levels_db")
+            use = ok & np.isfinite(e)
+            lv = np.where(use, e, lv)
+            limit = arr(records[i], "limit_db")
+            r["levels_db"] = [None if not math.isfinite(v) else float(v) for v in lv]
+            r["exceedance_db"] = [None if not math.isfinite(v) else float(v) for v in lv - limit]
+            bands = np.array(r["bands_m"], dtype=float)
+            r["combined_bands_m"] = [float(b) for b in bands[use]]
+            r["combined_passes"] = len(idx)
+            r["wheel_unsure_bands_m"] = [b for b in r.get("wheel_unsure_bands_m", []) if b not in set(bands[use])]
     return out

@@ -33,6 +33,7 @@ __all__ = [
     "plot_track",
     "plot_compare",
     "compare_records_with_truth",
+    "plot_calibration",
 ]
 
 # Sizes: a figure readable on a laptop screen and in a report at 100 dpi.
@@ -486,3 +487,81 @@ def compare_records_with_truth(records: Sequence[dict], truth, channel: int | No
         raise PlotError("no section is comparable with the truth (the truth does not cover the sections "
                         "with the segments the derivation used; check --offset-m)")
     return [r for r, _ in keep], [c.actual_db for _, c in keep]
+
+
+# ---------------------------------------------------------------------------------
+# calibration
+
+def plot_calibration(records: Sequence[dict], out: str | Path, chainage_ref: str | None = None) -> PlotResult:
+    """The fitted track along the route: P2 frequency (top) and k' (bottom) against chainage.
+
+    Parameters
+    ----------
+    records : a calibration file's records (`roughlog calibrate`, docs/calibration.md);
+        the "stretch" records are drawn, "wheel" records ignored.
+    out : file to write.
+    chainage_ref : draw only the stretches of this chainage reference (default: the
+        first one found).
+
+    Each stretch is a horizontal step over its span at its fitted value, with its
+    +-1 standard uncertainty shaded (p2_sigma_hz; k' from sigma_rel, relative); the
+    per-section fits of the change-point search (section_p2_hz, section_k_n_per_m2) are
+    markers at the sections' centres. A transition (method "transition", not fitted) is
+    shaded grey over its span and has no value (NaN in the series).
+    Series: "P2, stretch" and "k', stretch" (x: start and end of each stretch, NaN
+    between stretches; y: P2 in Hz, k' in MN/m^2), "P2, sections" and "k', sections".
+    """
+    st = [r for r in records if r.get("kind") == "stretch"]
+    if chainage_ref is None and st:
+        chainage_ref = st[0].get("chainage_ref")
+    st = sorted((r for r in st if r.get("chainage_ref") == chainage_ref), key=lambda r: r["chainage_start_m"])
+    if not st:
+        raise PlotError("no stretch records in the calibration file" +
+                        (f" for chainage reference {chainage_ref!r}" if chainage_ref else ""))
+    fig, axes = _new_figure(2, height_ratios=[1, 1])
+    xs, p2, kk = [], [], []
+    sec_x, sec_p2, sec_k = [], [], []
+    for r in st:
+        a, b = float(r["chainage_start_m"]), float(r["chainage_end_m"])
+        transition = r.get("method") == "transition"
+        k = float(r["track"]["foundation_stiffness_n_per_m2"]) / 1e6
+        xs += [a, b, math.nan]
+        p2 += [math.nan if transition else float(r["p2_hz"])] * 2 + [math.nan]
+        kk += [math.nan if transition else k] * 2 + [math.nan]
+        for ax in axes:
+            if transition:
+                ax.axvspan(a, b, color="0.85", zorder=0)
+        if not transition:
+            sp = _num(r.get("p2_sigma_hz"))
+            if math.isfinite(sp):
+                axes[0].fill_between([a, b], [r["p2_hz"] - sp] * 2, [r["p2_hz"] + sp] * 2, color="C0", alpha=0.2,
+                                     linewidth=0)
+            sk = _num((r.get("sigma_rel") or {}).get("foundation_stiffness_n_per_m2"))
+            if math.isfinite(sk):
+                axes[1].fill_between([a, b], [k * math.exp(-sk)] * 2, [k * math.exp(sk)] * 2, color="C1",
+                                     alpha=0.2, linewidth=0)
+        width = (b - a) / max(len(r.get("sections") or [1]), 1)
+        for n, sec in enumerate(r.get("sections") or []):
+            key = str(sec)
+            if key in (r.get("section_p2_hz") or {}):
+                sec_x.append(a + (n + 0.5) * width)
+                sec_p2.append(float(r["section_p2_hz"][key]))
+                sec_k.append(float(r["section_k_n_per_m2"][key]) / 1e6)
+    axes[0].plot(xs, p2, color="C0", linewidth=2.5, label="P2, stretch")
+    axes[0].plot(sec_x, sec_p2, "o", color="C0", markersize=3, markerfacecolor="none", label="P2, sections")
+    axes[1].plot(xs, kk, color="C1", linewidth=2.5, label="k', stretch")
+    axes[1].plot(sec_x, sec_k, "o", color="C1", markersize=3, markerfacecolor="none", label="k', sections")
+    axes[1].set_yscale("log")
+    axes[0].set_ylabel("P2 frequency (Hz)")
+    axes[1].set_ylabel("k' (MN/m²)")
+    axes[1].set_xlabel(f"chainage (m, {chainage_ref or 'route'})")
+    for ax in axes:
+        ax.grid(True, alpha=0.4)
+        ax.legend(loc="best", fontsize=9)
+        ax.set_xlim(st[0]["chainage_start_m"], st[-1]["chainage_end_m"])
+    n_tr = sum(r.get("method") == "transition" for r in st)
+    title = (f"fitted track along the route: {len(st) - n_tr} stretches"
+             + (f", {n_tr} transition{'s' if n_tr != 1 else ''} (grey, not fitted)" if n_tr else "")
+             + "; shading +-1 sigma")
+    axes[0].set_title(title, fontsize=11)
+    return _save(fig, out, title, axes)
