@@ -132,7 +132,7 @@ def day(args) -> int:
             rec.update(chainage_start_m=lo, chainage_end_m=hi, section=round(lo * 10))
             recs.append(rec)
     t_derive = time.process_time() - t0
-    if cache is not None:
+    if cache is not None and len(done) < len(passes):   # passes derived here: add them
         with open(cache, "w", encoding="utf-8") as f:
             for r in recs:
                 f.write(json.dumps(r) + "\n")
@@ -145,6 +145,10 @@ def day(args) -> int:
     # the section's passes is sure enough (combine_passes, by the span as below)
     cal = combine_passes(calibrate_records(recs, out))
     t_all = time.process_time() - t1
+    if args.dump:
+        with open(args.dump, "w", encoding="utf-8") as f:
+            for r in out + cal:
+                f.write(json.dumps(r) + "\n")
     print(f"{len(passes)} passes, {len(recs)} section records derived in {t_derive:.1f} s cpu "
           f"(DerivationConfig(calibration_data=True, wheel_circumference_m={circ:.4f}"
           f"{f', axle_spacing_m={spacing}' if cfg.axle_spacing_m else ''}), Table 2 everywhere); "
@@ -308,6 +312,7 @@ def main(argv=None) -> int:
                     help="fit with the coupled H of two wheels this far apart (FitConfig.axle_spacing_m)")
     ap.add_argument("--derive-coupled", action="store_true",
                     help="with --axle-spacing: derive with it too (DerivationConfig.axle_spacing_m)")
+    ap.add_argument("--dump", default=None, help="write the calibration and the calibrated records here (JSON Lines)")
     ap.add_argument("--today-only", action="store_true",
                     help="print today's error per kind and band (derivation only, no calibration)")
     ap.add_argument("--vehicle", action="store_true")

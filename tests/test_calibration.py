@@ -304,8 +304,9 @@ def test_wheel_separated_and_removed(wheel_level):
     assert np.all(np.isfinite(wl[wheel_true >= rail_true - 3]))
     assert np.all(np.abs(err[np.isfinite(err)]) <= 3.0), "\n".join(" ".join(f"{v:6.1f}" for v in row) for row in (wheel_true, rail_true, wl))
     # the product: per section, the mean square over the passes (as roughlog aggregate,
-    # which publishes the rail where that average is sure enough: combine_passes)
-    cal = combine_passes(calibrate_records(recs, out))
+    # which publishes the rail where that average is sure enough: combine_passes); here
+    # each pass meets the wheel 0.37 m further round, so the cross terms are independent
+    cal = combine_passes(calibrate_records(recs, out), cross_term_averages=True)
     by_sec: dict = {}
     for c in cal:
         by_sec.setdefault(c["section"], []).append(c)

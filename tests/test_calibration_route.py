@@ -197,3 +197,22 @@ def test_plot_calibration_draws_p2_and_k_along_the_route(tmp_path):
     assert "1 transition" in res.title
     with pytest.raises(PlotError, match="no stretch"):
         plot_calibration([{"kind": "wheel"}], tmp_path / "none.png")
+
+
+def test_combine_passes_counts_the_cross_term_once_unless_it_averages():
+    """Two passes of the same rail, each with the rail's estimate at 10 dB, random part 0.2 and
+    no systematic part: correlated (the wheel at the same angle) s = 0.2 = 0.79 dB, above a
+    0.75 dB limit; independent s = 0.2 / sqrt(2) = 0.61 dB, below it (eq. 7)."""
+    from edge.depot.calibration import combine_passes
+
+    def rec(run):
+        return {"section": 1, "chainage_start_m": 0.0, "chainage_end_m": 22.0, "run_id": run,
+                "bands_m": [0.1], "levels_db": [None], "limit_db": [0.0], "rail_levels_db": [10.0],
+                "rail_sigma_random_rel": [0.2], "rail_sigma_systematic_rel": [0.0], "wheel_unsure_bands_m": [0.1]}
+
+    same = combine_passes([rec("a"), rec("b")], max_sigma_db=0.75)
+    assert [r["levels_db"] for r in same] == [[None], [None]]
+    indep = combine_passes([rec("a"), rec("b")], max_sigma_db=0.75, cross_term_averages=True)
+    assert [r["levels_db"] for r in indep] == [[10.0], [10.0]]
+    assert indep[0]["combined_bands_m"] == [0.1] and indep[0]["wheel_unsure_bands_m"] == []
+    assert 10 * math.log10(1.2) > 0.75 > 10 * math.log10(1 + 0.2 / math.sqrt(2))

@@ -19,6 +19,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--penalty", type=float, default=25.0,
                         help="cost of a stretch boundary (chi^2 units; larger: fewer stretches; default 25)")
     parser.add_argument("--fit-contact", action="store_true", help="also fit the contact stiffness k_H")
+    parser.add_argument("--axle-spacing", type=float, default=0.0, metavar="M",
+                        help="fit with the coupled H of the bogie's two wheels this far apart on one rail "
+                             "(e.g. 1.8; default 0: the single wheel; docs/calibration.md)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -27,7 +30,9 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         records = read_summaries(args.summaries)
-        config = FitConfig(penalty=args.penalty, fit_contact=args.fit_contact)
+        if not (args.axle_spacing >= 0):
+            raise CalibrationError(f"--axle-spacing must be >= 0 m, got {args.axle_spacing}")
+        config = FitConfig(penalty=args.penalty, fit_contact=args.fit_contact, axle_spacing_m=args.axle_spacing)
         out, skipped = calibrate(records, config=config)
     except (AggregateError, CalibrationError) as exc:
         print(f"roughlog calibrate: {exc}", file=sys.stderr)
@@ -49,6 +54,10 @@ def run(args: argparse.Namespace) -> int:
                   f"{s['n_sections']} sections, {n_ok} of {len(s['levels_db'])} bands told from the rail")
             continue
         sig = s["sigma_rel"]
+        if s["method"] == "transition":
+            print(f"{s['stretch_id']}: {s['chainage_start_m']:.0f}-{s['chainage_end_m']:.0f} m  transition "
+                  f"(too short to be a track of its own: not fitted, not calibrated)  passes {s['n_passes']}")
+            continue
         print(f"{s['stretch_id']}: {s['chainage_start_m']:.0f}-{s['chainage_end_m']:.0f} m  {s['method']:<11} "
               f"k' {s['track']['foundation_stiffness_n_per_m2'] / 1e6:7.1f} MN/m2 "
               f"(+-{100 * sig.get('foundation_stiffness_n_per_m2', 0):.1f} %)  "

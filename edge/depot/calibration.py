@@ -766,6 +766,7 @@ def calibrate_record(rec: dict, stretch: dict, max_sigma_db: float = 1.0) -> dic
     out = dict(rec)
     cal = rec.get("calibration")
     out.pop("calibration", None)
+    out["levels_uncalibrated_db"] = rec["levels_db"]
     if not isinstance(cal, dict):
         out["track_calibrated"] = None
         out["quality"] = list(rec.get("quality", [])) + ["uncalibrated"]
@@ -865,6 +866,7 @@ def _calibrate_each(records: Iterable[dict], stretches: Sequence[dict], max_sigm
         if s is None:
             r = dict(rec)
             r.pop("calibration", None)
+            r["levels_uncalibrated_db"] = rec["levels_db"]
             r["track_calibrated"] = None
             r["quality"] = list(rec.get("quality", [])) + ["uncalibrated"]
             out.append(r)
@@ -942,6 +944,7 @@ def wheel_spectra(records: Sequence[dict], stretches: Sequence[dict] = (), min_s
         hi = centres * 10 ** 0.05
         per_section: list[tuple[int, np.ndarray]] = []
         leak: list[np.ndarray] = []
+        one_sided: list[np.ndarray] = []
         modelled = 0
         rail_band = []
         for rec in recs:
@@ -999,6 +1002,7 @@ def wheel_spectra(records: Sequence[dict], stretches: Sequence[dict] = (), min_s
                     den = wl_ * t0(kb[:-1]) + wh_ * t0(kb[1:])
                     lk_used = num / den * t0(kh)
                 inside &= lo_in | hi_in
+                one_sided.append(np.where(inside, (lo_in ^ hi_in).astype(float), np.nan))
                 wn = np.where(inside, (m - lk_used) / rho_w, np.nan)
                 lk_new = lk_used / recompensation_ratio(kh, o.speeds_mps, o.track, new, o.axle_spacing_m, sp_new) \
                     if st is not None else lk_used
@@ -1046,6 +1050,15 @@ def wheel_spectra(records: Sequence[dict], stretches: Sequence[dict] = (), min_s
         leak_ms = np.array([np.nansum(lk[(kh >= a) & (kh < b)]) for a, b in zip(lo, hi)])
         # the rail's residue in the average must not exceed the wheel: where it does, the
         # estimate rests on the leak model (eq. 4) more than on the wheel
+        # the leak's systematic error, which the sections' scatter does not show: 1 dB where
+        # it is measured on both sides of the band's harmonics (the curvature correction),
+        # 3 dB where on one side mostly (the lowest bands at low speed: the correction then
+        # rests on the PSD's slope at its first lines) or where it is modelled (W2)
+        with np.errstate(all="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            os_h = np.nanmean(np.array(one_sided), axis=0) if one_sided else np.zeros(kh.size)
+        sys_db = np.array([3.0 if (modelled or np.nanmax(os_h[(kh >= a) & (kh < b)], initial=0.0) > 0.5) else 1.0
+                           for a, b in zip(lo, hi)])
         ok_b = has & (mean > min_snr * sem) & (mean > 0)
         if modelled:
             ok_b &= mean >= max_leak * leak_ms
@@ -1065,6 +1078,7 @@ def wheel_spectra(records: Sequence[dict], stretches: Sequence[dict] = (), min_s
             "upper_mean_square_m2": [float(v) if (math.isfinite(v) and h) else None
                                      for v, h in zip(np.maximum(mean, 0.0) + 2 * sem, has)],
             "n_sections_per_band": [int(v) for v in n_b],
+            "systematic_db": [float(v) for v in sys_db],
             "harmonic_ms_m2": [float(v) if math.isfinite(v) else None for v in h_mean],
         })
     return out
@@ -1104,7 +1118,7 @@ def wheel_harmonics_per_band(circumference_m: float, bands_m: Sequence[float]) -
     return np.maximum(np.floor(hi * circumference_m) - np.floor(lo * circumference_m), 1.0)
 
 
-def remove_wheel(rec: dict, wheel: dict, max_error_db: float = 1.5, cross_factor: float = 4.0) -> dict:
+def remove_wheel(rec: dict, wheel: dict, max_sigma_db: float = 0.75, cross_factor: float = 4.0) -> dict:
     """The rail's band levels of a (calibrated) record without the wheel's roughness.
 
     Mean squares add (rail and wheel are uncorrelated): ms_rail = ms - ms_wheel, with the
@@ -1117,8 +1131,9 @@ def remove_wheel(rec: dict, wheel: dict, max_error_db: float = 1.5, cross_factor
     the second the cross term 2 Re(R W*) of the K averaged segment periodograms at the
     band's N_h wheel harmonics (wheel_harmonics_per_band), which does not average out
     within a pass but does over passes (the wheel meets the rail at another angle every
-    pass; docs/calibration.md, eq. 6). The record's own level is published where
-    sqrt(s_sys^2 + s_rand^2) <= 10^(max_error_db/10) - 1, else null and listed in
+    pass only where the wheel meets the rail at another angle; docs/calibration.md, eq. 6).
+    The record's own level is published where its 1 sigma sqrt(s_sys^2 + s_rand^2) <=
+    10^(max_sigma_db/10) - 1 (0.75 dB: 2 sigma within 1.5 dB), else null and listed in
     `wheel_unsure_bands_m`; the estimate itself is kept in `rail_levels_db` with
     `rail_sigma_random_rel` and `rail_sigma_systematic_rel`, for combine_passes (an
     average over passes is surer than any of them). A band where the wheel is not
@@ -1140,12 +1155,13 @@ def remove_wheel(rec: dict, wheel: dict, max_error_db: float = 1.5, cross_factor
     # from the rail: the mean is not 2 standard errors above 0) with that uncertainty
     msw = wheel_band_ms_in_psd(wheel["harmonic_ms_m2"], wheel["circumference_m"], rec["bands_m"], dk) / 1e-12
     known = np.isfinite(wl)
-    tol = 10 ** (max_error_db / 10) - 1
+    tol = 10 ** (max_sigma_db / 10) - 1
     sig_w = np.array([np.inf if v is None else v for v in (wheel.get("sigma_db") or [None] * len(levels))],
                      dtype=float) * math.log(10) / 10
     # a systematic part the sections' scatter does not show (the leak's curvature, the
     # wheel's lines in the section PSD): 1 dB, docs/calibration.md
-    sig_w = np.hypot(sig_w, 10 ** 0.1 - 1)
+    sys_db = np.array(wheel.get("systematic_db") or [1.0] * len(levels), dtype=float)
+    sig_w = np.hypot(sig_w, 10 ** (sys_db / 10) - 1)
     n_h = wheel_harmonics_per_band(float(wheel["circumference_m"]), rec["bands_m"])
     k_seg = max(int(rec.get("segments_used") or 1), 1)
 
@@ -1158,7 +1174,7 @@ def remove_wheel(rec: dict, wheel: dict, max_error_db: float = 1.5, cross_factor
     with np.errstate(divide="ignore", invalid="ignore"):
         # 1 sigma of the wheel taken off: relative where reported, else half the way to its upper bound
         sig_abs = np.where(known, msw * sig_w,
-                           np.hypot(0.5 * (upper - np.maximum(mean_w, 0.0)), msw * (10 ** 0.1 - 1)))
+                           np.hypot(0.5 * (upper - np.maximum(mean_w, 0.0)), msw * (10 ** (sys_db / 10) - 1)))
         rail = ms - np.where(seen, msw, 0.0)
         x = np.where(seen, msw / rail, 0.0)
         s_sys = sig_abs / rail
@@ -1186,7 +1202,8 @@ def remove_wheel(rec: dict, wheel: dict, max_error_db: float = 1.5, cross_factor
     return out
 
 
-def combine_passes(records: Sequence[dict], key=None, max_error_db: float = 1.5) -> list[dict]:
+def combine_passes(records: Sequence[dict], key=None, max_sigma_db: float = 0.75,
+                   cross_term_averages: bool = False) -> list[dict]:
     """Publish the rail where the average over a group's passes is sure enough.
 
     Records of the same rail (key: by default section, span, chainage_ref, vehicle,
@@ -1194,14 +1211,20 @@ def combine_passes(records: Sequence[dict], key=None, max_error_db: float = 1.5)
     averaged in mean square. A band's estimate ms_i (`rail_levels_db`, remove_wheel) in
     n passes has, relative, the uncertainty
 
-        s^2 = sum_i ms_i^2 s_rand,i^2 / (sum_i ms_i)^2 + (sum_i ms_i s_sys,i / sum_i ms_i)^2
+        s^2 = s_rand^2 + (sum_i ms_i s_sys,i / sum_i ms_i)^2,
+        s_rand = sum_i ms_i s_rand,i / sum_i ms_i                    (cross terms the same)
+        s_rand^2 = sum_i ms_i^2 s_rand,i^2 / (sum_i ms_i)^2           (cross_term_averages)
 
-    (the cross terms independent between passes, the wheel's error common to them all).
-    Where s <= 10^(max_error_db/10) - 1 every pass's estimate is published in `levels_db`
+    the wheel's error common to all passes; the cross term 2 Re(R W*) is the same in every
+    pass where the wheel meets the rail at the same angle — on a line the tram runs out and
+    back without turning, the wheel rolls back and does, pass after pass (the simulated
+    service day) — and independent only where its angle differs from pass to pass
+    (cross_term_averages, which the data do not tell: the payload keeps |c_n|^2, not the
+    phase). Where s <= 10^(max_sigma_db/10) - 1 every pass's estimate is published in `levels_db`
     (the band joins `combined_bands_m`); elsewhere the records keep their own levels.
     Records without `rail_levels_db` pass unchanged. Returns new records, same order.
     """
-    tol = 10 ** (max_error_db / 10) - 1
+    tol = 10 ** (max_sigma_db / 10) - 1
     if key is None:
         def key(r: dict) -> tuple:
             return (r.get("section"), round(float(r.get("chainage_start_m") or 0.0), 3),
@@ -1223,7 +1246,8 @@ def combine_passes(records: Sequence[dict], key=None, max_error_db: float = 1.5)
         ms = np.where(np.isfinite(est), 10 ** (est / 10), 0.0)
         tot = ms.sum(axis=0)
         with np.errstate(divide="ignore", invalid="ignore"):
-            s_rand2 = np.nansum((ms * sr) ** 2, axis=0) / tot ** 2
+            s_rand2 = (np.nansum((ms * sr) ** 2, axis=0) / tot ** 2 if cross_term_averages
+                       else (np.nansum(ms * sr, axis=0) / tot) ** 2)
             s_sys = np.nansum(ms * ss, axis=0) / tot
             ok = (tot > 0) & (np.sqrt(s_rand2 + s_sys ** 2) <= tol)
         for i in idx:
