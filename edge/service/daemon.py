@@ -412,6 +412,7 @@ class Daemon:
             channels=tuple(rawlog.ChannelInfo(i, chans[i].axle_box if i in chans else None,
                                               chans[i].side if i in chans else None,
                                               chans[i].sensor_id if i in chans else None) for i in range(n)),
+            accel_encoding=cfg.storage.accel_encoding,
             # the vehicle-track it derives with, so that a replay uses the same (edge.core.provenance)
             extra={"config": cfg.source, "vehicle_track": vehicle_track_values(cfg.derivation.vehicle_track),
                    **({"anti_alias": cfg.adc.anti_alias.to_mapping()} if cfg.adc.anti_alias is not None else {}),
@@ -717,10 +718,14 @@ class Daemon:
         if not self._raw_recording():
             self.raw_skipped_full += 1
             return
+        taken = self.raw.messages_accepted
         try:
             self._store_raw(kind, item)
         except OSError as exc:
-            self.raw_skipped_full += 1
+            # skipped only if no writer took it: a failed fsync or close comes after the
+            # writer took the message, and the given-up file accounts for it (salvage)
+            if self.raw.messages_accepted == taken:
+                self.raw_skipped_full += 1
             self._raw_write_failed(exc)
         else:
             self._raw_backoff_s = 0.0

@@ -46,7 +46,7 @@ import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterable
+from typing import Callable, Iterable
 
 import numpy as np
 
@@ -123,7 +123,7 @@ def recover_raw_file(partial: Path, compression: str = "zstd", chunk_size_bytes:
                               fsync_interval_s=None, compression=compression)
     try:
         for item in items:
-            _rewrite(writer, item)
+            writer.write_item(item)
             n += 1
     finally:
         writer.close()
@@ -132,23 +132,6 @@ def recover_raw_file(partial: Path, compression: str = "zstd", chunk_size_bytes:
     fsync_dir(partial.parent)
     return RecoveryReport(str(partial), "raw", "recovered", messages=n, torn=reader.torn, detail=reader.error or "",
                           output=str(final))
-
-
-def _rewrite(writer: rawlog.RawWriter, item: Any) -> None:
-    if isinstance(item, rawlog.AccelBlock):
-        writer.write_accel(item.first_counter, item.counts, item.receive_monotonic_ns, item.log_time_ns,
-                           scale_mps2_per_count=item.scale_mps2_per_count.tolist(), sample_rate_hz=item.sample_rate_hz)
-    elif isinstance(item, rawlog.NmeaMessage):
-        writer.write_nmea(item.text, item.receive_monotonic_ns, item.log_time_ns, source=item.source)
-    elif isinstance(item, rawlog.FixMessage):
-        writer.write_fix(item.latitude_deg, item.longitude_deg, item.fix_time_ns, item.log_time_ns,
-                         altitude_m=item.altitude_m, horizontal_variance_m2=item.horizontal_variance_m2)
-    elif isinstance(item, rawlog.JsonMessage):
-        if item.topic == rawlog.TOPIC_SUMMARY:
-            writer.write_summary(item.record, item.log_time_ns)
-        else:
-            writer.write_status(item.record, item.log_time_ns)
-    # a repeated RunMetadata (none is written today) is already in the new file's header
 
 
 def recover_summaries_file(partial: Path, torn_dir: Path) -> RecoveryReport:
@@ -450,6 +433,15 @@ class RawStore:
         self.files_abandoned = 0
         self._abandoned_messages: dict[Path, int] = {}
         self.messages_lost = 0  # raw messages written to a file given up and not in its salvaged copy
+        self._accepted_done = 0  # messages the writers of closed and given-up files took
+
+    @property
+    def messages_accepted(self) -> int:
+        """Messages (less the metadata) handed to a writer so far, in every file of the run: a
+        message taken before a write error is the given-up file's to account for (its
+        salvaged copy, or `messages_lost`), not the caller's to count as skipped."""
+        current = max(0, self._writer.messages_written - 1) if self._writer is not None else 0
+        return self._accepted_done + current
 
     @property
     def path(self) -> Path | None:
@@ -508,6 +500,7 @@ class RawStore:
         except (OSError, rawlog.RawFormatError):
             self.abandon()
             raise
+        self._accepted_done += max(0, writer.messages_written - 1)
         self._writer = None
         self._path = None
         self._index += 1
@@ -556,6 +549,7 @@ class RawStore:
                         pass
         self._broken.append(path)
         self._abandoned_messages[path] = max(0, writer.messages_written - 1)  # less its metadata message
+        self._accepted_done += self._abandoned_messages[path]
         return path
 
     def salvage(self) -> list[RecoveryReport]:
