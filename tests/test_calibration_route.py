@@ -169,6 +169,9 @@ def test_a_one_section_stretch_between_two_is_a_transition_not_a_track():
 def test_plot_calibration_draws_p2_and_k_along_the_route(tmp_path):
     """The plot's series are the stretch records' values: P2 and k' as steps over each
     stretch's span, the per-section fits as markers, a transition a gap."""
+    from tests.conftest import require_module
+
+    require_module("matplotlib")
     import matplotlib.image
 
     from edge.depot.plots import PlotError, plot_calibration
@@ -216,3 +219,37 @@ def test_combine_passes_counts_the_cross_term_once_unless_it_averages():
     assert [r["levels_db"] for r in indep] == [[10.0], [10.0]]
     assert indep[0]["combined_bands_m"] == [0.1] and indep[0]["wheel_unsure_bands_m"] == []
     assert 10 * math.log10(1.2) > 0.75 > 10 * math.log10(1 + 0.2 / math.sqrt(2))
+
+
+def test_one_speed_on_a_heavily_damped_track_says_it_cannot():
+    """One speed over a track with no P2 peak to find (k' 40 MN/m^2, zeta 3: |Q| rises 1.1
+    times, computed here from |Q| = |H| / omega^2 on a grid): the fit is flagged "no-peak"
+    and every band of its records is left unsure by calibrate_record; a lightly damped one
+    (zeta 0.1) is not flagged."""
+    from edge.depot.calibration import Stretch, fit_track, p2_prominence
+
+    def q_rise(p):
+        f = np.geomspace(2.0, 1000.0, 5000)
+        q = np.abs(transfer(2 * np.pi * f, p)) / (2 * np.pi * f) ** 2
+        return q.max() / q[0]
+
+    def track(k, zeta):
+        return VehicleTrack(foundation_stiffness_n_per_m2=k,
+                            foundation_damping_ns_per_m2=2 * zeta * math.sqrt(k * 59.9))
+
+    heavy, light = track(40e6, 3.0), track(300e6, 0.1)
+    assert p2_prominence(heavy) == pytest.approx(q_rise(heavy), rel=1e-3) and q_rise(heavy) < 1.5
+    assert p2_prominence(light) > 5
+    for truth, flagged in ((heavy, True), (light, False)):
+        from sim.freqdomain import constant_speed_record
+
+        x, r = random_profile(length_m=110.0, dx_m=0.001, seed=41)
+        rec = constant_speed_record(x, r, 10.0, FS_HZ, params=truth, pad_m=5.0)
+        recs = [json.loads(json.dumps(s.record(run_id="one")))
+                for s in derive_sections(rec.accel_mps2, FS_HZ, rec.position_m, DerivationConfig(calibration_data=True))
+                if s.segments_used == 10]
+        fit = fit_track(observations_from_records(recs)[0])
+        assert fit.method == "p2-peak" and ("no-peak" in fit.flags) == flagged
+        if flagged:
+            out = calibrate_record(recs[0], stretch_record(Stretch(0.0, 110.0, (0,), fit), "s"))
+            assert all(v is None for v in out["levels_db"])

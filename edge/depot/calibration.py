@@ -314,6 +314,18 @@ def recompensated_psd(kappa_cpm, psd, speeds_mps, used: VehicleTrack, new: Vehic
     return out
 
 
+MIN_P2_PROMINENCE = 2.0
+
+
+def p2_prominence(track: VehicleTrack, f_lo_hz: float = 2.0, f_hi_hz: float = 1000.0) -> float:
+    """max |Q(f)| / |Q(f_lo)|, Q = H / (-omega^2) the wheel's dynamic amplification
+    (docs/derivation.md; Q -> 1 at low frequency): how far the P2 peak stands out
+    (Table 2's ballast 6.4, slab k' 300 MN/m^2 13.9, the street's k' 40 with 4 c' 1.5)."""
+    f = np.geomspace(f_lo_hz, f_hi_hz, 1400)
+    q = np.abs(transfer(2 * np.pi * f, track)) / (2 * np.pi * f) ** 2
+    return float(q.max() / q[0])
+
+
 def p2_frequency_hz(track: VehicleTrack, f_lo_hz: float = 5.0, f_hi_hz: float = 1000.0) -> float:
     """The P2 resonance: the frequency of the peak of |Q| = |H| / omega^2 [Hz].
 
@@ -489,7 +501,7 @@ def _speed_span(obs: Sequence[Observation]) -> tuple[float, float]:
 
 
 def fit_track(obs: Sequence[Observation], prior: VehicleTrack | None = None,
-              config: FitConfig = FitConfig()) -> TrackFit:
+              config: FitConfig = FitConfig(), check_peak: bool = True) -> TrackFit:
     """Fit k', c' (and k_H with config.fit_contact) to passes over one stretch of track.
 
     Parameters
@@ -498,6 +510,9 @@ def fit_track(obs: Sequence[Observation], prior: VehicleTrack | None = None,
     prior : the starting point and the parameters not fitted (EI, m, m_w, k_H); default
         the track the first observation was compensated with.
     config : FitConfig.
+    check_peak : a P2-peak fit whose fitted |Q| peak stands less than MIN_P2_PROMINENCE
+        over its low-frequency value (p2_prominence) is flagged "no-peak" and its
+        uncertainty made 10 in ln (nothing to find; not calibrated).
 
     Returns
     -------
@@ -553,6 +568,12 @@ def fit_track(obs: Sequence[Observation], prior: VehicleTrack | None = None,
     if mode == "p2-peak":
         # the smooth-roughness assumption is itself uncertain: at least 15 % on each parameter
         cov = cov + np.diag(np.full(len(names), 0.15 ** 2))
+        # and it needs a peak to find: where the fitted |Q| = |H| / omega^2 rises less than
+        # twice its low-frequency value (a heavily damped track, the street's zeta ~ 3:
+        # 1.5), one speed does not tell k' (docs/calibration.md): not calibrated
+        if check_peak and p2_prominence(prob.track_of(theta)) < MIN_P2_PROMINENCE:
+            cov = cov + np.diag(np.full(len(names), 10.0 ** 2))
+            flags.append("no-peak")
     if np.any(np.isclose(theta, lo, atol=1e-3)) or np.any(np.isclose(theta, hi, atol=1e-3)):
         flags.append("at-bound")
     track = prob.track_of(theta)
@@ -640,7 +661,8 @@ def fit_route(obs: Sequence[Observation], prior: VehicleTrack | None = None,
     est, wts, fits = [], [], {}
     for s in secs:
         try:
-            f = fit_track(by_section[s], prior, config)
+            # the change points from the estimates as fitted: "no-peak" is a stretch's verdict
+            f = fit_track(by_section[s], prior, config, check_peak=False)
         except CalibrationError:
             continue
         fits[s] = f
@@ -759,7 +781,9 @@ def calibrate_record(rec: dict, stretch: dict, max_sigma_db: float = 1.0) -> dic
     payload's PSD divided by rho (eq. 2) over those of the PSD as derived, added to the
     record's levels (so the derivation's noise subtraction and SNR validity are kept).
     Its uncertainty sigma_L = sqrt(g^T C g) (g = d correction / d ln theta by finite
-    differences, C = the stretch's cov_ln); a band with sigma_L > max_sigma_db is null
+    differences, C = the stretch's cov_ln), and, where a parameter's sigma exceeds 5 %
+    (a one-speed fit), at least the largest change of the correction over +-1 sigma of it
+    (the linearisation does not hold that far); a band with sigma_L > max_sigma_db is null
     and listed in `calibration_unsure_bands_m`. A record without payload is returned
     with `track_calibrated` null and its levels unchanged (flag "uncalibrated").
     """
@@ -809,9 +833,17 @@ def calibrate_record(rec: dict, stretch: dict, max_sigma_db: float = 1.0) -> dic
 
     corr = correction(new)
     g = np.zeros((len(names), bands.size))
+    sd = np.sqrt(np.maximum(np.diag(cov), 0.0)) if cov.size else np.zeros(0)
+    wide = np.zeros(bands.size)
     for i, n in enumerate(names):
         g[i] = (correction(replace(new, **{n: getattr(new, n) * math.exp(0.01)})) - corr) / 0.01
-    sigma = np.sqrt(np.maximum(np.einsum("ib,ij,jb->b", g, cov, g), 0.0))
+        if i < sd.size and sd[i] > 0.05:
+            # a wide uncertainty (one speed): the correction is not linear over +-1 sigma;
+            # its largest change there, parameter by parameter, bounds sigma_L from below
+            for sgn in (1.0, -1.0):
+                d = correction(replace(new, **{n: getattr(new, n) * math.exp(sgn * sd[i])})) - corr
+                wide = np.maximum(wide, np.abs(d))
+    sigma = np.maximum(np.sqrt(np.maximum(np.einsum("ib,ij,jb->b", g, cov, g), 0.0)), wide)
     levels = np.array([np.nan if v is None else v for v in rec["levels_db"]], dtype=float)
     new_levels = levels + corr
     unsure = np.isfinite(new_levels) & ~(sigma <= max_sigma_db)
