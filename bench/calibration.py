@@ -155,7 +155,7 @@ def day(args) -> int:
           f"fit: {'coupled H, axle spacing %.2f m' % spacing if spacing else 'single-wheel H'}")
     print(f"depot: calibrate {t_fit:.1f} s cpu, + re-compensation {t_all - t_fit:.1f} s: "
           f"{1000 * t_all / max(len(passes), 1):.0f} s cpu per 1,000 passes of this length "
-          f"({sum(p['end_chainage_m'] - p['start_chainage_m'] for p in passes) / max(len(passes), 1):+.0f} m each)")
+          f"({sum(abs(p['end_chainage_m'] - p['start_chainage_m']) for p in passes) / max(len(passes), 1):.0f} m each)")
     print("stretch                     method       k' fit   k' true   err    P2 fit  P2 true   err   passes flags")
     for st in (o for o in out if o["kind"] == "stretch"):
         mid = 0.5 * (st["chainage_start_m"] + st["chainage_end_m"])
