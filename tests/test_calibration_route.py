@@ -253,3 +253,30 @@ def test_one_speed_on_a_heavily_damped_track_says_it_cannot():
         if flagged:
             out = calibrate_record(recs[0], stretch_record(Stretch(0.0, 110.0, (0,), fit), "s"))
             assert all(v is None for v in out["levels_db"])
+
+
+def test_first_stop_records_without_half_orders_are_still_read():
+    """Schema 2 records of the first stop carry no `between_ms_m2` (and no `axle_spacing_m`):
+    the wheel falls back to the modelled leak (W2) for them, the payload's H is the single
+    wheel's, and the records are re-compensated and have the wheel removed as before."""
+    from edge.depot.calibration import calibrate, calibrate_records, wheel_spectra
+    from sim.freqdomain import constant_speed_record
+
+    x, r = random_profile(length_m=150.0, dx_m=0.001, seed=43)
+    recs = []
+    for run, v in enumerate((7.0, 12.0)):
+        rec = constant_speed_record(x, r, v, FS_HZ, pad_m=5.0)
+        cfg = DerivationConfig(calibration_data=True, wheel_circumference_m=2.89)
+        for s in derive_sections(rec.accel_mps2, FS_HZ, rec.position_m, cfg):
+            if s.segments_used == 10:
+                d = json.loads(json.dumps(s.record(run_id=f"r{run}", chainage_ref="route")))
+                assert len(d["calibration"]["wheel"]["between_ms_m2"]) == len(d["calibration"]["wheel"]["harmonic_ms_m2"]) + 1
+                del d["calibration"]["wheel"]["between_ms_m2"]
+                recs.append(d)
+    assert len(recs) >= 6 and all("axle_spacing_m" not in d["calibration"] for d in recs)
+    out, skipped = calibrate(recs)
+    assert skipped == 0 and [o["kind"] for o in out].count("wheel") == 1
+    w = wheel_spectra(recs, out)[0]
+    assert w["systematic_db"] and set(w["systematic_db"]) == {3.0}   # modelled leak: 3 dB
+    cal = calibrate_records(recs, out)
+    assert all(c["track_calibrated"] is not None and "rail_levels_db" in c for c in cal)
