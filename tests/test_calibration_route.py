@@ -204,8 +204,9 @@ def test_plot_calibration_draws_p2_and_k_along_the_route(tmp_path):
 
 def test_combine_passes_counts_the_cross_term_once_unless_it_averages():
     """Two passes of the same rail, each with the rail's estimate at 10 dB, random part 0.2 and
-    no systematic part: correlated (the wheel at the same angle) s = 0.2 = 0.79 dB, above a
-    0.75 dB limit; independent s = 0.2 / sqrt(2) = 0.61 dB, below it (eq. 7)."""
+    no systematic part: correlated (the wheel at the same angle: one direction) s = 0.2 =
+    0.79 dB, above a 0.75 dB limit; independent (the two directions, or told so) s = 0.2 /
+    sqrt(2) = 0.61 dB, below it (eq. 7)."""
     from edge.depot.calibration import combine_passes
 
     def rec(run):
@@ -215,6 +216,10 @@ def test_combine_passes_counts_the_cross_term_once_unless_it_averages():
 
     same = combine_passes([rec("a"), rec("b")], max_sigma_db=0.75)
     assert [r["levels_db"] for r in same] == [[None], [None]]
+    # out and back: the wheel at another angle, the two cross terms independent
+    both = combine_passes([dict(rec("a"), direction="increasing"), dict(rec("b"), direction="decreasing")],
+                          max_sigma_db=0.75)
+    assert [r["levels_db"] for r in both] == [[10.0], [10.0]]
     indep = combine_passes([rec("a"), rec("b")], max_sigma_db=0.75, cross_term_averages=True)
     assert [r["levels_db"] for r in indep] == [[10.0], [10.0]]
     assert indep[0]["combined_bands_m"] == [0.1] and indep[0]["wheel_unsure_bands_m"] == []

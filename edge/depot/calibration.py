@@ -1244,13 +1244,14 @@ def combine_passes(records: Sequence[dict], key=None, max_sigma_db: float = 0.75
     n passes has, relative, the uncertainty
 
         s^2 = s_rand^2 + (sum_i ms_i s_sys,i / sum_i ms_i)^2,
-        s_rand = sum_i ms_i s_rand,i / sum_i ms_i                    (cross terms the same)
+        s_rand^2 = sum_d (sum_{i in d} ms_i s_rand,i / sum_i ms_i)^2  (the same within a direction d)
         s_rand^2 = sum_i ms_i^2 s_rand,i^2 / (sum_i ms_i)^2           (cross_term_averages)
 
     the wheel's error common to all passes; the cross term 2 Re(R W*) is the same in every
     pass where the wheel meets the rail at the same angle — on a line the tram runs out and
-    back without turning, the wheel rolls back and does, pass after pass (the simulated
-    service day) — and independent only where its angle differs from pass to pass
+    back without turning, the wheel rolls back and does, pass after pass in one direction
+    (the simulated service day), at another angle in the other direction — and independent
+    from pass to pass only where its angle differs every time
     (cross_term_averages, which the data do not tell: the payload keeps |c_n|^2, not the
     phase). Where s <= 10^(max_sigma_db/10) - 1 every pass's estimate is published in `levels_db`
     (the band joins `combined_bands_m`); elsewhere the records keep their own levels.
@@ -1278,8 +1279,14 @@ def combine_passes(records: Sequence[dict], key=None, max_sigma_db: float = 0.75
         ms = np.where(np.isfinite(est), 10 ** (est / 10), 0.0)
         tot = ms.sum(axis=0)
         with np.errstate(divide="ignore", invalid="ignore"):
-            s_rand2 = (np.nansum((ms * sr) ** 2, axis=0) / tot ** 2 if cross_term_averages
-                       else (np.nansum(ms * sr, axis=0) / tot) ** 2)
+            if cross_term_averages:
+                s_rand2 = np.nansum((ms * sr) ** 2, axis=0) / tot ** 2
+            else:
+                # the same within a direction of travel (the wheel rolls back on the way
+                # back: the same angle at the same place, pass after pass), independent
+                # between the two directions (another angle)
+                dirs = np.array([str(records[i].get("direction")) for i in idx])
+                s_rand2 = sum((np.nansum((ms * sr)[dirs == d], axis=0) / tot) ** 2 for d in set(dirs))
             s_sys = np.nansum(ms * ss, axis=0) / tot
             ok = (tot > 0) & (np.sqrt(s_rand2 + s_sys ** 2) <= tol)
         for i in idx:
