@@ -194,6 +194,55 @@ class _NmeaLine:
     fix_index: int
 
 
+#: sections this close to a change of track (m) are not checked against the truth: the
+#: moving mesh (8 m each side), the second axle and the transition reach that far
+DAY_TRACK_MARGIN_M = 12.0
+
+
+def load_day_pass(name: str | Path, pass_number: int) -> Any:
+    """Pass `pass_number` (1 = the first) of a service day (sim.day), as a run to play.
+
+    The daemon derives with one vehicle-track (the day's [vehicle_track], as on a tram
+    that has not been calibrated), so its sections are checked against the truth only
+    where the track under the whole mesh is that one: `checked_spans_m` (run distance),
+    DAY_TRACK_MARGIN_M inside each such stretch. Elsewhere the error is what the
+    calibration (docs/calibration.md) is for; those sections are reported, not failed.
+    """
+    from sim.day import DaySimulator, load_day
+
+    day = load_day(name)
+    sim = DaySimulator(day)
+    if not 1 <= pass_number <= len(sim.plans):
+        raise ValueError(f"{day.run.name} has passes 1..{len(sim.plans)}, not {pass_number}")
+    plan = sim.plans[pass_number - 1]
+    run = sim.pass_run(plan)
+    vt = day.vehicle_track
+    spans, kinds = [], []
+    for st in sim.layout.stretches:
+        if not (math.isclose(st.foundation_stiffness_n_per_m2, vt.foundation_stiffness_n_per_m2, rel_tol=1e-9)
+                and math.isclose(st.foundation_damping_ns_per_m2, vt.foundation_damping_ns_per_m2, rel_tol=1e-9)):
+            continue
+        x = sorted(((st.start_m - plan.start_chainage_m) * plan.direction,
+                    (st.end_m - plan.start_chainage_m) * plan.direction))
+        lo, hi = max(x[0], 0.0) + DAY_TRACK_MARGIN_M, min(x[1], plan.length_m) - DAY_TRACK_MARGIN_M
+        if hi > lo:
+            spans.append((lo, hi))
+            kinds.append(f"{st.name} {min(st.start_m, st.end_m):g}-{max(st.start_m, st.end_m):g} m")
+    run.checked_spans_m = spans
+    # the bogie's second axle in the derivation's transfer, where the derivation knows it
+    # (DerivationConfig.axle_spacing_m, docs/calibration.md): the coupling is not an error
+    from edge.core.derivation import DerivationConfig
+
+    if "axle_spacing_m" in {f.name for f in dataclasses.fields(DerivationConfig)} and day.bogie.axle_spacing_m:
+        run.derivation_overrides = {"axle_spacing_m": float(day.bogie.axle_spacing_m)}
+    run.day_note = (f"service day {day.run.name!r} pass {plan.index} of {len(sim.plans)} "
+                    f"({'out' if plan.direction > 0 else 'back'}, {plan.length_m:.0f} m, cruise "
+                    f"{'/'.join(f'{v:.1f}' for v in plan.cruise_mps)} m/s): checked against the truth where the "
+                    f"track is the configured one ({', '.join(kinds) or 'nowhere'}, {DAY_TRACK_MARGIN_M:g} m inside); "
+                    f"elsewhere reported, not checked (the track differs: docs/calibration.md)")
+    return run
+
+
 def _drop_none(obj: Any) -> Any:
     if isinstance(obj, dict):
         return {k: _drop_none(v) for k, v in obj.items() if v is not None}
@@ -432,6 +481,9 @@ def daemon_config(run: Any, rig, gps_port: str, work: Path, faults: HilFaults) -
         "storage": {"data_dir": str(work / "data"), "fsync_interval_s": FSYNC_INTERVAL_S},
         "status": {"socket": str(work / "status.sock")},
     }
+    derivation = getattr(run, "derivation_overrides", None)  # a service-day pass: its bogie (load_day_pass)
+    if derivation:
+        cfg["derivation"] = dict(derivation)
     return cfg
 
 
@@ -511,6 +563,8 @@ def run_hil(opts: HilOptions, run: Any = None, log: Log = lambda s: None, cleanu
         run = simulate_scenario(sc)
     report = HilReport(scenario=run.scenario.run.name, bus=bus, speedup=opts.speedup,
                        faults=opts.faults.describe())
+    if getattr(run, "day_note", None):
+        report.notes.append(run.day_note)
     tmp = None
     work = opts.work_dir
     if work is None:
@@ -864,7 +918,8 @@ def _compare(records: list[dict], run: Any, tolerance_db: float, segment_length_
     """Per section: the daemon's bands against the truth, by engineer R's comparison
     (`edge.depot.compare.compare_records`: the truth profile through the same
     segments and Welch average). A section is checked when it is comparable there
-    (the derivation used as many segments as the truth has in its span)."""
+    (the derivation used as many segments as the truth has in its span), on the bands
+    its record does not flag `uncertain-bands` (listed with their error, not judged)."""
     from edge.depot.compare import compare_records
 
     out: list[SectionReport] = []
@@ -872,24 +927,32 @@ def _compare(records: list[dict], run: Any, tolerance_db: float, segment_length_
     usable = [r for r in records if all(k in r for k in ("section", "chainage_start_m", "chainage_end_m",
                                                          "bands_m", "levels_db", "segments_used"))]
     comps = compare_records(usable, run.truth_distance_m, run.truth_roughness_m, segment_length_m, overlap)
+    spans = getattr(run, "checked_spans_m", None)  # a service-day pass: only where its track is the configured one
     for rec, c in zip(usable, comps):
         disc = {k: int(v) for k, v in (rec.get("segments_discarded") or {}).items() if v}
         for k, v in disc.items():
             total[k] = total.get(k, 0) + v
         errs = c.error_db
-        fin = [e for e in errs if e is not None]
+        # a band the record itself flags as uncertain beyond the tolerance (edge.core.quality,
+        # `uncertain-bands:`) makes no claim to be within it: listed, not judged
+        unsure = [float(x) for q in (rec.get("quality") or []) if isinstance(q, str)
+                  and q.startswith("uncertain-bands:") for x in q.split(":", 1)[1].split(",") if x]
+        fin = [e for e, b in zip(errs, c.bands_m)
+               if e is not None and not any(math.isclose(float(b), u, rel_tol=1e-3) for u in unsure)]
         worst = max(fin, key=abs) if fin else None
         out.append(SectionReport(
             section=c.section, channel=c.channel, chainage_start_m=c.chainage_start_m,
             chainage_end_m=c.chainage_end_m, bands_m=list(c.bands_m), levels_db=list(c.derived_db),
             truth_db=list(c.actual_db), errors_db=list(errs), segments_used=c.segments_used,
             segments_discarded=disc, quality=list(rec.get("quality") or []),
-            checked=bool(c.comparable and fin), worst_error_db=worst))
+            checked=bool(c.comparable and fin) and (spans is None or any(
+                lo <= c.chainage_start_m and c.chainage_end_m <= hi for lo, hi in spans)),
+            worst_error_db=worst))
     return out, total
 
 
 __all__ = ["HilOptions", "HilReport", "SectionReport", "run_hil", "daemon_config", "to_toml", "load_sim_dir",
-           "read_summaries", "read_raw", "load_run_scenario"]
+           "read_summaries", "read_raw", "load_run_scenario", "load_day_pass"]
 
 
 # --------------------------------------------------------------------------- the fault matrix

@@ -4,6 +4,7 @@
     roughlog hil paper --bus slcan --speedup 2
     roughlog hil --faults drop=0.01,outage=3:4
     roughlog hil --faults matrix          # every fault, each with its expected outcome
+    roughlog hil service-day --pass 4     # one pass of a service day (docs/hil.md)
 
 Exit code 0 when every check passed, 1 when one failed, 2 for bad arguments.
 """
@@ -44,6 +45,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
                              "removed when the run passes)")
     parser.add_argument("--keep", action="store_true", help="keep the temporary work directory")
     parser.add_argument("--json", action="store_true", help="print the report as one JSON object")
+    parser.add_argument("--pass", dest="day_pass", type=int, default=None, metavar="N",
+                        help="a service-day scenario (e.g. service-day): play its pass N (default 1)")
     parser.add_argument("--vm", action="store_true",
                         help="--bus vcan where this kernel has no SocketCAN: run the emulated ADC and the daemon "
                              "on vcan0 inside a qemu guest without network (hil/guest.py; the first run builds "
@@ -77,7 +80,20 @@ def run(args: argparse.Namespace) -> int:
     loaded = None
     try:
         faults = HilFaults() if matrix else HilFaults.parse(args.faults)
-        if args.scenario is not None and Path(args.scenario).is_dir():
+        from sim.day import is_day_file
+
+        if args.scenario is not None and not Path(args.scenario).is_dir() and is_day_file(args.scenario):
+            if matrix or args.length_m is not None or args.duration_s is not None:
+                raise ValueError("a service day's pass is played as it is: no --faults matrix, --length-m or "
+                                 "--duration-s")
+            from hil.harness import load_day_pass
+
+            log(f"simulating pass {args.day_pass or 1} of {args.scenario} ...")
+            loaded = load_day_pass(args.scenario, args.day_pass or 1)
+            sc = loaded.scenario
+        elif args.day_pass is not None:
+            raise ValueError("--pass is for a service-day scenario (e.g. service-day)")
+        elif args.scenario is not None and Path(args.scenario).is_dir():
             if matrix or args.length_m is not None or args.duration_s is not None:
                 raise ValueError("a run directory is played as it is: no --faults matrix, --length-m or --duration-s")
             from hil.harness import load_sim_dir
@@ -87,7 +103,7 @@ def run(args: argparse.Namespace) -> int:
         else:
             sc = load_run_scenario(args.scenario, args.length_m)
         length_m = args.length_m
-        if args.duration_s is not None and not Path(str(args.scenario)).is_dir():
+        if args.duration_s is not None and loaded is None:
             if sc.speed.profile != "constant":
                 raise ValueError("--duration-s needs a constant-speed scenario")
             length_m = float(args.duration_s) * float(sc.speed.speed_mps)
