@@ -928,6 +928,12 @@ def _compare(records: list[dict], run: Any, tolerance_db: float, segment_length_
                                                          "bands_m", "levels_db", "segments_used"))]
     comps = compare_records(usable, run.truth_distance_m, run.truth_roughness_m, segment_length_m, overlap)
     spans = getattr(run, "checked_spans_m", None)  # a service-day pass: only where its track is the configured one
+    if spans is None and getattr(run, "lead_in_m", None) is not None:
+        # a single run: where the roughness is (after the lead-in, which has none). A
+        # section across its start holds a few metres of it, and its level follows the
+        # few centimetres of positioning error at that edge: no measure of the bands
+        lead = float(run.lead_in_m)
+        spans = [(lead - 1e-6, lead + float(run.scenario.run_length_m) + 1e-6)]
     for rec, c in zip(usable, comps):
         disc = {k: int(v) for k, v in (rec.get("segments_discarded") or {}).items() if v}
         for k, v in disc.items():
