@@ -37,6 +37,11 @@ INTERFACES = ("socketcan", "slcan", "udp_multicast", "virtual")
 # SocketCAN error-frame class bit for bus-off (linux/can/error.h CAN_ERR_BUSOFF)
 CAN_ERR_BUSOFF = 0x00000040
 
+# One drain of the interface hands its frames to the consumer after at most this
+# many frames or this long (CanSource._run).
+DRAIN_MAX_FRAMES = 4096
+DRAIN_MAX_S = 0.02
+
 
 def _parse_value(text: str) -> Any:
     low = text.lower()
@@ -115,11 +120,14 @@ class BusConfig:
         return cls.from_mapping({"interface": iface, "channel": chan, **options}, where=f"bus {spec!r}")
 
     def open(self):
-        """Open the bus (`can.Bus`)."""
+        """Open the bus (`can.Bus`; slcan through `drivers.slcan_bus.SlcanBus`)."""
         import can
         opts = dict(self.options)
         if self.interface == "slcan":
+            from .slcan_bus import open_slcan
+
             opts.setdefault("sleep_after_open", 0.05)
+            return open_slcan(self.channel, **opts)  # python-can's slcan, read in chunks
         return can.Bus(interface=self.interface, channel=self.channel, **opts)
 
     def describe(self) -> str:
@@ -292,14 +300,22 @@ class CanSource:
                 continue
             backoff = self.backoff_s[0]
             # drain what else is waiting without blocking, then hand it over at once:
-            # one lock and one wake-up of the consumer per drain, not per frame
+            # one lock and one wake-up of the consumer per drain, not per frame. The
+            # drain ends when the interface is empty, after DRAIN_MAX_FRAMES, or after
+            # DRAIN_MAX_S: a reader that parses no faster than frames arrive (slcan,
+            # byte-wise, on a loaded machine) never finds it empty, and must not
+            # hold what it has read from the consumer, nor a stop, for 4096 frames.
             got = [(now, msg)]
+            drain_end = now + DRAIN_MAX_S
             try:
-                while len(got) < 4096:
+                while len(got) < DRAIN_MAX_FRAMES and not self._stop.is_set():
                     m = bus.recv(timeout=0)
                     if m is None:
                         break
-                    got.append((time.monotonic(), m))
+                    t_m = time.monotonic()
+                    got.append((t_m, m))
+                    if t_m >= drain_end:
+                        break
             except Exception as exc:  # noqa: BLE001 - handled at the next blocking recv
                 self.last_error = f"recv: {type(exc).__name__}: {exc}"
             # The interface's own receive timestamp (the kernel's for SocketCAN and

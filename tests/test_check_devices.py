@@ -110,20 +110,6 @@ def check(config: Path) -> subprocess.CompletedProcess:
                           capture_output=True, text=True, timeout=90, cwd=ROOT)
 
 
-def check_over_slcan(config: Path) -> subprocess.CompletedProcess:
-    """`check`, once more when its ADC got nothing because the slcan link failed at open.
-
-    Known defect, not fixed this stop (issue 20's note): now and then python-can's slcan
-    read fails at once on the emulated adapter's pty ("Could not read from serial
-    device"), and the reopened link then delivers nothing. It happens on the old code
-    too; the retry keeps the other checks of this test in force while it is open."""
-    r = check(config)
-    adc = lines(r.stdout).get("adc", "")
-    if "no samples received" in adc and "Could not read from serial device" in adc:
-        r = check(config)
-    return r
-
-
 def lines(out: str) -> dict[str, str]:
     """check name -> its line ('PASS adc: ...')."""
     res = {}
@@ -134,19 +120,10 @@ def lines(out: str) -> dict[str, str]:
     return res
 
 
-# Known defect, open (issue 20's note; seen on the old code too): the slcan link to the
-# emulated adapter's pty fails at open now and then ("Could not read from serial device")
-# and then delivers nothing, in about half the runs on this machine, quiet or loaded.
-# The test still runs every time and shows XPASS when the link held.
-SLCAN_OPEN_FLAKE = pytest.mark.xfail(raises=AssertionError, strict=False,
-                                     reason="slcan link on the emulated adapter's pty fails at open now and then")
-
-
-@SLCAN_OPEN_FLAKE
 def test_check_passes_with_the_adc_on_slcan_and_the_gps_on_a_pty(tmp_path, devices):
     rig, gps_pty = devices
     cfg = write_config(tmp_path / "roughlog.toml", tmp_path, rig.daemon_can_table(), gps_pty.slave_path)
-    r = check_over_slcan(cfg)
+    r = check(cfg)
     got = lines(r.stdout)
     assert set(got) == {"config", "disk", "adc", "gps", "clock"}, r.stdout + r.stderr
     for name, line in got.items():
@@ -159,12 +136,11 @@ def test_check_passes_with_the_adc_on_slcan_and_the_gps_on_a_pty(tmp_path, devic
     assert r.returncode == 0, r.stdout + r.stderr
 
 
-@SLCAN_OPEN_FLAKE
 def test_check_fails_with_the_gps_absent(tmp_path, devices):
     rig, _ = devices
     absent = tmp_path / "no-such-gps"  # the receiver unplugged: its device node is gone
     cfg = write_config(tmp_path / "roughlog.toml", tmp_path, rig.daemon_can_table(), str(absent))
-    r = check_over_slcan(cfg)
+    r = check(cfg)
     got = lines(r.stdout)
     assert got.get("gps", "").startswith("FAIL "), r.stdout + r.stderr
     assert str(absent) in got["gps"], got["gps"]

@@ -170,10 +170,6 @@ def cache(tmp_path_factory):
     return tmp_path_factory.getbasetemp() / "simcache"
 
 
-# Open: the daemon runs its ADC over slcan here, and the slcan link to the emulated
-# adapter's pty fails at open now and then and then delivers nothing (tests/test_check_devices.py);
-# over 20 restarts that left records from one life only, on a quiet machine. Not strict.
-@pytest.mark.xfail(raises=AssertionError, strict=False, reason="slcan open-time link failure, open")
 def test_sigkill_20_times_during_the_line_run(tmp_path, cache):
     """The issue's test: 20 SIGKILLs at random moments of the 1 km `line` run (about 2 min)."""
     powercut_run(tmp_path, None, n_kills=20, seed=11, cache=cache)

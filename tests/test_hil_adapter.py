@@ -65,7 +65,8 @@ def test_python_can_slcan_host_receives_every_frame_kind():
                 assert rx.is_remote_frame == sent.is_remote_frame
                 if not sent.is_remote_frame:
                     assert bytes(rx.data) == bytes(sent.data)
-            assert adapter.counters.frames_to_host == len(FRAMES)
+            # the adapter's writer counts a frame once its write returned, which can be after the host read it
+            assert _wait(lambda: adapter.counters.frames_to_host == len(FRAMES)), adapter.counters
             # the adapter answers the identification commands python-can offers
             assert host.get_version(1.0) == (10, 13)
             assert host.get_serial_number(1.0) == "HIL1"
