@@ -6,7 +6,8 @@ Afterwards: every MCAP file opens with the standard `mcap` reader, the summaries
 by line, no record is duplicated (by key, nor two records over the same time), and the only
 sections missing are those in flight at a kill (every hole in the record times contains a kill).
 
-20 cuts of the 1 km `line` scenario (85 s of run at real time), in the suite.
+8 cuts of the 1 km `line` scenario (85 s of run at real time) in the suite, the issue's 20
+under the `soak` marker.
 """
 
 from __future__ import annotations
@@ -170,6 +171,15 @@ def cache(tmp_path_factory):
     return tmp_path_factory.getbasetemp() / "simcache"
 
 
+def test_sigkill_8_times_during_the_line_run(tmp_path, cache):
+    """8 SIGKILLs at random moments of the 1 km `line` run (85 s of run): the suite's version
+    of the issue's 20, the same checks (two long lives in the cruise, the others at random)."""
+    powercut_run(tmp_path, None, n_kills=8, seed=11, cache=cache)
+
+
+# The issue's 20 cuts: each restart costs a Python start-up (3-6 s on a loaded machine), so
+# 20 of them took 265 s of the suite's 900; the 8 cuts above run the same checks.
+@pytest.mark.soak
 def test_sigkill_20_times_during_the_line_run(tmp_path, cache):
     """The issue's test: 20 SIGKILLs at random moments of the 1 km `line` run (about 2 min)."""
     powercut_run(tmp_path, None, n_kills=20, seed=11, cache=cache)

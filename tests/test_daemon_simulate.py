@@ -87,8 +87,11 @@ def test_records_follow_the_shared_schema_and_raw_mcap_opens_with_the_standard_r
         import jsonschema
 
         schema = json.loads(schema_path.read_text())
+        cls = jsonschema.validators.validator_for(schema)
+        cls.check_schema(schema)  # once: `jsonschema.validate` checks it again for every record
+        validator = cls(schema)
         for rec in records:
-            jsonschema.validate(rec, schema)
+            validator.validate(rec)
     topics: dict[str, int] = {}
     for p in (data / "raw").glob("*.mcap"):
         with open(p, "rb") as f:

@@ -16,6 +16,10 @@ from edge.core.segmenter import exit_speed_mps, segment_kinematics, smearing_pct
 
 FS = 2000.0
 SCHEMA = json.loads((Path(__file__).resolve().parents[1] / "docs" / "summary.schema.json").read_text())
+# checked against its metaschema once here: `jsonschema.validate` does that on every call,
+# which was 3/4 of this module's time
+jsonschema.validators.validator_for(SCHEMA).check_schema(SCHEMA)
+VALIDATOR = jsonschema.validators.validator_for(SCHEMA)(SCHEMA)
 NOPW = DerivationConfig(prewhiten=False)  # settle time 0: discard counts are exact
 
 
@@ -228,7 +232,7 @@ def test_record_keys_and_schema():
     for s in secs:
         r = s.record(vehicle_id="T1", sensor_id="S1", axle_box="1L", rail="left", run_id="r1",
                      lat_deg=52.2, lon_deg=0.12, direction="increasing", extra_discarded={"queue-overflow": 1})
-        jsonschema.validate(r, SCHEMA)
+        VALIDATOR.validate(r)
         assert r["segments_discarded"]["queue-overflow"] == 1
         assert len(r["bands_m"]) == len(r["levels_db"]) == len(r["limit_db"]) == 18
         assert r["bands_m"][0] == 1.0 and r["bands_m"][-1] == 0.02
@@ -239,7 +243,7 @@ def test_record_keys_and_schema():
     assert full[0]["exceedance_db"][5] == pytest.approx(full[0]["levels_db"][5] - full[0]["limit_db"][5])
     bad = dict(full[0], rail="middle")
     with pytest.raises(jsonschema.ValidationError):
-        jsonschema.validate(bad, SCHEMA)
+        VALIDATOR.validate(bad)
     with pytest.raises(ValueError, match="colour"):
         secs[0].record(colour="red")
     with pytest.raises(ValueError, match="teleport"):
@@ -325,7 +329,7 @@ def test_stream_survives_a_messy_run(seed):
     out += d.flush()
     assert out
     for s in out:
-        jsonschema.validate(s.record(), SCHEMA)
+        VALIDATOR.validate(s.record())
     idx = [s.index for s in out if s.channel == 0]
     assert idx == sorted(idx) and len(set(idx)) == len(idx)
 
