@@ -45,7 +45,7 @@ import numpy as np
 from hil.emulators import EmulatedAdc, EmulatedGps
 from hil.faults import HilFaults
 from hil.ptypair import PtyPair
-from hil.rigs import DaemonProcess, NotifyListener, RigUnavailable, best_bus, open_rig
+from hil.rigs import DaemonProcess, NotifyListener, RigUnavailable, best_bus, bus_availability, open_rig
 
 Log = Callable[[str], None]
 
@@ -502,6 +502,16 @@ def run_hil(opts: HilOptions, run: Any = None, log: Log = lambda s: None, cleanu
 
     t_wall0 = time.monotonic()
     bus = best_bus() if opts.bus == "auto" else opts.bus
+    ok, why = bus_availability().get(bus, (True, ""))
+    if not ok:  # said before the simulation, which takes seconds to minutes
+        report = HilReport(scenario=Path(opts.scenario).name if opts.scenario else "default", bus=bus,
+                           speedup=opts.speedup,
+                           faults=opts.faults.describe())
+        hint = " (`roughlog hil --bus vcan --vm` runs it in a qemu guest)" if bus == "vcan" else ""
+        report.fail(f"bus {bus} is not available here: {why}{hint}")
+        report.wall_s = time.monotonic() - t_wall0
+        report.passed = False
+        return report
     if run is None and opts.scenario is not None and Path(opts.scenario).is_dir():
         log(f"loading the simulated run in {opts.scenario} ...")
         run = load_sim_dir(opts.scenario)

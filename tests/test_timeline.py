@@ -190,7 +190,10 @@ def test_no_gps_at_all_memory_stays_bounded_and_samples_come_out_unpositioned():
     cfg = TimelineConfig(max_fix_gap_s=1.0, fix_wait_s=1.0, max_pending_s=5.0)
     tl = Timeline(cfg)
     n_out, max_pending = 0, 0
-    for i in range(20000):                     # 10 minutes of 30 ms blocks at 2 kHz
+    # 2 minutes of 30 ms blocks at 2 kHz: 60 times the 2 s (gap + wait) after which a block is
+    # released, so a pending list that grew with the run would be 60 times over its bound
+    n_blocks = 4000
+    for i in range(n_blocks):
         c0 = i * 60
         tl.push_block(SampleBlock(c0, np.zeros((60, 2), np.int16), np.ones(60, bool), 100 + c0 / 2000.0,
                                   0.01, 2000.0))
@@ -199,7 +202,7 @@ def test_no_gps_at_all_memory_stays_bounded_and_samples_come_out_unpositioned():
             assert np.isnan(o.position_m).all()
         max_pending = max(max_pending, tl.status()["pending_blocks"])
     assert max_pending <= 2.0 / 0.03 + 2       # released after gap + wait, not kept
-    assert n_out >= 20000 * 60 - 3 * 2000
+    assert n_out >= n_blocks * 60 - 3 * 2000
 
 
 def test_effective_rate_below_minimum_is_flagged():
