@@ -25,6 +25,10 @@ from hil.ptypair import PtyPair
 from hil.rigs import SlcanRig
 from sim.gps import format_lat, format_lon, format_utc_time, nmea_sentence
 
+# timing-dependent (the ADC's rate against the wall clock, the clock check): also run with
+# four CPU hogs (README, Run the tests); this is where the slcan open-time failure showed
+pytestmark = pytest.mark.load
+
 RATE_HZ = 10000.0
 SCALE_MPS2_PER_COUNT = 0.01
 PLAY_S = 30.0  # more than the check needs (its start, 3 s of listening)

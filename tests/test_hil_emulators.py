@@ -110,11 +110,9 @@ def test_bus_off_withholds_a_contiguous_stretch(virtual_pair):
     assert dec.counters.samples_lost == n
 
 
-def test_drifting_clock_is_seen_in_the_receive_times(virtual_pair):
-    """200 ppm fast over 2 s at speedup 1: a fit of counter against receive time gives
-    the drifted rate (the send pacing follows the ADC's clock, not the nominal one)."""
-    tx, rx = virtual_pair
-    counts = _counts(int(FS_HZ * 4))
+def _drifted_slope(tx, rx, counts) -> tuple[float, float]:
+    """One 4 s play at 2000 ppm: the counter-against-receive-time slope (Hz) from the lower
+    envelope, and how late the emulator itself sent at worst (s)."""
     adc = EmulatedAdc(tx, counts, FS_HZ, 0.01, clock=AdcClock(drift_ppm=2000.0), speedup=1.0)
     assert adc.true_rate_hz == pytest.approx(FS_HZ * 1.002)
     assert adc.counts.shape[0] == int((counts.shape[0] - 1) * 1.002) + 1
@@ -130,6 +128,7 @@ def test_drifting_clock_is_seen_in_the_receive_times(virtual_pair):
         if m.arbitration_id == 0x120:
             times.append(time.monotonic())
             ctrs.append(int.from_bytes(bytes(m.data[:4]), "little"))
+    adc.join(5.0)
     # delays are one-sided (a loaded machine only makes frames late): fit the lower
     # envelope, the least-delayed frame of every 0.25 s, as the daemon's timeline does
     t = np.array(times) - times[0]
@@ -137,9 +136,28 @@ def test_drifting_clock_is_seen_in_the_receive_times(virtual_pair):
     lag = t - c / FS_HZ
     bins = (t / 0.25).astype(int)
     pick = [np.flatnonzero(bins == b)[np.argmin(lag[bins == b])] for b in np.unique(bins)]
-    slope = np.polyfit(t[pick], c[pick], 1)[0]
-    # 2000 ppm = 20 Hz above nominal
-    assert slope == pytest.approx(FS_HZ * 1.002, abs=6.0)
+    return float(np.polyfit(t[pick], c[pick], 1)[0]), float(adc.counters.late_s_max)
+
+
+def test_drifting_clock_is_seen_in_the_receive_times(virtual_pair):
+    """2000 ppm fast over 4 s at speedup 1: a fit of counter against receive time gives
+    the drifted rate (the send pacing follows the ADC's clock, not the nominal one).
+
+    The fit can only see the ADC's clock where the emulator kept it: a play whose slope is
+    off while the emulator itself sent late by more than a tenth of the bins' 0.25 s (a
+    loaded machine starving its thread; it counts that, `late_s_max`) says nothing about
+    the pacing and is played again, up to 4 times; an off slope from a play that kept
+    its clock fails at once."""
+    tx, rx = virtual_pair
+    counts = _counts(int(FS_HZ * 4))
+    plays = []
+    for _ in range(4):
+        slope, late_s = _drifted_slope(tx, rx, counts)
+        plays.append((round(slope, 1), round(late_s, 3)))
+        # 2000 ppm = 20 Hz above nominal
+        if abs(slope - FS_HZ * 1.002) <= 6.0 or late_s <= 0.025:
+            break
+    assert slope == pytest.approx(FS_HZ * 1.002, abs=6.0), f"(slope Hz, emulator late s) per play: {plays}"
 
 
 def test_resample_for_clock_is_linear_interpolation_at_drifted_instants():
