@@ -1025,14 +1025,18 @@ class MatrixRow:
 
 
 def run_matrix(opts: HilOptions, short: bool = False, log: Log = lambda s: None,
-               only: Iterable[str] | None = None) -> tuple[list[MatrixRow], list[HilReport]]:
-    """Every fault of `hil.faults.fault_matrix` on one simulated run; rows and reports."""
+               only: Iterable[str] | None = None, run: Any = None) -> tuple[list[MatrixRow], list[HilReport]]:
+    """Every fault of `hil.faults.fault_matrix` on one simulated run; rows and reports.
+
+    `run`: that scenario already simulated (`sim.run.simulate_scenario` of `opts`'
+    scenario), else it is simulated here."""
     from hil.faults import fault_matrix
     from sim.run import simulate_scenario
 
     sc = load_run_scenario(opts.scenario, opts.length_m)
-    log(f"simulating {sc.run.name} ({sc.run_length_m:g} m, {sc.duration_s:.1f} s) once for the matrix ...")
-    run = simulate_scenario(sc)
+    if run is None:
+        log(f"simulating {sc.run.name} ({sc.run_length_m:g} m, {sc.duration_s:.1f} s) once for the matrix ...")
+        run = simulate_scenario(sc)
     rows, reports = [], []
     wanted = set(only) if only else None
     longer: dict[float, Any] = {}

@@ -146,7 +146,7 @@ def test_hil_fault_matrix_short(paper_run):
 
     bus, speedup = ("udp_multicast", 3.0) if os.geteuid() == 0 else ("slcan", 1.0)
     rows, reports = run_matrix(HilOptions(scenario="paper", bus=bus, speedup=speedup, tolerance_db=TOL_DB),
-                               short=True)
+                               short=True, run=paper_run)
     text = format_matrix(rows)
     print(text)
     assert len(rows) == len(fault_matrix(paper_run.scenario.duration_s, short=True)), text
