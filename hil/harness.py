@@ -45,7 +45,7 @@ import numpy as np
 from hil.emulators import EmulatedAdc, EmulatedGps
 from hil.faults import HilFaults
 from hil.ptypair import PtyPair
-from hil.rigs import DaemonProcess, NotifyListener, RigUnavailable, best_bus, open_rig
+from hil.rigs import DaemonProcess, NotifyListener, RigUnavailable, best_bus, bus_availability, open_rig
 
 Log = Callable[[str], None]
 
@@ -554,6 +554,16 @@ def run_hil(opts: HilOptions, run: Any = None, log: Log = lambda s: None, cleanu
 
     t_wall0 = time.monotonic()
     bus = best_bus() if opts.bus == "auto" else opts.bus
+    ok, why = bus_availability().get(bus, (True, ""))
+    if not ok:  # said before the simulation, which takes seconds to minutes
+        report = HilReport(scenario=Path(opts.scenario).name if opts.scenario else "default", bus=bus,
+                           speedup=opts.speedup,
+                           faults=opts.faults.describe())
+        hint = " (`roughlog hil --bus vcan --vm` runs it in a qemu guest)" if bus == "vcan" else ""
+        report.fail(f"bus {bus} is not available here: {why}{hint}")
+        report.wall_s = time.monotonic() - t_wall0
+        report.passed = False
+        return report
     if run is None and opts.scenario is not None and Path(opts.scenario).is_dir():
         log(f"loading the simulated run in {opts.scenario} ...")
         run = load_sim_dir(opts.scenario)
@@ -1084,14 +1094,18 @@ class MatrixRow:
 
 
 def run_matrix(opts: HilOptions, short: bool = False, log: Log = lambda s: None,
-               only: Iterable[str] | None = None) -> tuple[list[MatrixRow], list[HilReport]]:
-    """Every fault of `hil.faults.fault_matrix` on one simulated run; rows and reports."""
+               only: Iterable[str] | None = None, run: Any = None) -> tuple[list[MatrixRow], list[HilReport]]:
+    """Every fault of `hil.faults.fault_matrix` on one simulated run; rows and reports.
+
+    `run`: that scenario already simulated (`sim.run.simulate_scenario` of `opts`'
+    scenario), else it is simulated here."""
     from hil.faults import fault_matrix
     from sim.run import simulate_scenario
 
     sc = load_run_scenario(opts.scenario, opts.length_m)
-    log(f"simulating {sc.run.name} ({sc.run_length_m:g} m, {sc.duration_s:.1f} s) once for the matrix ...")
-    run = simulate_scenario(sc)
+    if run is None:
+        log(f"simulating {sc.run.name} ({sc.run_length_m:g} m, {sc.duration_s:.1f} s) once for the matrix ...")
+        run = simulate_scenario(sc)
     rows, reports = [], []
     wanted = set(only) if only else None
     longer: dict[float, Any] = {}
