@@ -118,6 +118,12 @@ class AdcSource(abc.ABC):
         """The transport's last error (open, read, bus-off), None if there was none."""
 
     @property
+    def transport_state(self) -> str:
+        """What the transport is doing, for the status: ``open``, ``not open``, or an
+        implementation's own (the CAN source's ``silent``, ``link down``)."""
+        return "open" if self.is_open else "not open"
+
+    @property
     @abc.abstractmethod
     def config(self) -> AdcConfig | None:
         """The configuration the decoder works with (given, or the ADC's own), None before one is known."""

@@ -17,6 +17,15 @@ class ``CAN_ERR_BUSOFF``), a ``bus.state`` of ERROR, or an exception from the
 interface (adapter unplugged, pty closed, socket error) closes the bus and reopens
 it with exponential backoff (`reopens`), reporting the reason in `last_error`.
 
+A link that goes away without an exception is caught by its silence: once frames
+have come, no frame for longer than `silence_s` (the caller sets it from the
+expected frame interval) is counted (`silences`), the state becomes ``silent`` and
+the bus is reopened (then again after a doubling wait while the silence lasts). A
+SocketCAN interface set down (``ip link set can0 down``: ENETDOWN on the socket, or
+its flags in ``/sys/class/net``) is counted (`link_downs`) and reported as ``link
+down``; the bus is closed and reopened as soon as the interface is up again
+(docs/hil.md, "The link-flap fault").
+
 Below this, on SocketCAN the kernel's socket receive buffer absorbs stalls of the
 whole process: raise ``net.core.rmem_default`` (see docs/protocols/can-adc.md,
 python-can issue 657).
@@ -25,9 +34,11 @@ python-can issue 657).
 from __future__ import annotations
 
 import collections
+import errno
 import threading
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Mapping
 
 from .types import DriverCounters
@@ -36,6 +47,15 @@ INTERFACES = ("socketcan", "slcan", "udp_multicast", "virtual")
 
 # SocketCAN error-frame class bit for bus-off (linux/can/error.h CAN_ERR_BUSOFF)
 CAN_ERR_BUSOFF = 0x00000040
+
+# net_device flag "administratively up" (linux/if.h IFF_UP), as /sys/class/net/DEV/flags shows it
+IFF_UP = 0x1
+
+#: where a Linux host lists its network interfaces (a SocketCAN interface among them)
+SYSFS_NET = Path("/sys/class/net")
+
+#: the states of a `CanSource` (its `state`; the daemon's status shows it)
+STATES = ("new", "open", "silent", "link down", "not open", "stopped")
 
 
 def _parse_value(text: str) -> Any:
@@ -122,6 +142,19 @@ class BusConfig:
             opts.setdefault("sleep_after_open", 0.05)
         return can.Bus(interface=self.interface, channel=self.channel, **opts)
 
+    def link_up(self, sysfs: Path = SYSFS_NET) -> bool | None:
+        """Whether the network interface behind the bus is up: True, False (set down, or
+        gone), None when the interface cannot tell (not SocketCAN, no sysfs)."""
+        if self.interface != "socketcan" or not sysfs.is_dir():
+            return None
+        try:
+            flags = int((sysfs / self.channel / "flags").read_text().strip(), 0)
+        except FileNotFoundError:
+            return False  # the interface is gone (unregistered)
+        except (OSError, ValueError):
+            return None
+        return bool(flags & IFF_UP)
+
     def describe(self) -> str:
         extra = ",".join(f"{k}={v}" for k, v in self.options.items())
         return f"{self.interface}:{self.channel}" + (f",{extra}" if extra else "")
@@ -148,16 +181,26 @@ class CanSource:
         buffer is small and python-can's parsing of it is slow). The receive time given with each frame is the interface's own timestamp
         (kernel receive time on SocketCAN) mapped onto the monotonic clock, when it
         is plausible, else the time of the drain.
+    silence_s : float or None
+        Once frames have come, no frame for this long (host seconds) is a silence:
+        counted, `state` ``silent``, the bus reopened (see the module doc). None: never.
+    link_poll_s : float
+        While a SocketCAN interface is down, how often its flags are read, s.
 
     Use as a context manager, or `start()` / `stop()`. `get_batch()` returns the
-    frames received so far.
+    frames received so far. `state` is one of `STATES`: ``open`` (frames come, or
+    none has come yet), ``silent``, ``link down``, ``not open`` (failed, reopening
+    with backoff: `last_error` says why).
     """
 
     def __init__(self, bus_config: BusConfig, capacity_frames: int = 65536,
                  backoff_s: tuple[float, float] = (0.1, 5.0), bus=None,
-                 poll_interval_s: float | None = None) -> None:
+                 poll_interval_s: float | None = None, silence_s: float | None = None,
+                 link_poll_s: float = 0.05) -> None:
         if capacity_frames < 1:
             raise ValueError("capacity_frames must be >= 1")
+        if silence_s is not None and not silence_s > 0:
+            raise ValueError(f"silence_s must be > 0 or None, got {silence_s!r}")
         self.config = bus_config
         self.capacity = int(capacity_frames)
         self.backoff_s = (float(backoff_s[0]), float(backoff_s[1]))
@@ -166,16 +209,22 @@ class CanSource:
             # USB-serial buffer holds only a few frames: never let it fill
             poll_interval_s = 0.0 if bus_config.interface == "slcan" else 0.01
         self.poll_interval_s = float(poll_interval_s)
+        self.silence_s = None if silence_s is None else float(silence_s)
+        self.link_poll_s = float(link_poll_s)
         self.counters = DriverCounters()
         self.frames_received = 0
         self.last_error: str | None = None
         self.is_open = False
+        self.state = "new"
         self.cpu_s = 0.0   # CPU time of the reader thread (time.thread_time), s
         self._bus = bus
         self._buf: collections.deque = collections.deque()
         self._cond = threading.Condition()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self._last_frame_s: float | None = None   # monotonic time of the last frame, None before the first
+        self._silence_wait_s = 0.0                # wait before the next reopen of a silent bus, s
+        self._silence_next_gap_s = 0.0            # the silence at which it is reopened next, s
 
     # -- lifecycle
     def start(self) -> "CanSource":
@@ -189,6 +238,7 @@ class CanSource:
         if self._thread is not None:
             self._thread.join(timeout_s)
         self._close()
+        self.state = "stopped"
         with self._cond:
             self._cond.notify_all()
 
@@ -240,9 +290,59 @@ class CanSource:
             except Exception:  # noqa: BLE001 - a broken bus may fail to close; it is dropped anyway
                 pass
 
-    def _fail(self, reason: str) -> None:
+    def _fail(self, reason: str, state: str = "not open") -> None:
         self.last_error = reason
+        self.state = state
         self._close()
+
+    def _link_lost(self, exc: BaseException | None) -> bool:
+        """After an error (or a silence): is the interface down? Counts it once per
+        episode and sets the state; False when it is up or cannot tell."""
+        code = getattr(exc, "error_code", None) or getattr(exc, "errno", None)
+        up = self.config.link_up()
+        if up is False or (up is None and code in (errno.ENETDOWN, errno.ENODEV)):
+            if self.state != "link down":
+                self.counters.link_downs += 1
+            return True
+        return False
+
+    def _on_error(self, reason: str, exc: BaseException) -> None:
+        """An exception from the interface: count it, close the bus, say why."""
+        self.counters.bus_errors += 1
+        if self._link_lost(exc):
+            self._fail(f"{reason} (interface {self.config.channel} is down)", "link down")
+        else:
+            self._fail(reason)
+
+    def _on_silence(self, now: float) -> bool:
+        """No frame for longer than `silence_s` on an open bus: count the episode and
+        close the bus (the loop reopens it), again after a doubling wait while the
+        silence lasts (a parked, powered-down ADC is not reopened ten times a second).
+        True when the bus was closed."""
+        assert self._last_frame_s is not None and self.silence_s is not None
+        gap = now - self._last_frame_s
+        if self.state not in ("silent", "link down"):  # a new episode
+            self.counters.silences += 1
+            self._silence_wait_s = self.silence_s
+            self._silence_next_gap_s = gap
+        if gap < self._silence_next_gap_s:
+            return False
+        self._silence_next_gap_s = gap + self._silence_wait_s
+        self._silence_wait_s = min(2 * self._silence_wait_s, max(self.backoff_s[1], self.silence_s))
+        if self._link_lost(None):
+            self._fail(f"no frame for {gap:.1f} s: interface {self.config.channel} is down", "link down")
+        else:
+            self._fail(f"no frame for {gap:.1f} s (expected within {self.silence_s:.2f} s): bus reopened",
+                       "silent")
+        return True
+
+    def _wait_link(self) -> bool:
+        """While the state is ``link down`` and the interface can tell: wait for it to be
+        up again. False when asked to stop."""
+        while self.state == "link down" and self.config.link_up() is False:
+            if self._stop.wait(self.link_poll_s):
+                return False
+        return True
 
     def _run(self) -> None:
         import can
@@ -254,25 +354,34 @@ class CanSource:
         while not self._stop.is_set():
             self.cpu_s = time.thread_time() - cpu0
             if self._bus is None:
+                if not self._wait_link():
+                    break
                 try:
                     self._bus = self.config.open()
                 except Exception as exc:  # noqa: BLE001 - any interface error: retry later
                     self.last_error = f"open {self.config.describe()}: {type(exc).__name__}: {exc}"
                     c.bus_errors += 1
+                    if self._link_lost(exc):
+                        self.state = "link down"
+                    elif self.state != "silent":
+                        self.state = "not open"
                     if self._stop.wait(backoff):
                         break
                     backoff = min(backoff * 2, self.backoff_s[1])
                     continue
                 if not first:
                     c.reopens += 1
+                if self.state != "silent":  # a silent bus stays "silent" until a frame comes
+                    self.state = "open"
+            elif first:
+                self.state = "open"
             first = False
             self.is_open = True
             bus = self._bus
             try:
                 msg = bus.recv(timeout=0.1)
             except Exception as exc:  # noqa: BLE001 - adapter gone / pty closed / socket error
-                c.bus_errors += 1
-                self._fail(f"recv: {type(exc).__name__}: {exc}")
+                self._on_error(f"recv: {type(exc).__name__}: {exc}", exc)
                 if self._stop.wait(backoff):
                     break
                 backoff = min(backoff * 2, self.backoff_s[1])
@@ -280,6 +389,9 @@ class CanSource:
             now = time.monotonic()
             drain_start = now
             if msg is None:
+                if (self.silence_s is not None and self._last_frame_s is not None
+                        and now - self._last_frame_s > self.silence_s and self._on_silence(now)):
+                    continue
                 if now >= next_state_check:
                     next_state_check = now + 1.0
                     try:
@@ -294,14 +406,17 @@ class CanSource:
             # drain what else is waiting without blocking, then hand it over at once:
             # one lock and one wake-up of the consumer per drain, not per frame
             got = [(now, msg)]
+            drain_error: Exception | None = None
             try:
                 while len(got) < 4096:
                     m = bus.recv(timeout=0)
                     if m is None:
                         break
                     got.append((time.monotonic(), m))
-            except Exception as exc:  # noqa: BLE001 - handled at the next blocking recv
-                self.last_error = f"recv: {type(exc).__name__}: {exc}"
+            except Exception as exc:  # noqa: BLE001 - after the frames got so far are handed over
+                # the socket reports its error once (SocketCAN's ENETDOWN is cleared by
+                # the read that returns it): never swallow it here
+                drain_error = exc
             # The interface's own receive timestamp (the kernel's for SocketCAN and
             # udp_multicast, the sender's for virtual) is when the frame really
             # arrived; the drain may come up to poll_interval_s later. It is on the
@@ -327,6 +442,9 @@ class CanSource:
                 good.append((t_drain, m))
             self.frames_received += len(good)
             if good:
+                self._last_frame_s = time.monotonic()
+                if self.state == "silent":
+                    self.state = "open"
                 with self._cond:
                     room = self.capacity - len(self._buf)
                     if room < len(good):
@@ -334,6 +452,12 @@ class CanSource:
                         good = good[:max(room, 0)]
                     self._buf.extend(good)
                     self._cond.notify()
+            if drain_error is not None and self._bus is not None:
+                self._on_error(f"recv: {type(drain_error).__name__}: {drain_error}", drain_error)
+                if self._stop.wait(backoff):
+                    break
+                backoff = min(backoff * 2, self.backoff_s[1])
+                continue
             if self._bus is not None and self.poll_interval_s > 0:
                 # let frames gather in the interface's queue (kernel socket buffer):
                 # fewer wake-ups; the drain above takes them all. Only the rest of
@@ -344,4 +468,4 @@ class CanSource:
         self.cpu_s = time.thread_time() - cpu0
 
 
-__all__ = ["BusConfig", "CanSource", "INTERFACES", "CAN_ERR_BUSOFF"]
+__all__ = ["BusConfig", "CanSource", "INTERFACES", "CAN_ERR_BUSOFF", "IFF_UP", "STATES"]

@@ -205,6 +205,8 @@ class DriverCounters:
     bus_errors: int = 0
     bus_off: int = 0
     reopens: int = 0
+    silences: int = 0     # a bus that had frames fell silent longer than expected (drivers.can_source)
+    link_downs: int = 0   # the network interface behind the bus was seen down (SocketCAN)
     buffer_overflow: int = 0
     restarts: int = 0
 

@@ -3,6 +3,7 @@ property tests on random frames, real python-can buses (virtual, slcan on a pty)
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 from pathlib import Path
@@ -457,3 +458,169 @@ def test_udp_multicast_in_a_private_namespace_round_trip():
             src.stop()
             tx.shutdown()
     assert cnt.size == 2800 and v.all() and np.array_equal(s, x)
+
+
+# ---------------------------------------------------------------- a lost link: silence, link down
+def _wait_for(cond, timeout_s: float) -> bool:
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        if cond():
+            return True
+        time.sleep(0.01)
+    return bool(cond())
+
+
+def test_a_bus_that_falls_silent_is_reported_reopened_and_resumes():
+    """A real python-can virtual bus: frames, then none for longer than `silence_s`:
+    the source says ``silent`` (not ``open``), counts the episode once, reopens the bus
+    (then waits doubling times, not every 0.1 s), and takes the frames sent after the
+    reopen, state ``open`` again."""
+    cfg = BusConfig.parse("virtual:rl-test-silence,receive_own_messages=false")
+    src = CanSource(cfg, silence_s=0.3)
+    tx = can.Bus(interface="virtual", channel="rl-test-silence")
+    try:
+        src.start()
+        assert _wait_for(lambda: src.is_open, 5.0)
+        assert src.state == "open"
+        enc = AdcEncoder(AdcConfig(0, 10000.0, 4, 0.002), fd=True)
+        dec = AdcDecoder(0)
+        x = _counts(1400, 4, 11)
+        for m in [enc.config_message()] + enc.feed(x[:700]):
+            tx.send(m)
+        got = _pump(src, dec, 700)
+        assert sum(b.n_samples for b in got) == 700
+        assert src.state == "open"  # frames came: no silence yet
+        # the sender falls silent
+        assert _wait_for(lambda: src.state == "silent", 5.0), (src.state, src.last_error)
+        assert src.counters.silences == 1 and "no frame for" in (src.last_error or "")
+        time.sleep(1.5)  # the silence lasts: reopened after 0.3 s, then after 0.3, 0.6 s ... more
+        assert src.counters.silences == 1
+        assert 1 <= src.counters.reopens <= 4, src.counters
+        assert _wait_for(lambda: src.is_open, 5.0)
+        for m in enc.feed(x[700:]):
+            tx.send(m)
+        got = _pump(src, dec, 700)
+        _, s, _ = concat_blocks(got)
+        np.testing.assert_array_equal(s, x[700:])
+        assert src.state == "open" and dec.counters.frames_lost == 0
+    finally:
+        src.stop()
+        tx.shutdown()
+
+
+def test_a_source_that_never_had_a_frame_is_not_silent():
+    """Before the first frame (the daemon's start, the ADC not yet on) there is no silence."""
+    src = CanSource(BusConfig.parse("virtual:rl-test-quiet"), silence_s=0.1)
+    try:
+        src.start()
+        time.sleep(0.6)
+        assert src.state == "open" and src.counters.silences == 0 and src.counters.reopens == 0
+    finally:
+        src.stop()
+    with pytest.raises(ValueError, match="silence_s"):
+        CanSource(BusConfig.parse("virtual:x"), silence_s=0.0)
+
+
+def test_silence_threshold_follows_the_adc_frame_interval():
+    from drivers.can_adc_source import HEARTBEAT_S, SILENCE_MIN_S, CanAdcSource, silence_after_s
+
+    # 4 channels at 10 kHz on FD: 7 slots a frame, 0.7 ms: the floor
+    assert silence_after_s(AdcConfig(0, 10000.0, 4, 0.002), True) == SILENCE_MIN_S
+    # 1 channel at 100 Hz classic: 3 slots, 30 ms a frame, 10 frames 0.3 s -> the floor
+    assert silence_after_s(AdcConfig(0, 100.0, 1, 0.002), False) == SILENCE_MIN_S
+    # 1 channel at 10 Hz classic: 0.3 s a frame, 10 frames 3 s -> two heartbeats at most
+    assert silence_after_s(AdcConfig(0, 10.0, 1, 0.002), False) == 2 * HEARTBEAT_S
+    assert silence_after_s(None, True) == 2 * HEARTBEAT_S
+    # on a scaled clock (the simulated tram's speedup 4) the host waits a quarter as long
+    src = CanAdcSource(interface="virtual", channel="rl-test-scaled", config=AdcConfig(0, 10000.0, 4, 0.002),
+                       bus_options={"fd": True}, time_map=lambda t: 4.0 * t)
+    assert src.transport.silence_s == pytest.approx(SILENCE_MIN_S / 4)
+    assert src.transport_state == "new"
+    assert CanAdcSource(interface="virtual", channel="x", silence_s=None).transport.silence_s is None
+    with pytest.raises(ValueError, match="silence_s"):
+        CanAdcSource(interface="virtual", channel="x", silence_s=-1)
+
+
+LINK_UP_SCRIPT = """
+import subprocess, sys
+from drivers.can_source import BusConfig
+lo = BusConfig("socketcan", "lo")
+before = lo.link_up()
+subprocess.run(["ip", "link", "set", "lo", "up"], check=True)
+print(before, lo.link_up(), BusConfig("socketcan", "rl-none0").link_up(), BusConfig("virtual", "lo").link_up())
+"""
+
+
+def test_link_up_reads_the_interface_flags_in_a_namespace_of_our_own():
+    """`BusConfig.link_up` on a real interface: the loopback of a fresh network
+    namespace is down until set up; an interface that does not exist is down (gone);
+    a bus that is not SocketCAN cannot tell."""
+    import subprocess
+    import sys
+
+    from tests.conftest import require_root, require_tool
+
+    require_root()
+    require_tool("ip")
+    name = f"rl-linkup-{os.getpid()}"
+    subprocess.run(["ip", "netns", "add", name], check=True)
+    try:
+        p = subprocess.run(["ip", "netns", "exec", name, sys.executable, "-c", LINK_UP_SCRIPT], capture_output=True,
+                           text=True, timeout=120, env=dict(os.environ, PYTHONPATH=str(Path(__file__).parents[1])))
+    finally:
+        subprocess.run(["ip", "netns", "del", name], check=False)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.split() == ["False", "True", "False", "None"], p.stdout
+
+
+@pytest.mark.timeout(1500)  # in the guest: software emulation on a loaded host
+def test_vcan0_set_down_and_up_the_source_says_so_reopens_and_resumes(request):
+    """Real SocketCAN (vcan0; in the qemu guest where this kernel has none):
+    ``ip link set vcan0 down`` while the source reads: the socket's ENETDOWN is seen,
+    the state is ``link down`` (not ``open``), counted once; ``up``: the bus is
+    reopened, the state ``open``, and every frame sent after it arrives."""
+    import subprocess
+
+    from hil.netns import vcan_status
+    ok, reason = vcan_status("vcan0")
+    if not ok:
+        if os.environ.get("ROUGHLOG_IN_GUEST"):
+            pytest.fail(f"no vcan0 in the guest: {reason}")
+        from hil.guest import run_in_guest
+        res = run_in_guest(["python3", "-m", "pytest", "-q", "-p", "no:cacheprovider", f"{Path(__file__).resolve()}"
+                            "::test_vcan0_set_down_and_up_the_source_says_so_reopens_and_resumes"],
+                           image=request.getfixturevalue("guest_image"), timeout_s=1200)
+        assert res.returncode == 0 and "1 passed" in res.stdout, res.stdout + res.stderr
+        return
+    cfg = BusConfig.parse("socketcan:vcan0,fd=true")
+    enc = AdcEncoder(AdcConfig(0, 10000.0, 4, 0.002), fd=True)
+    dec = AdcDecoder(0)
+    x = _counts(1400, 4, 12)
+    src = CanSource(cfg, silence_s=0.5)
+    tx = can.Bus(interface="socketcan", channel="vcan0", fd=True)
+    try:
+        src.start()
+        assert _wait_for(lambda: src.is_open, 30.0)
+        for m in [enc.config_message()] + enc.feed(x[:700]):
+            tx.send(m)
+        assert sum(b.n_samples for b in _pump(src, dec, 700, timeout_s=60.0)) == 700
+        subprocess.run(["ip", "link", "set", "vcan0", "down"], check=True)
+        assert _wait_for(lambda: src.state == "link down", 30.0), (src.state, src.last_error)
+        assert src.counters.link_downs == 1 and not src.is_open and "down" in (src.last_error or "")
+        with pytest.raises(can.CanError):
+            tx.send(enc.config_message())
+        time.sleep(0.5)
+        assert src.state == "link down" and src.counters.link_downs == 1  # waits for the link: no churn
+        subprocess.run(["ip", "link", "set", "vcan0", "up"], check=True)
+        assert _wait_for(lambda: src.state == "open" and src.is_open, 30.0), (src.state, src.last_error)
+        assert src.counters.reopens == 1
+        tx.shutdown()
+        tx = can.Bus(interface="socketcan", channel="vcan0", fd=True)
+        for m in enc.feed(x[700:]):
+            tx.send(m)
+        _, s, _ = concat_blocks(_pump(src, dec, 700, timeout_s=60.0))
+        np.testing.assert_array_equal(s, x[700:])
+        assert dec.counters.frames_lost == 0 and src.state == "open"
+    finally:
+        src.stop()
+        tx.shutdown()

@@ -165,6 +165,11 @@ class AdcInput:
         return self.source.is_open
 
     @property
+    def state(self) -> str:
+        """The transport's state for the status: ``open``, ``not open``, ``silent``, ``link down``."""
+        return self.source.transport_state
+
+    @property
     def last_error(self) -> str | None:
         return self.source.last_error
 
@@ -870,7 +875,7 @@ class Daemon:
         fix = self.gps.last_fix if self.gps is not None else None
         disk = self.quota.state if self.quota is not None else None
         return (f"{self.state}: {self.sections_done} sections, ADC "
-                f"{'%.0f Hz' % rate if rate else ('open' if self.adc and self.adc.is_open else 'not open')}, "
+                f"{'%.0f Hz' % rate if rate and self.adc and self.adc.state == 'open' else (self.adc.state if self.adc else 'not open')}, "
                 f"GPS {'fix' if fix is not None and fix.valid else 'no fix'}, "
                 f"disk {disk.used_bytes // (1024 * 1024) if disk else 0} MiB"
                 f"{'' if disk is None or disk.raw_recording else ' FULL (raw paused)'}")
@@ -886,7 +891,7 @@ class Daemon:
             acfg = self.adc.adc_config
             sources.append({
                 "name": "adc", "kind": cfg.adc.kind, "device": self.adc.description,
-                "state": "open" if self.adc.is_open else "not open",
+                "state": self.adc.state,
                 "rate_hz": rate,
                 "nominal_rate_hz": float(acfg.sample_rate_hz), "min_rate_hz": min_rate,
                 "rate_ok": None if rate is None else bool(rate >= min_rate),
@@ -894,6 +899,7 @@ class Daemon:
                 "frames_in": int(c.frames_in), "frames_lost": int(c.frames_lost),
                 "samples_lost": int(c.samples_lost), "crc_errors": int(c.crc_errors),
                 "bus_errors": int(c.bus_errors), "reopens": int(c.reopens),
+                "silences": int(c.silences), "link_downs": int(c.link_downs),
                 "driver_overflow": self.adc.source_overflow,
                 "queue_dropped": int(self.adc_q.dropped), "queue_samples_dropped": int(self.samples_dropped_queue),
                 "error": self.adc.last_error,
