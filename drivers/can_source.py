@@ -23,8 +23,10 @@ expected frame interval) is counted (`silences`), the state becomes ``silent`` a
 the bus is reopened (then again after a doubling wait while the silence lasts). A
 SocketCAN interface set down (``ip link set can0 down``: ENETDOWN on the socket, or
 its flags in ``/sys/class/net``) is counted (`link_downs`) and reported as ``link
-down``; the bus is closed and reopened as soon as the interface is up again
-(docs/hil.md, "The link-flap fault").
+down`` until it is up again. The raw socket stays bound to an interface that is only
+set down, and takes the frames sent the moment it is up (a socket opened after that
+would miss them: measured in the guest, docs/hil.md "The link-flap fault"), so it is
+kept; an interface deleted and made again (a new ifindex) gets a new socket.
 
 Below this, on SocketCAN the kernel's socket receive buffer absorbs stalls of the
 whole process: raise ``net.core.rmem_default`` (see docs/protocols/can-adc.md,
@@ -155,6 +157,16 @@ class BusConfig:
             return None
         return bool(flags & IFF_UP)
 
+    def ifindex(self, sysfs: Path = SYSFS_NET) -> int | None:
+        """The kernel's index of the SocketCAN interface (a new one when it is deleted and
+        made again), None when it cannot tell or the interface is gone."""
+        if self.interface != "socketcan":
+            return None
+        try:
+            return int((sysfs / self.channel / "ifindex").read_text().strip())
+        except (OSError, ValueError):
+            return None
+
     def describe(self) -> str:
         extra = ",".join(f"{k}={v}" for k, v in self.options.items())
         return f"{self.interface}:{self.channel}" + (f",{extra}" if extra else "")
@@ -225,6 +237,7 @@ class CanSource:
         self._last_frame_s: float | None = None   # monotonic time of the last frame, None before the first
         self._silence_wait_s = 0.0                # wait before the next reopen of a silent bus, s
         self._silence_next_gap_s = 0.0            # the silence at which it is reopened next, s
+        self._ifindex: int | None = None          # the SocketCAN interface's index when the bus was opened
 
     # -- lifecycle
     def start(self) -> "CanSource":
@@ -307,10 +320,19 @@ class CanSource:
         return False
 
     def _on_error(self, reason: str, exc: BaseException) -> None:
-        """An exception from the interface: count it, close the bus, say why."""
+        """An exception from the interface: count it, say why; close the bus unless its
+        SocketCAN interface was only set down (see `_run`)."""
         self.counters.bus_errors += 1
         if self._link_lost(exc):
-            self._fail(f"{reason} (interface {self.config.channel} is down)", "link down")
+            why = f"{reason} (interface {self.config.channel} is down)"
+            if self._bus is not None and self._ifindex is not None and self.config.ifindex() == self._ifindex:
+                # set down, not gone: the raw socket stays bound to it (the kernel drops the
+                # binding only when the interface is unregistered) and takes the frames sent
+                # the moment it is up again, which a socket opened after that would miss
+                self.last_error = why
+                self.state = "link down"
+            else:
+                self._fail(why, "link down")
         else:
             self._fail(reason)
 
@@ -330,7 +352,8 @@ class CanSource:
         self._silence_next_gap_s = gap + self._silence_wait_s
         self._silence_wait_s = min(2 * self._silence_wait_s, max(self.backoff_s[1], self.silence_s))
         if self._link_lost(None):
-            self._fail(f"no frame for {gap:.1f} s: interface {self.config.channel} is down", "link down")
+            self.last_error = f"no frame for {gap:.1f} s: interface {self.config.channel} is down"
+            self.state = "link down"  # `_wait_link` keeps the bus or closes it when the link is back
         else:
             self._fail(f"no frame for {gap:.1f} s (expected within {self.silence_s:.2f} s): bus reopened",
                        "silent")
@@ -338,10 +361,19 @@ class CanSource:
 
     def _wait_link(self) -> bool:
         """While the state is ``link down`` and the interface can tell: wait for it to be
-        up again. False when asked to stop."""
+        up again; then a bus kept open goes on if the interface is the same one (else it
+        is closed, to be reopened on the new one). False when asked to stop."""
         while self.state == "link down" and self.config.link_up() is False:
             if self._stop.wait(self.link_poll_s):
                 return False
+        if self.state == "link down":
+            if self._last_frame_s is not None:
+                # the silence is timed from the link's return: frames come again from now
+                self._last_frame_s = time.monotonic()
+            if self._bus is not None and self.config.ifindex() == self._ifindex:
+                self.state = "open"
+            elif self._bus is not None:
+                self._close()
         return True
 
     def _run(self) -> None:
@@ -353,9 +385,9 @@ class CanSource:
         next_state_check = 0.0
         while not self._stop.is_set():
             self.cpu_s = time.thread_time() - cpu0
+            if self.state == "link down" and not self._wait_link():
+                break
             if self._bus is None:
-                if not self._wait_link():
-                    break
                 try:
                     self._bus = self.config.open()
                 except Exception as exc:  # noqa: BLE001 - any interface error: retry later
@@ -369,11 +401,13 @@ class CanSource:
                         break
                     backoff = min(backoff * 2, self.backoff_s[1])
                     continue
+                self._ifindex = self.config.ifindex()
                 if not first:
                     c.reopens += 1
                 if self.state != "silent":  # a silent bus stays "silent" until a frame comes
                     self.state = "open"
             elif first:
+                self._ifindex = self.config.ifindex()
                 self.state = "open"
             first = False
             self.is_open = True

@@ -308,6 +308,7 @@ class HilReport:
     offline_worst_error_db: float | None = None
     live_offline_diff_db: float | None = None
     load_average: float | None = None
+    phases_s: dict[str, float] = field(default_factory=dict)  # wall time of each step of the run, s
 
     def fail(self, why: str) -> None:
         self.failures.append(why)
@@ -541,41 +542,59 @@ def run_hil(opts: HilOptions, run: Any = None, log: Log = lambda s: None, cleanu
     return report
 
 
-def _run_with(opts: HilOptions, run: Any, rig, gps_pty: PtyPair, work: Path, report: HilReport, log: Log) -> None:
+def _run_with(opts: HilOptions, run: Any, rig, gps_pty: PtyPair, work: Path, report: HilReport, log: Log,
+              check: bool = True, daemon: DaemonProcess | None = None, notify: NotifyListener | None = None,
+              ) -> tuple[EmulatedAdc, EmulatedGps, list[tuple[float, float]]] | None:
+    """Configure, start and play to the daemon (`_play`); then, with `check`, the checks of
+    what it wrote (`_check_outputs`). Returns the emulators and the spans the daemon was
+    down (None when the run stopped before playing). `hil.vm` gives a `daemon` already
+    started on its configuration (validated on the host; ``work/status.sock``) with its
+    `notify` listener, and checks on the host what the guest played."""
     faults = opts.faults
-    cfg = daemon_config(run, rig, gps_pty.slave_path, work, faults)
-    cfg_path = work / "roughlog.toml"
-    cfg_path.write_text(to_toml(cfg))
-    problems = _validate_config(cfg)
-    expect_refusal = faults.daemon_rate_hz is not None and faults.daemon_rate_hz < _min_rate(cfg)
-    if problems and not expect_refusal:
-        report.fail("the daemon's configuration written by the harness is invalid: " + "; ".join(problems))
-        return
+    expect_refusal = False
+    if daemon is None:
+        cfg = daemon_config(run, rig, gps_pty.slave_path, work, faults)
+        cfg_path = work / "roughlog.toml"
+        cfg_path.write_text(to_toml(cfg))
+        problems = _validate_config(cfg)
+        expect_refusal = faults.daemon_rate_hz is not None and faults.daemon_rate_hz < _min_rate(cfg)
+        if problems and not expect_refusal:
+            report.fail("the daemon's configuration written by the harness is invalid: " + "; ".join(problems))
+            return None
+    else:
+        cfg_path = daemon.config_path
     sock = work / "status.sock"
-    notify = NotifyListener(work / "notify.sock")
+    notify = notify if notify is not None else NotifyListener(work / "notify.sock")
     try:
-        _play(opts, run, rig, gps_pty, work, report, log, cfg_path, sock, notify, expect_refusal)
+        played = _play(opts, run, rig, gps_pty, work, report, log, cfg_path, sock, notify, expect_refusal, daemon)
     finally:
         notify.close()
+    if played is not None and check:
+        _check_outputs(run, played[0], played[1], work / "data", report, rig, played[2], opts)
+    return played
 
 
 def _play(opts: HilOptions, run: Any, rig, gps_pty: PtyPair, work: Path, report: HilReport, log: Log,
-          cfg_path: Path, sock: Path, notify: NotifyListener, expect_refusal: bool) -> None:
+          cfg_path: Path, sock: Path, notify: NotifyListener, expect_refusal: bool,
+          daemon: DaemonProcess | None = None) -> tuple[EmulatedAdc, EmulatedGps, list[tuple[float, float]]] | None:
     faults = opts.faults
-    daemon = DaemonProcess(cfg_path, work / "daemon.log", wrap=rig.wrap, speedup=opts.speedup,
-                           notify_socket=notify.path)
-    daemon.start()
+    if daemon is None:
+        daemon = DaemonProcess(cfg_path, work / "daemon.log", wrap=rig.wrap, speedup=opts.speedup,
+                               notify_socket=notify.path)
+        daemon.start()
     report.daemon_starts = 1
     if expect_refusal:
         _check_refusal(daemon, report)
-        return
+        return None
+    t_phase = time.monotonic()
     ok, why = _wait_ready(daemon, rig, sock, opts.ready_timeout_s, notify)
+    report.phases_s["daemon_ready_s"] = round(time.monotonic() - t_phase, 2)
     if not ok:
         report.fail(why)
         daemon.terminate(10)
         report.daemon_exit_codes = daemon.exit_codes
         report.daemon_log_tail = daemon.log_tail()
-        return
+        return None
     log(f"daemon ready on {rig.name}; playing at speedup {opts.speedup:g}")
     adc = EmulatedAdc.from_run(rig.adc_bus, run, clock=faults.clock, faults=faults.adc,
                                speedup=opts.speedup, fd=opts.fd)
@@ -614,6 +633,8 @@ def _play(opts: HilOptions, run: Any, rig, gps_pty: PtyPair, work: Path, report:
         adc.join(5)
         gps.join(5)
     report.played_s = min(adc.duration_s, adc.run_time_now())
+    report.phases_s["play_s"] = round(time.monotonic() - t_phase - report.phases_s["daemon_ready_s"], 2)
+    t_phase = time.monotonic()
     for name, emu in (("ADC", adc), ("GPS", gps)):
         if emu.error is not None:
             report.fail(f"the {name} emulator failed: {type(emu.error).__name__}: {emu.error}")
@@ -627,6 +648,7 @@ def _play(opts: HilOptions, run: Any, rig, gps_pty: PtyPair, work: Path, report:
         report.fail(f"the daemon was not running at the end (exit code {daemon.exit_codes[-1:] or '?'})")
     report.daemon_exit_codes = daemon.exit_codes
     report.daemon_log_tail = daemon.log_tail()
+    report.phases_s["drain_and_stop_s"] = round(time.monotonic() - t_phase, 2)
     resid = [v for v in find_values(report.daemon_status, "clock_residual_ms") if isinstance(v, (int, float))]
     if resid and resid[-1] > 50.0:
         report.notes.append(f"the daemon's reception lagged behind the ADC (clock residual {resid[-1]:.0f} ms): "
@@ -638,7 +660,7 @@ def _play(opts: HilOptions, run: Any, rig, gps_pty: PtyPair, work: Path, report:
     report.gps = gps.counters.as_dict()
     report.samples_sent = adc.counters.samples_sent
     report.samples_withheld = sum(n for _, n in adc.counters.samples_withheld)
-    _check_outputs(run, adc, gps, work / "data", report, rig, down_intervals, opts)
+    return adc, gps, down_intervals
 
 
 def _min_rate(cfg: dict) -> float:

@@ -25,13 +25,17 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Any, Sequence
-
-import can
+from typing import TYPE_CHECKING, Any, Sequence
 
 from edge.errors import RoughlogError
 from hil.netns import MULTICAST_GROUP_V4, MULTICAST_PORT, NetNamespace, netns_available, vcan_status
-from hil.slcan_adapter import SlcanAdapter
+
+if TYPE_CHECKING:
+    import can
+
+# python-can and the slcan adapter are imported by the rigs that use them: the daemon's
+# process handling (DaemonProcess, NotifyListener) stays cheap to import, which the HIL
+# player in the guest needs (hil/vm.py: it starts the daemon before its own imports)
 
 BUS_NAMES = ("slcan", "udp_multicast", "vcan", "virtual")
 
@@ -98,6 +102,8 @@ class SlcanRig(Rig):
 
     def __init__(self, fd: bool = True) -> None:
         self.fd = fd
+        from hil.slcan_adapter import SlcanAdapter
+
         self.adapter = SlcanAdapter().start()
         self.adc_bus = self.adapter.bus
 
@@ -170,10 +176,17 @@ class VcanRig(Rig):
         self.channel = channel
         self.link_changes: list[dict[str, Any]] = []
         self._flap: Any = None
+        import can
+
         self.adc_bus = can.Bus(interface="socketcan", channel=channel, fd=fd)
 
+    @staticmethod
+    def can_table(channel: str = "vcan0", fd: bool = True) -> dict[str, Any]:
+        """The daemon's ``[sources.adc.can]`` table for SocketCAN `channel`."""
+        return {"interface": "socketcan", "channel": channel, "fd": fd, "options": {}}
+
     def daemon_can_table(self) -> dict[str, Any]:
-        return {"interface": "socketcan", "channel": self.channel, "fd": self.fd, "options": {}}
+        return self.can_table(self.channel, self.fd)
 
     def flap_link(self, at_s: float, for_s: float, wall_of: Any) -> None:
         """From run time `at_s` for `for_s` seconds, the interface down (``ip link set

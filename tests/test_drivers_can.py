@@ -574,11 +574,12 @@ def test_link_up_reads_the_interface_flags_in_a_namespace_of_our_own():
 
 
 @pytest.mark.timeout(1500)  # in the guest: software emulation on a loaded host
-def test_vcan0_set_down_and_up_the_source_says_so_reopens_and_resumes(request):
-    """Real SocketCAN (vcan0; in the qemu guest where this kernel has none):
+def test_vcan0_set_down_and_up_the_source_says_so_and_resumes(request):
+    """Real SocketCAN (vcan0; in the qemu guest where this kernel has none).
     ``ip link set vcan0 down`` while the source reads: the socket's ENETDOWN is seen,
-    the state is ``link down`` (not ``open``), counted once; ``up``: the bus is
-    reopened, the state ``open``, and every frame sent after it arrives."""
+    the state is ``link down`` (not ``open``), counted once; ``up``: the frames sent
+    at once are all taken (the socket, still bound, is kept), state ``open``. The
+    interface deleted and made again (a new ifindex): the bus is reopened on it."""
     import subprocess
 
     from hil.netns import vcan_status
@@ -587,15 +588,19 @@ def test_vcan0_set_down_and_up_the_source_says_so_reopens_and_resumes(request):
         if os.environ.get("ROUGHLOG_IN_GUEST"):
             pytest.fail(f"no vcan0 in the guest: {reason}")
         from hil.guest import run_in_guest
-        res = run_in_guest(["python3", "-m", "pytest", "-q", "-p", "no:cacheprovider", f"{Path(__file__).resolve()}"
-                            "::test_vcan0_set_down_and_up_the_source_says_so_reopens_and_resumes"],
+        res = run_in_guest(["python3", "-m", "pytest", "-q", "-p", "no:cacheprovider", "--color=no",
+                            f"{Path(__file__).resolve()}::test_vcan0_set_down_and_up_the_source_says_so_and_resumes"],
                            image=request.getfixturevalue("guest_image"), timeout_s=1200)
         assert res.returncode == 0 and "1 passed" in res.stdout, res.stdout + res.stderr
         return
+
+    def ip(*args: str) -> None:
+        subprocess.run(["ip", "link", *args], check=True)
+
     cfg = BusConfig.parse("socketcan:vcan0,fd=true")
     enc = AdcEncoder(AdcConfig(0, 10000.0, 4, 0.002), fd=True)
     dec = AdcDecoder(0)
-    x = _counts(1400, 4, 12)
+    x = _counts(2100, 4, 12)
     src = CanSource(cfg, silence_s=0.5)
     tx = can.Bus(interface="socketcan", channel="vcan0", fd=True)
     try:
@@ -604,22 +609,32 @@ def test_vcan0_set_down_and_up_the_source_says_so_reopens_and_resumes(request):
         for m in [enc.config_message()] + enc.feed(x[:700]):
             tx.send(m)
         assert sum(b.n_samples for b in _pump(src, dec, 700, timeout_s=60.0)) == 700
-        subprocess.run(["ip", "link", "set", "vcan0", "down"], check=True)
+        ip("set", "vcan0", "down")
         assert _wait_for(lambda: src.state == "link down", 30.0), (src.state, src.last_error)
-        assert src.counters.link_downs == 1 and not src.is_open and "down" in (src.last_error or "")
+        assert src.counters.link_downs == 1 and "down" in (src.last_error or "")
         with pytest.raises(can.CanError):
             tx.send(enc.config_message())
         time.sleep(0.5)
         assert src.state == "link down" and src.counters.link_downs == 1  # waits for the link: no churn
-        subprocess.run(["ip", "link", "set", "vcan0", "up"], check=True)
-        assert _wait_for(lambda: src.state == "open" and src.is_open, 30.0), (src.state, src.last_error)
-        assert src.counters.reopens == 1
-        tx.shutdown()
-        tx = can.Bus(interface="socketcan", channel="vcan0", fd=True)
-        for m in enc.feed(x[700:]):
+        ip("set", "vcan0", "up")
+        for m in enc.feed(x[700:1400]):  # at once: none may be missed
             tx.send(m)
         _, s, _ = concat_blocks(_pump(src, dec, 700, timeout_s=60.0))
-        np.testing.assert_array_equal(s, x[700:])
+        np.testing.assert_array_equal(s, x[700:1400])
+        assert src.state == "open" and src.counters.reopens == 0 and dec.counters.frames_lost == 0
+        # deleted and made again: the old socket is bound to nothing; a new one is opened
+        tx.shutdown()
+        ip("del", "vcan0")
+        ip("add", "dev", "vcan0", "type", "vcan")
+        ip("set", "vcan0", "mtu", "72")
+        ip("set", "vcan0", "up")
+        assert _wait_for(lambda: src.counters.reopens == 1 and src.state == "open", 30.0), (src.state, src.last_error)
+        assert src.counters.link_downs == 2
+        tx = can.Bus(interface="socketcan", channel="vcan0", fd=True)
+        for m in enc.feed(x[1400:]):
+            tx.send(m)
+        _, s, _ = concat_blocks(_pump(src, dec, 700, timeout_s=60.0))
+        np.testing.assert_array_equal(s, x[1400:])
         assert dec.counters.frames_lost == 0 and src.state == "open"
     finally:
         src.stop()

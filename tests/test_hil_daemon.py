@@ -55,63 +55,64 @@ def test_hil_paper_over_slcan_on_a_pty(paper_run):
     assert rep.rig["adapter"]["frames_to_host"] == rep.adc["frames_sent"]
 
 
+#: The guest's HIL run (docs/hil.md, "vcan0 in a guest"): the paper's scenario with a 2 kHz
+#: ADC (one channel, 9.05 s at real time; 10 kHz is more than software emulation holds)
+GUEST_SCENARIO = "paper-2k"
+
+
 @pytest.fixture(scope="module")
-def paper_dir(paper_run, tmp_path_factory):
-    """The paper's run as `roughlog sim --out` writes it (what the guest plays)."""
-    from sim.run import write_scenario
+def guest_run():
+    """`GUEST_SCENARIO`, simulated once for this module (on the host)."""
+    from sim.run import simulate_scenario
+    from sim.scenario import load_scenario
 
-    d = tmp_path_factory.mktemp("paper-sim")
-    write_scenario(paper_run.scenario, d)
-    return d
+    return simulate_scenario(load_scenario(GUEST_SCENARIO))
 
 
-def _vcan_run(request, faults: str | None, speedup: float):
+def _vcan_run(request, faults: str | None):
     """A HIL run on vcan0: on this host where its kernel has SocketCAN, else in the
-    qemu guest (hil/vm.py: the daemon and the emulated ADC on the guest's vcan0)."""
+    qemu guest (hil/vm.py: the daemon and the emulated ADC on the guest's vcan0, the
+    checks back on the host)."""
     from hil.vm import check_link_flap, run_hil_in_guest
 
-    opts = HilOptions(scenario="paper", bus="vcan", speedup=speedup, tolerance_db=TOL_DB,
+    run = request.getfixturevalue("guest_run")
+    opts = HilOptions(scenario=GUEST_SCENARIO, bus="vcan", speedup=1.0, tolerance_db=TOL_DB,
                       faults=HilFaults.parse(faults))
     if vcan_status()[0]:
-        rep = run_hil(opts, run=request.getfixturevalue("paper_run"))
+        rep = run_hil(opts, run=run)
         if faults and "linkdown=" in faults:
             check_link_flap(rep)
             rep.passed = not rep.failures
         return rep
     request.getfixturevalue("guest_image")  # built once per session; skip (fail under CI) if it cannot be
-    import dataclasses
-
-    opts = dataclasses.replace(opts, scenario=str(request.getfixturevalue("paper_dir")))
-    return run_hil_in_guest(opts, faults_spec=faults, timeout_s=1500)
+    return run_hil_in_guest(opts, faults_spec=faults, run=run, timeout_s=1200)
 
 
-# Out of the default suite (soak marker): under software emulation this run took 525 s here,
-# beyond the suite's budget, and it has not passed yet (issue 20, CHANGELOG).
-@pytest.mark.soak
-@pytest.mark.timeout(1800)  # in the guest: software emulation on a loaded host
-def test_hil_paper_over_vcan0(request):
-    """The paper's scenario end to end over real SocketCAN vcan0 (in the guest where the
-    host kernel has none), at real-time pace."""
-    rep = _vcan_run(request, None, 1.0)
+@pytest.mark.timeout(1500)  # in the guest: software emulation on a loaded host
+def test_hil_paper_2k_over_vcan0(request):
+    """The paper's scenario (2 kHz ADC) end to end over real SocketCAN vcan0 (in the
+    guest where the host kernel has none), at real-time pace: the same checks as on
+    every rig."""
+    rep = _vcan_run(request, None)
     _assert_end_to_end(rep)
 
 
-# Out of the default suite (soak marker): it fails today. After `ip link set vcan0 down/up`
-# the daemon takes no more SocketCAN frames and its status still says "open" (issue 20).
-@pytest.mark.soak
-@pytest.mark.timeout(1800)
+@pytest.mark.timeout(1500)
 def test_hil_vcan0_set_down_and_up_while_the_daemon_runs(request):
     """A fault only a SocketCAN interface shows: ``ip link set vcan0 down`` for 1 s of the
     lead-in, then up. The ADC's sends are refused meanwhile; the daemon sees its
-    socket fail (ENETDOWN), reopens the bus, counts exactly those samples lost, keeps
-    every other sample and exits 0 (hil.vm.check_link_flap)."""
+    socket fail (ENETDOWN), says 'link down' and counts it, takes the frames again
+    when the link is up, counts exactly the refused samples lost, keeps every other
+    sample and exits 0 (hil.vm.check_link_flap)."""
     from hil.vm import LINK_FLAP
 
-    rep = _vcan_run(request, LINK_FLAP, 1.0)
+    rep = _vcan_run(request, LINK_FLAP)
     text = rep.format_text()
     assert rep.passed, text
     assert rep.samples_withheld > 0 and rep.samples_lost_unexpected == 0 and rep.samples_wrong == 0, text
     assert [c["state"] for c in rep.rig["link_changes"]] == ["down", "up"], text
+    adc = next(s for s in rep.daemon_status["sources"] if s["name"] == "adc")
+    assert adc["link_downs"] == 1 and adc["samples_lost"] == rep.samples_withheld, text
 
 
 def test_a_link_flap_that_did_not_happen_fails_its_check():
@@ -126,7 +127,8 @@ def test_a_link_flap_that_did_not_happen_fails_its_check():
     rep.samples_sent = rep.samples_in_raw = 1000
     rep.daemon_exit_codes, rep.daemon_starts = [0], 1
     check_link_flap(rep)
-    assert len(rep.failures) == 4, rep.failures
+    # not down/up, no refused send, nothing withheld, no bus error, no link down counted, no state
+    assert len(rep.failures) == 6, rep.failures
 
 
 def test_hil_paper_over_udp_multicast_in_a_namespace(paper_run):

@@ -47,8 +47,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--vm", action="store_true",
                         help="--bus vcan where this kernel has no SocketCAN: run the emulated ADC and the daemon "
                              "on vcan0 inside a qemu guest without network (hil/guest.py; the first run builds "
-                             "its image, about a minute; see docs/hil.md)")
+                             "its image, one to six minutes; default scenario paper-2k; see docs/hil.md)")
 
+
+#: The scenario of ``--vm`` when none is given (the paper's at a 2 kHz ADC; docs/hil.md).
+GUEST_DEFAULT_SCENARIO = "paper-2k"
 
 #: FD frames per second each bus carries to the daemon with margin on a loaded 2-core
 #: machine (the daemon reads python-can's slcan byte by byte: at 1000 FD frames/s it
@@ -75,6 +78,9 @@ def run(args: argparse.Namespace) -> int:
         print(s, file=sys.stderr, flush=True)
     matrix = args.faults in ("matrix", "matrix-short")
     loaded = None
+    if args.vm and args.scenario is None:
+        # under software emulation the guest holds a 2 kHz ADC, not the paper's 10 kHz (docs/hil.md)
+        args.scenario = GUEST_DEFAULT_SCENARIO
     try:
         faults = HilFaults() if matrix else HilFaults.parse(args.faults)
         if args.scenario is not None and Path(args.scenario).is_dir():
