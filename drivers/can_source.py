@@ -56,6 +56,10 @@ IFF_UP = 0x1
 #: where a Linux host lists its network interfaces (a SocketCAN interface among them)
 SYSFS_NET = Path("/sys/class/net")
 
+#: interfaces where a second bus opened on the channel gets every frame too (a reopen
+#: can overlap the old bus: `CanSource._swap_bus`); a serial adapter cannot be shared
+OVERLAPPING_INTERFACES = ("socketcan", "udp_multicast", "virtual")
+
 #: the states of a `CanSource` (its `state`; the daemon's status shows it)
 STATES = ("new", "open", "silent", "link down", "not open", "stopped")
 
@@ -355,8 +359,10 @@ class CanSource:
             self.last_error = f"no frame for {gap:.1f} s: interface {self.config.channel} is down"
             self.state = "link down"  # `_wait_link` keeps the bus or closes it when the link is back
         else:
-            self._fail(f"no frame for {gap:.1f} s (expected within {self.silence_s:.2f} s): bus reopened",
-                       "silent")
+            self.last_error = f"no frame for {gap:.1f} s (expected within {self.silence_s:.2f} s): bus reopened"
+            self.state = "silent"
+            if not self._swap_bus():
+                self._close()  # the loop opens it again
         return True
 
     def _wait_link(self) -> bool:
@@ -374,6 +380,80 @@ class CanSource:
                 self.state = "open"
             elif self._bus is not None:
                 self._close()
+        return True
+
+    def _take(self, got: list) -> None:
+        """Frames read, ``[(drain time, message)]``: error frames counted, each given its
+        receive time, into the buffer (the newest dropped and counted when it is full)."""
+        c = self.counters
+        # The interface's own receive timestamp (the kernel's for SocketCAN and
+        # udp_multicast, the sender's for virtual) is when the frame really
+        # arrived; the drain may come up to poll_interval_s later. It is on the
+        # wall clock: mapped onto the monotonic clock through their offset now,
+        # and used only when plausible (a wall-clock step makes it not).
+        wall_minus_mono = time.time() - time.monotonic()
+        oldest = time.monotonic() - 2.0
+        good = []
+        # one pass per frame (error frames out, the receive time chosen): at 1,400
+        # frames/s every microsecond here is 0.14 % of a core (docs/performance.md)
+        for t_drain, m in got:
+            if m.is_error_frame:
+                c.bus_errors += 1
+                if m.arbitration_id & CAN_ERR_BUSOFF:
+                    c.bus_off += 1
+                    self._fail("bus-off error frame")
+                continue
+            ts = m.timestamp
+            if ts:
+                t_if = ts - wall_minus_mono
+                if oldest <= t_if <= t_drain + 1e-3:
+                    t_drain = t_if
+            good.append((t_drain, m))
+        self.frames_received += len(good)
+        if good:
+            self._last_frame_s = time.monotonic()
+            if self.state == "silent":
+                self.state = "open"
+            with self._cond:
+                room = self.capacity - len(self._buf)
+                if room < len(good):
+                    c.buffer_overflow += len(good) - max(room, 0)
+                    good = good[:max(room, 0)]
+                self._buf.extend(good)
+                self._cond.notify()
+
+    def _swap_bus(self) -> bool:
+        """Reopen without a gap (packet interfaces, where every socket gets each frame):
+        the new bus opened beside the old, what the old one still holds taken, then it
+        is closed. A frame in both is a duplicate, which the decoder drops by its
+        counter; none is lost. False when the interface is not such a one, or the new
+        bus did not open (the old one is kept)."""
+        old = self._bus
+        if old is None or self.config.interface not in OVERLAPPING_INTERFACES:
+            return False
+        try:
+            new = self.config.open()
+        except Exception as exc:  # noqa: BLE001 - keep the old bus; the next silence tries again
+            self.counters.bus_errors += 1
+            self.last_error = f"open {self.config.describe()}: {type(exc).__name__}: {exc}"
+            return False
+        got: list = []
+        try:
+            while len(got) < self.capacity:
+                m = old.recv(timeout=0)
+                if m is None:
+                    break
+                got.append((time.monotonic(), m))
+        except Exception:  # noqa: BLE001 - the old bus is being dropped; what it held is taken
+            pass
+        self._bus = new
+        self._ifindex = self.config.ifindex()
+        self.counters.reopens += 1
+        try:
+            old.shutdown()
+        except Exception:  # noqa: BLE001 - a broken bus may fail to close; it is dropped anyway
+            pass
+        self._take(got)
         return True
 
     def _run(self) -> None:
@@ -451,41 +531,7 @@ class CanSource:
                 # the socket reports its error once (SocketCAN's ENETDOWN is cleared by
                 # the read that returns it): never swallow it here
                 drain_error = exc
-            # The interface's own receive timestamp (the kernel's for SocketCAN and
-            # udp_multicast, the sender's for virtual) is when the frame really
-            # arrived; the drain may come up to poll_interval_s later. It is on the
-            # wall clock: mapped onto the monotonic clock through their offset now,
-            # and used only when plausible (a wall-clock step makes it not).
-            wall_minus_mono = time.time() - time.monotonic()
-            oldest = time.monotonic() - 2.0
-            good = []
-            # one pass per frame (error frames out, the receive time chosen): at 1,400
-            # frames/s every microsecond here is 0.14 % of a core (docs/performance.md)
-            for t_drain, m in got:
-                if m.is_error_frame:
-                    c.bus_errors += 1
-                    if m.arbitration_id & CAN_ERR_BUSOFF:
-                        c.bus_off += 1
-                        self._fail("bus-off error frame")
-                    continue
-                ts = m.timestamp
-                if ts:
-                    t_if = ts - wall_minus_mono
-                    if oldest <= t_if <= t_drain + 1e-3:
-                        t_drain = t_if
-                good.append((t_drain, m))
-            self.frames_received += len(good)
-            if good:
-                self._last_frame_s = time.monotonic()
-                if self.state == "silent":
-                    self.state = "open"
-                with self._cond:
-                    room = self.capacity - len(self._buf)
-                    if room < len(good):
-                        c.buffer_overflow += len(good) - max(room, 0)
-                        good = good[:max(room, 0)]
-                    self._buf.extend(good)
-                    self._cond.notify()
+            self._take(got)
             if drain_error is not None and self._bus is not None:
                 self._on_error(f"recv: {type(drain_error).__name__}: {drain_error}", drain_error)
                 if self._stop.wait(backoff):

@@ -396,7 +396,7 @@ def _status_digest(s: dict) -> dict:
     out: dict[str, Any] = {k: s.get(k) for k in ("state", "sections_done", "records_written", "records_duplicate",
                                                  "sections_overflow", "errors_total") if k in s}
     keep = {"adc": ("state", "rate_hz", "nominal_rate_hz", "rate_ok", "frames_in", "frames_lost", "samples_lost",
-                    "bus_errors", "reopens", "driver_overflow", "queue_dropped"),
+                    "bus_errors", "reopens", "silences", "link_downs", "driver_overflow", "queue_dropped"),
             "gps": ("state", "sentences", "malformed", "fixes", "valid_fixes", "queue_dropped")}
     for src in s.get("sources") or []:
         if isinstance(src, dict) and src.get("name") in keep:
