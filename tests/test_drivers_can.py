@@ -601,7 +601,8 @@ def test_vcan0_set_down_and_up_the_source_says_so_and_resumes(request):
     enc = AdcEncoder(AdcConfig(0, 10000.0, 4, 0.002), fd=True)
     dec = AdcDecoder(0)
     x = _counts(2100, 4, 12)
-    src = CanSource(cfg, silence_s=0.5)
+    # the silence timer far beyond this test's pauses (its path is the virtual-bus test's)
+    src = CanSource(cfg, silence_s=30.0)
     tx = can.Bus(interface="socketcan", channel="vcan0", fd=True)
     try:
         src.start()
