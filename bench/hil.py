@@ -152,7 +152,7 @@ def in_guest(args, log) -> list[str]:
         return [line]
     lines = list(dict.fromkeys(ln for ln in res.stdout.splitlines() if ln.startswith("hil vcan")))
     lines.append(f"hil vcan [emulated (qemu TCG guest)]: guest {res.vcpus} vCPU, boot to power-off "
-                 f"{time.monotonic() - t0:.1f} s (exit {res.returncode})")
+                 f"{time.monotonic() - t0:.1f} s (exit {res.returncode}); host load {os.getloadavg()[0]:.1f}")
     if res.returncode != 0:
         lines.append(f"hil vcan [emulated]: stderr: {res.stderr.strip()[-400:]}")
     for ln in lines:
@@ -173,7 +173,8 @@ def main() -> int:
     avail = bus_availability()
     buses = args.bus.split(",") if args.bus else [b for b in ("vcan", "udp_multicast", "slcan")]
     results = []
-    where = "emulated (qemu TCG guest)" if os.environ.get("ROUGHLOG_IN_GUEST") else "native"
+    in_vm = bool(os.environ.get("ROUGHLOG_IN_GUEST"))
+    where = "emulated (qemu TCG guest)" if in_vm else "native"
     for bus in buses:
         ok, why = avail.get(bus, (False, "unknown bus"))
         if not ok and bus == "vcan" and not os.environ.get("ROUGHLOG_IN_GUEST"):
@@ -188,8 +189,10 @@ def main() -> int:
                 r = trial(bus, 10000.0, ch, args.trial_s)
                 results.append(f"hil {bus} [{where}]: {ch} ch x 10000 Hz for {args.trial_s:g} s: "
                                f"{'ok' if r['ok'] else 'LOSS'} (sent {r['sent']}, received {r['received']}, "
-                               f"lost {r['lost']}), {r['frames_per_s']} frames/s, daemon receive path "
-                               f"{r['receiver_cpu_pct']} % of a CPU; load {os.getloadavg()[0]:.1f}")
+                               f"lost {r['lost']}, emulator up to {r['behind_s']:.2f} s behind its clock), "
+                               f"{r['frames_per_s']} frames/s, daemon receive path "
+                               f"{r['receiver_cpu_pct']} % of a{' guest' if in_vm else ''} CPU; "
+                               f"{'guest ' if in_vm else ''}load {os.getloadavg()[0]:.1f}")
                 print(results[-1], flush=True)
             continue
         try:

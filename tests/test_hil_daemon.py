@@ -226,3 +226,17 @@ def test_a_run_written_by_roughlog_sim_loads_back_as_simulated(tmp_path, paper_r
     np.testing.assert_allclose(loaded.truth_roughness_m, paper_run.truth_roughness_m, rtol=1e-6, atol=1e-15)
     with pytest.raises(ValueError, match="raw.mcap"):
         load_sim_dir(tmp_path / "nowhere")
+
+
+def test_the_guest_player_refuses_to_run_outside_the_guest(tmp_path):
+    """`python -m hil.vm --play DIR` is the guest's entry (hil/vm.py): without a
+    directory it prints its usage, and on the host (no ROUGHLOG_IN_GUEST) it refuses."""
+    import os
+
+    env = {k: v for k, v in os.environ.items() if k != "ROUGHLOG_IN_GUEST"}
+    p = subprocess.run([sys.executable, "-m", "hil.vm"], capture_output=True, text=True, env=env)
+    assert p.returncode == 2 and "usage" in p.stderr
+    p = subprocess.run([sys.executable, "-m", "hil.vm", "--play", str(tmp_path)], capture_output=True, text=True,
+                       env=env)
+    assert p.returncode == 2 and "inside the guest" in p.stderr
+    assert not (tmp_path / "played.json").exists()
