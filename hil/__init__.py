@@ -16,5 +16,6 @@
 - `hil.ptypair`: the pseudo-terminal pair;
 - `hil.guest`: a qemu guest with real SocketCAN (vcan0), no network device, for hosts
   whose kernel has none: build and cache it, run a command in it;
-- `hil.vm`: ``roughlog hil --bus vcan --vm``, the HIL run inside that guest.
+- `hil.vm`: ``roughlog hil --bus vcan --vm``: the daemon and the emulators played inside
+  that guest on its vcan0, the simulation and the checks on the host.
 """
