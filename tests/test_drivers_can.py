@@ -364,6 +364,39 @@ def test_slcan_on_a_pty_round_trip_and_reopen_after_the_adapter_vanishes():
         adapter.close()
 
 
+#: The tests of this module that need SocketCAN: where this kernel has none they run in
+#: the qemu guest of hil/guest.py, all in one boot (its Python imports cost a minute there)
+GUEST_TESTS = ("test_vcan0_socketcan_round_trip", "test_vcan0_set_down_and_up_the_source_says_so_and_resumes")
+
+
+@pytest.fixture(scope="module")
+def guest_socketcan_outcomes(request, tmp_path_factory):
+    """`GUEST_TESTS` run by pytest inside the guest (real vcan0 there), one boot:
+    (the guest's result, {test name: "passed" or what failed})."""
+    import xml.etree.ElementTree as ET
+
+    from hil.guest import run_in_guest
+
+    out = tmp_path_factory.mktemp("guest-junit")
+    here = Path(__file__).resolve()
+    res = run_in_guest(["python3", "-m", "pytest", "-q", "-p", "no:cacheprovider", "--color=no",
+                        f"--junitxml={out / 'junit.xml'}", *[f"{here}::{t}" for t in GUEST_TESTS]],
+                       shares=[out], image=request.getfixturevalue("guest_image"), timeout_s=1500)
+    outcomes: dict[str, str] = {}
+    if (out / "junit.xml").exists():
+        for case in ET.parse(out / "junit.xml").getroot().iter("testcase"):
+            bad = [c for c in case if c.tag in ("failure", "error", "skipped")]
+            outcomes[case.get("name", "")] = ("passed" if not bad else
+                                              f"{bad[0].tag}: {(bad[0].get('message') or '')[:2000]}")
+    return res, outcomes
+
+
+def _passed_in_guest(request, name: str) -> None:
+    res, outcomes = request.getfixturevalue("guest_socketcan_outcomes")
+    assert outcomes.get(name) == "passed", (f"{name} in the guest: {outcomes.get(name, 'not run')}\n"
+                                            + res.stdout[-3000:] + res.stderr[-1000:])
+
+
 @pytest.mark.timeout(1500)  # in the guest: software emulation on a loaded host
 def test_vcan0_socketcan_round_trip(request):
     """python-can's socketcan interface, CAN FD on a raw socket, through the drivers.
@@ -376,11 +409,7 @@ def test_vcan0_socketcan_round_trip(request):
     if not ok:
         if os.environ.get("ROUGHLOG_IN_GUEST"):
             pytest.fail(f"no vcan0 in the guest: {reason}")
-        from hil.guest import run_in_guest
-        res = run_in_guest(["python3", "-m", "pytest", "-q", "-p", "no:cacheprovider",
-                            f"{Path(__file__).resolve()}::test_vcan0_socketcan_round_trip"],
-                           image=request.getfixturevalue("guest_image"), timeout_s=1200)
-        assert res.returncode == 0 and "1 passed" in res.stdout, res.stdout + res.stderr
+        _passed_in_guest(request, "test_vcan0_socketcan_round_trip")
         return
     cfg = BusConfig.parse("socketcan:vcan0,fd=true")
     with CanSource(cfg) as src:
@@ -587,11 +616,7 @@ def test_vcan0_set_down_and_up_the_source_says_so_and_resumes(request):
     if not ok:
         if os.environ.get("ROUGHLOG_IN_GUEST"):
             pytest.fail(f"no vcan0 in the guest: {reason}")
-        from hil.guest import run_in_guest
-        res = run_in_guest(["python3", "-m", "pytest", "-q", "-p", "no:cacheprovider", "--color=no",
-                            f"{Path(__file__).resolve()}::test_vcan0_set_down_and_up_the_source_says_so_and_resumes"],
-                           image=request.getfixturevalue("guest_image"), timeout_s=1200)
-        assert res.returncode == 0 and "1 passed" in res.stdout, res.stdout + res.stderr
+        _passed_in_guest(request, "test_vcan0_set_down_and_up_the_source_says_so_and_resumes")
         return
 
     def ip(*args: str) -> None:
