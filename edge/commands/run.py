@@ -21,9 +21,7 @@ import json
 import logging
 import math
 import os
-import signal
 import sys
-import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -174,7 +172,7 @@ def _play(scenario, run, data_dir: Path, speedup: float, loop: bool, config_path
           cache_dir: Path | None) -> int:
     """Play one simulated run through the daemon (see run_simulated); cache_dir None: not cached (a day's pass)."""
     from edge.service.config import ConfigError
-    from edge.service.daemon import Daemon
+    from edge.service.daemon import Daemon, SignalFlag
     from edge.progress import Progress, stream_is_terminal
     from hil.tram import SimulatedTram, place_truth_csv, simulated_config
     from sim.run import write_truth_csv
@@ -205,13 +203,7 @@ def _play(scenario, run, data_dir: Path, speedup: float, loop: bool, config_path
 
     daemon = Daemon(cfg, run_id=run_id, speedup=speedup, source_label="sim",
                     metadata_extra={"scenario": scenario.to_mapping()}, stop_when=played_out)
-    stop_requested = threading.Event()
-
-    def on_signal(signum, frame):
-        stop_requested.set()
-        daemon.request_stop()
-
-    old = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+    signalled = SignalFlag().install()  # restored in the finally below
     print(f"roughlog: simulated tram, scenario {scenario.run.name!r} ({scenario.run_length_m:.0f} m, "
           f"{tram.duration_s:.0f} s of run{', looping' if loop else ''}) at {speedup:g}x real time; "
           f"data in {data_dir}", file=out, flush=True)
@@ -232,6 +224,9 @@ def _play(scenario, run, data_dir: Path, speedup: float, loop: bool, config_path
         next_line = time.monotonic() + 5.0
         with Progress(total=total, label="run", unit="s of run") as bar:
             while not daemon.stop_event.wait(0.25):
+                if signalled:
+                    daemon.request_stop()
+                    break
                 bar.update(tram.played_s - bar.count)
                 if not tty and time.monotonic() >= next_line:
                     print(f"played {tram.played_s:.0f}/{tram.duration_s * (tram.lap + 1):.0f} s of run, "
@@ -246,8 +241,7 @@ def _play(scenario, run, data_dir: Path, speedup: float, loop: bool, config_path
         tram.stop()
         if pointer is not None:
             withdraw_simulated_socket(pointer, cfg.status.socket)
-        for s, h in old.items():
-            signal.signal(s, h)
+        signalled.restore()
     records = [r for r in _read_records(cfg.storage.summaries_dir, run_id)]
     print_section_table(records, out=out)
     st = daemon.status()

@@ -62,6 +62,43 @@ READY_WAIT_S = 10.0
 TRIM_EVERY_S = 5.0
 
 
+class SignalFlag:
+    """SIGTERM/SIGINT noted for the main loop, with no lock taken in the handler.
+
+    A handler runs on the main thread between two bytecodes, and the main thread may then
+    be inside ``threading.Event.wait`` holding that Event's lock: a handler that calls
+    ``Event.set()`` waits for a lock its own thread holds, for ever (seen: a daemon that
+    ignored SIGTERM until SIGKILL). The handler only records the signal; the loops that
+    wait poll `signum` at their timeout. Use as a context manager (restores the old handlers).
+    """
+
+    def __init__(self, signals: tuple = (signal.SIGTERM, signal.SIGINT)) -> None:
+        self.signals = signals
+        self.signum: int | None = None
+        self._old: dict = {}
+
+    def handler(self, signum: int, frame: Any) -> None:
+        self.signum = signum  # a plain store: no lock, no allocation beyond the int
+
+    def __bool__(self) -> bool:
+        return self.signum is not None
+
+    def install(self) -> "SignalFlag":
+        self._old = {s: signal.signal(s, self.handler) for s in self.signals}
+        return self
+
+    def restore(self) -> None:
+        for s, h in self._old.items():
+            signal.signal(s, h)
+        self._old = {}
+
+    def __enter__(self) -> "SignalFlag":
+        return self.install()
+
+    def __exit__(self, *exc: Any) -> None:
+        self.restore()
+
+
 class TimeScale:
     """Maps host monotonic time to the daemon's time: t0 + (t - t0) * speedup."""
 
@@ -269,6 +306,7 @@ class Daemon:
         self._stop_when = stop_when
         self._source_label = source_label
         self.stop_event = threading.Event()
+        self.signalled: SignalFlag | None = None  # set by run_until_signal
         self._sources_done = threading.Event()
         self._pipeline_done = threading.Event()
         self._storage_done = threading.Event()
@@ -391,7 +429,8 @@ class Daemon:
         # READY once the sources are open (or after READY_WAIT_S, saying which is not:
         # the drivers keep retrying, and a missing sensor must not make systemd kill us)
         t_end = time.monotonic() + READY_WAIT_S
-        while time.monotonic() < t_end and not self._sources_open() and not self.stop_event.is_set():
+        while time.monotonic() < t_end and not self._sources_open() and not self.stop_event.is_set() \
+                and not self.signalled:
             time.sleep(0.02)
         self.state = "running"
         self.notifier.ready(self._status_line())
@@ -861,18 +900,13 @@ class Daemon:
 
     def run_until_signal(self) -> int:
         """Start, run until SIGTERM/SIGINT (or the sources finish), stop; the exit status."""
-        def on_signal(signum, frame):
-            self.stop_event.set()
-
-        old = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
-        try:
+        with SignalFlag() as self.signalled:
             self.start()
-            while not self.stop_event.wait(0.5):
+            # the flag is read here, at most 0.2 s after the signal (SignalFlag says why
+            # the handler cannot set the Event itself)
+            while not self.signalled and not self.stop_event.wait(0.2):
                 pass
             return 0 if self.stop() else 1
-        finally:
-            for s, h in old.items():
-                signal.signal(s, h)
 
     # -- status ---------------------------------------------------------------
     def _status_line(self) -> str:
