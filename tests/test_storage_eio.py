@@ -17,10 +17,9 @@ import time
 
 import pytest
 
-from edge.service.storage import record_key
 from tests.conftest import require_module, require_root, require_tool
 from tests.faultfs import FaultFS
-from tests.test_storage_enospc import BLOCK, N_CH, Feeder, _closed_records, _counters, _daemon
+from tests.test_storage_enospc import Feeder, _daemon, assert_nothing_lost
 
 
 @pytest.fixture()
@@ -79,21 +78,4 @@ def test_eio_across_a_rotation_loses_and_duplicates_nothing(faultfs, op):
     # the status said so, and says the recovery
     assert seen["errors"] > 0 or seen["pending"] > 0 or seen["raw_paused"], seen
     assert resumed["raw_recording"] is True and resumed["records_pending"] == 0, resumed
-    # every derived record is in a closed file exactly once, and no line is torn
-    recs = _closed_records(d.config.storage.summaries_dir)
-    keys = [record_key(r) for r in recs]
-    assert len(keys) == len(set(keys)), "a record was written twice"
-    assert sorted(r["section"] * N_CH + r["channel"] for r in recs) == list(range(feeder.records))
-    assert d.records_lost == 0 and d.records_written == feeder.records
-    assert not list(d.config.storage.summaries_dir.glob("*.partial"))
-    # raw: every closed file valid; recording resumed; no block twice; every block produced
-    # is in a closed file, or counted as skipped while paused, or lost with a chunk given up
-    raw_dir = d.config.storage.raw_dir
-    on_disk = {p.name: _counters(p) for p in raw_dir.glob("*.mcap")}
-    assert set(on_disk) <= set(d.closed_raw)
-    firsts = [c for cs in d.closed_raw.values() for c in cs]
-    assert len(firsts) == len(set(firsts)), "a raw block was written twice"
-    assert max(c for cs in on_disk.values() for c in cs) >= blocks_resumed * BLOCK, "raw did not resume"
-    assert not list(raw_dir.glob("*.partial")), "a raw file given up was not salvaged"
-    assert len(firsts) + d.raw_skipped_full <= feeder.blocks <= len(firsts) + d.raw_skipped_full + \
-        d.raw.messages_lost
+    assert_nothing_lost(d, feeder, blocks_resumed)

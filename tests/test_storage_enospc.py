@@ -107,6 +107,32 @@ def _counters(path: Path) -> list[int]:
     return firsts
 
 
+def assert_nothing_lost(d: Daemon, feeder: "Feeder", blocks_resumed: int) -> None:
+    """What a disk fault must leave behind (a full disk here, a failing one in
+    tests/test_storage_eio.py): every derived record in a closed file exactly once, no
+    torn line; every closed raw file valid, recording resumed, no block twice, and every
+    block produced in a closed file (or in one the quota deleted to make room, counted),
+    or counted as skipped while paused, or lost with a chunk given up."""
+    recs = _closed_records(d.config.storage.summaries_dir)
+    keys = [record_key(r) for r in recs]
+    assert len(keys) == len(set(keys)), "a record was written twice"
+    assert sorted(r["section"] * N_CH + r["channel"] for r in recs) == list(range(feeder.records))
+    assert d.records_lost == 0 and d.records_written == feeder.records
+    assert not list(d.config.storage.summaries_dir.glob("*.partial"))
+    raw_dir = d.config.storage.raw_dir
+    on_disk = {p.name: _counters(p) for p in raw_dir.glob("*.mcap")}
+    assert set(on_disk) <= set(d.closed_raw)
+    deleted = set(d.closed_raw) - set(on_disk)
+    assert len(deleted) == d.quota.state.raw_deleted
+    firsts = [c for cs in d.closed_raw.values() for c in cs]
+    assert len(firsts) == len(set(firsts)), "a raw block was written twice"
+    assert max(c for cs in on_disk.values() for c in cs) >= blocks_resumed * BLOCK, "raw did not resume"
+    assert not list(raw_dir.glob("*.partial")), "a raw file given up was not salvaged"
+    # messages_lost also counts the records' raw copies: an upper bound on blocks lost
+    assert len(firsts) + d.raw_skipped_full <= feeder.blocks <= len(firsts) + d.raw_skipped_full + \
+        d.raw.messages_lost
+
+
 def test_real_full_disk_across_a_rotation_loses_and_duplicates_nothing(tmp_path):
     with small_tmpfs(tmp_path / "mnt", 6 * MiB) as mnt:
         d = _daemon(mnt / "data")
@@ -152,28 +178,7 @@ def test_real_full_disk_across_a_rotation_loses_and_duplicates_nothing(tmp_path)
         assert full_status["summary_write_errors"] > 0
         assert resumed_status["raw_recording"] is True, resumed_status
         assert resumed_status["records_pending"] == 0
-        # every derived record is in a closed file exactly once, and no line is torn
-        recs = _closed_records(d.config.storage.summaries_dir)
-        keys = [record_key(r) for r in recs]
-        assert len(keys) == len(set(keys)), "a record was written twice"
-        assert sorted(r["section"] * N_CH + r["channel"] for r in recs) == list(range(feeder.records))
-        assert d.records_lost == 0 and d.records_written == feeder.records
-        assert not list(d.config.storage.summaries_dir.glob("*.partial"))
-        # raw: every closed file valid; recording resumed after the disk was freed; every
-        # block produced is in a closed file (or in one the quota deleted to make room,
-        # counted), or counted as skipped while paused, or lost with a chunk given up
-        raw_dir = d.config.storage.raw_dir
-        on_disk = {p.name: _counters(p) for p in raw_dir.glob("*.mcap")}
-        assert set(on_disk) <= set(d.closed_raw)
-        deleted = set(d.closed_raw) - set(on_disk)
-        assert len(deleted) == d.quota.state.raw_deleted
-        firsts = [c for cs in d.closed_raw.values() for c in cs]
-        assert len(firsts) == len(set(firsts)), "a raw block was written twice"
-        assert max(c for cs in on_disk.values() for c in cs) >= blocks_resumed * BLOCK, "raw did not resume"
-        assert not list(raw_dir.glob("*.partial")), "a raw file given up was not salvaged"
-        # messages_lost also counts the records' raw copies: an upper bound on blocks lost
-        assert len(firsts) + d.raw_skipped_full <= feeder.blocks <= len(firsts) + d.raw_skipped_full + \
-            d.raw.messages_lost
+        assert_nothing_lost(d, feeder, blocks_resumed)
 
 
 def test_records_lost_counts_exactly_what_did_not_fit_in_memory(tmp_path):
