@@ -30,8 +30,8 @@ from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 
-from edge.core.bands import (EXTENSIONS, BandGrid, band_edges, exact_centres_cpm, iso3095_limit_db,
-                        level_db, nominal_wavelengths_m)
+from edge.core.bands import (EXTENSIONS, BandGrid, band_edges, band_weights, exact_centres_cpm,
+                        iso3095_limit_db, level_db, nominal_wavelengths_m)
 from edge.core.lazy import lazy_module
 
 from edge.core.quality import band_uncertainty_db, band_variance_factors, section_flags
@@ -41,12 +41,14 @@ from edge.core.receptance import transfer_magnitude_sq
 from edge.core.segmenter import DISCARD_REASONS, segment_kinematics
 from edge.core.spectra import SegmentSpectra, one_sided_density_scale
 from edge.core.utc import utc_iso
-from edge.core.wheel import decimation_response, harmonic_basis, harmonic_mean_squares, sync_harmonic_sums
+from edge.core.wheel import (CoherentSetup, decimation_response, harmonic_basis, harmonic_mean_squares,
+                             sync_harmonic_sums)
 
 sfft = lazy_module("scipy.fft")  # imported at first use: DerivationConfig alone stays cheap (docs/performance.md)
 
 SCHEMA_VERSION = 1
 CALIBRATION_SCHEMA_VERSION = 2  # records carrying the `calibration` payload (docs/calibration.md)
+COHERENT_SCHEMA_VERSION = 3     # ... whose wheel carries `coherent` (the complex harmonics and projections)
 MODES = ("paper", "inverse")
 _EPS_M = 1e-9          # positions within 1 nm of a segment boundary count as on it
 _CHUNK = 8192          # most input samples processed at a time (bounds the buffer)
@@ -390,8 +392,9 @@ class Section:
             rec["snr_db"] = _nan_to_none(self.snr_db)
         rec.update(meta)
         if self.vehicle_track is not None:
-            rec["schema_version"] = CALIBRATION_SCHEMA_VERSION
             rec["calibration"] = self.calibration_payload()
+            rec["schema_version"] = (COHERENT_SCHEMA_VERSION if "coherent" in (self.wheel or {})
+                                     else CALIBRATION_SCHEMA_VERSION)
         if self.include_psd:
             sel = np.isfinite(self.roughness_psd)
             rec["psd"] = {"kappa_cpm": [float(k) for k in self.kappa_cpm[sel]],
@@ -447,6 +450,8 @@ class _SectionAccumulator:
         self.sync_u1 = 0.0                         # sum of the taper weights
         self.sync_resp: np.ndarray | None = None  # sum over the segments of the cells' response per line
         self.sync_u2 = 0.0                         # sum of the squared taper weights
+        self.coh_sum: np.ndarray | None = None    # the coherent projections P (C, orders, bands), summed
+        self.seg_x: list[float] = []              # the kept segments' first-cell edges [m] (<= K)
         self.t0 = math.inf
         self.t1 = -math.inf
         self.u0 = math.inf
@@ -572,6 +577,12 @@ class SectionDeriver:
             k_top = min(self._n_lines, nc // 2 + 1)
             self._cell_scale = one_sided_density_scale(nc, 1.0 / self._dx, s2, self._n_lines)
             self._cell_lines = k_top
+            self._coh = None
+            if cfg.wheel_circumference_m is not None:
+                # the wheel's lines projected out of each segment's spectrum (edge.core.wheel)
+                self._coh = CoherentSetup(nc, self._dx, cfg.wheel_circumference_m, self.bands_m,
+                                          band_weights(self._n_lines, 1.0 / l, self._centres), self._cell_scale,
+                                          1.0 / l, window=self._cell_window)
             kap = np.arange(self._n_lines) / l
             self._kappa = kap
             self._sinc2_cell = np.sinc(kap * self._dx) ** 2
@@ -1074,6 +1085,9 @@ class SectionDeriver:
                     acc.sync_u1 += float(sync[1])
                     acc.sync_resp += resp_j
                     acc.sync_u2 += float(sync[2])
+                if len(sync) > 4:
+                    acc.coh_sum = sync[4].copy() if acc.coh_sum is None else acc.coh_sum + sync[4]
+                    acc.seg_x.append(float(sync[5]))
             acc.sum_p += p
             acc.valid &= valid
             acc.sum_ms += ms
@@ -1298,7 +1312,10 @@ class SectionDeriver:
             if sync is not None:
                 resp_full = np.ones((n_b, self._n_lines))
                 resp_full[:, ks] = resp
-                sync = [(a, u1, u2, resp_full[j]) for j, (a, u1, u2) in enumerate(sync)]
+                xs = [pending[j][0] * self._step for j in range(n_b)]
+                lc = self._coh.n_lines
+                proj = self._coh.projections(spec, 1.0 / resp_full[:, :lc], xs)
+                sync = [(a, u1, u2, resp_full[j], proj[j], xs[j]) for j, (a, u1, u2) in enumerate(sync)]
             rk = r[:, :, ks]
             np.divide(p[:, :, ks], resp[:, None, :], out=rk, where=ok[:, None, :])
             if noise is not None:
@@ -1401,6 +1418,26 @@ class SectionDeriver:
                       "effective_length_m": float(acc.sync_u1 ** 2 / max(acc.sync_u2, 1e-300) * self._dx * self._wheel_dec),
                       "harmonic_ms_m2": [float(f"{v:.4g}") for v in hm[ch, :n_h]],
                       "between_ms_m2": [float(f"{v:.4g}") for v in hm[ch, n_h:]]} for ch in range(c)]
+            if acc.coh_sum is not None:
+                coh = self._coh
+                n_c = coh.orders.size
+                # the harmonics' complex amplitudes in the cells' units (the four-cell average divided out)
+                amp = acc.sync_sum[:, :n_c] / acc.sync_u1 / np.sqrt(decimation_response(
+                    coh.orders / cfg.wheel_circumference_m, self._dx, self._wheel_dec))[None, :]
+                proj = acc.coh_sum / acc.used
+                rh = np.interp(coh.orders / cfg.wheel_circumference_m, np.arange(self._n_lines) / self._l, resp)
+                for ch in range(c):
+                    wheel[ch]["coherent"] = {
+                        "amplitude_re": [float(f"{v:.5g}") for v in amp[ch].real],
+                        "amplitude_im": [float(f"{v:.5g}") for v in amp[ch].imag],
+                        "harmonic_response": [float(f"{v:.5g}") for v in rh],
+                        "line_response": [float(f"{v:.5g}") for v in resp[:coh.n_lines]],
+                        "segment_x_m": [round(v, 4) for v in acc.seg_x],
+                        "cell_m": float(self._dx), "segment_cells": int(self._nc),
+                        "bands": [{"band_m": float(self.bands_m[bi]), "order0": int(coh.orders[i0]) if i1 > i0 else 1,
+                                   "re": [float(f"{v:.5g}") for v in proj[ch, i0:i1, k].real],
+                                   "im": [float(f"{v:.5g}") for v in proj[ch, i0:i1, k].imag]}
+                                  for k, (bi, (i0, i1)) in enumerate(zip(coh.band_index, coh.ranges))]}
         out = []
         for ch in range(c):
             out.append(Section(

@@ -90,3 +90,101 @@ def harmonic_mean_squares(sums: np.ndarray, sum_u: float) -> np.ndarray:
         return np.zeros(s.shape)
     c = s / sum_u
     return 2.0 * (c.real ** 2 + c.imag ** 2)
+
+
+# The coherent removal (docs/calibration.md, "The wheel removed coherently"): the wheel is
+# the same angle-referenced signal in every section of a pass, so the depot can estimate its
+# complex harmonics b_n and take b_n's lines out of each segment's spectrum, the cross term
+# with the rail with them. A segment's windowed spectrum is Y_l = R_l + sum_n b_n e^{2 pi i n
+# x_s / C} G_nl (x_s its first cell's left edge, G the kernel below), so for band b
+#
+#     sum_l w_bl s_l |Y_l - W_l|^2 / resp_l = ms_b - 2 Re sum_n conj(b_n) P_nb + sum_nm b_n conj(b_m) Gamma_nmb
+#
+# with P_nb = sum_l w_bl s_l Y_l conj(G_nl) e^{-2 pi i n x_s / C} / resp_l (the vehicle sums it,
+# it needs Y) and Gamma_nmb = sum_l w_bl s_l G_nl conj(G_ml) e^{2 pi i (n - m) x_s / C} / resp_l
+# (the depot computes it from the geometry: coherent_gram).
+
+def segment_line_kernel(n_cells: int, cell_m: float, circumference_m: float, orders, n_lines: int,
+                        window: np.ndarray | None = None) -> np.ndarray:
+    """G[n, l]: the rfft at line l of one segment's cells of the unit line e^{2 pi i n x / C}
+    (x = (i + 1/2) cell, i = 0 .. n_cells - 1), its mean taken off and Hann-windowed as the
+    derivation treats the cells (docs/derivation.md, inverse mode) [cell values x cells].
+
+    (orders, n_lines) complex; window: the derivation's (default scipy's periodic Hann).
+    """
+    from scipy import signal as _signal
+
+    n = np.atleast_1d(np.asarray(orders, dtype=float))
+    w = _signal.get_window("hann", n_cells) if window is None else np.asarray(window, dtype=float)
+    x = (np.arange(n_cells) + 0.5) * cell_m
+    e = np.exp(2j * np.pi * np.outer(n, x) / circumference_m)
+    e -= e.mean(axis=1, keepdims=True)
+    return np.fft.fft(e * w[None, :], axis=1)[:, :n_lines]
+
+
+def coherent_orders_per_band(kernel: np.ndarray, band_w: np.ndarray, rel: float = 1e-4) -> list[tuple[int, int]]:
+    """Per band (band_w (bands, lines), the EN 15610 weights), the range [i0, i1) of kernel rows
+    whose power inside the band, sum_l w_bl |G_il|^2, is at least rel of the largest: the
+    harmonics whose lines reach the band (the rest is below -40 dB of the nearest)."""
+    pw = np.abs(kernel) ** 2 @ band_w.T          # (orders, bands)
+    out = []
+    for b in range(band_w.shape[0]):
+        col = pw[:, b]
+        idx = np.flatnonzero(col >= rel * col.max()) if col.max() > 0 else np.zeros(0, int)
+        out.append((int(idx[0]), int(idx[-1]) + 1) if idx.size else (0, 0))
+    return out
+
+
+def coherent_gram(kernel: np.ndarray, scale: np.ndarray, band_w: np.ndarray, inv_resp: np.ndarray,
+                  orders, segment_x_m, circumference_m: float) -> np.ndarray:
+    """Gamma[b, n, m] = mean_s sum_l w_bl s_l G_nl conj(G_ml) e^{2 pi i (n - m) x_s / C} / resp_l
+    (module note): the band mean square a wheel of harmonics b_n adds to a section's PSD is
+    b^T Gamma_b conj(b)... written sum_nm b_n conj(b_m) Gamma_bnm [m^2 per unit^2].
+
+    kernel (N, L) (segment_line_kernel), scale (L,) the one-sided density factors, band_w
+    (B, L), inv_resp (L,) 1 / the cells' mean response per line (1 where unknown), orders (N,),
+    segment_x_m the section's segments' first-cell edges.
+    """
+    n = np.asarray(orders, dtype=float)
+    xs = np.asarray(segment_x_m, dtype=float)
+    q = np.exp(2j * np.pi * np.subtract.outer(n, n)[None, :, :] * xs[:, None, None] / circumference_m).mean(axis=0)
+    g = kernel * np.sqrt(scale * inv_resp)[None, :]
+    gg = np.einsum("nl,ml,bl->bnm", g, np.conj(g), band_w)
+    return gg * q[None, :, :]
+
+
+COHERENT_MIN_WAVELENGTH_M = 0.1   # the coherent removal's shortest band (docs/calibration.md)
+
+
+class CoherentSetup:
+    """What the derivation needs, once per configuration, to sum the projections P_nb (module
+    note) of each segment: the bands from the longest to COHERENT_MIN_WAVELENGTH_M, the lines
+    and orders that reach them, and A[l, n, b] = s_l conj(G_nl) w_bl."""
+
+    def __init__(self, n_cells: int, cell_m: float, circumference_m: float, bands_m, band_w: np.ndarray,
+                 scale: np.ndarray, line_spacing_cpm: float, window: np.ndarray | None = None):
+        bands = np.asarray(bands_m, dtype=float)
+        self.band_index = np.flatnonzero(bands >= COHERENT_MIN_WAVELENGTH_M * (1 - 1e-9))
+        bw = np.asarray(band_w, dtype=float)[self.band_index]
+        used = np.flatnonzero(bw.sum(axis=0) > 0)
+        k_top = (used[-1] + 0.5) * line_spacing_cpm if used.size else 0.0
+        # the Hann kernel's main lobe is +-2 lines; 6 lines beyond the bands reach -60 dB
+        self.n_lines = min(int(used[-1]) + 7 if used.size else 0, bw.shape[1], scale.size)
+        n_max = int(math.floor((k_top + 6 * line_spacing_cpm) * circumference_m))
+        self.orders = np.arange(1, n_max + 1)
+        self.circumference_m = float(circumference_m)
+        self.kernel = segment_line_kernel(n_cells, cell_m, circumference_m, self.orders, self.n_lines, window)
+        self.band_w = bw[:, :self.n_lines]
+        self.scale = np.asarray(scale, dtype=float)[:self.n_lines]
+        self.ranges = coherent_orders_per_band(self.kernel, self.band_w)
+        a = self.scale[:, None, None] * np.conj(self.kernel).T[:, :, None] * self.band_w.T[:, None, :]
+        self._a = np.ascontiguousarray(a.reshape(self.n_lines, -1))   # (L, N * B)
+
+    def projections(self, spec: np.ndarray, inv_resp: np.ndarray, segment_x_m) -> np.ndarray:
+        """P[s, c, n, b] of segments s (spec (S, C, >= L) their rfft, inv_resp (S, L) 1 / response
+        per line, segment_x_m (S,) their first cells' left edges) [unit^2]."""
+        s, c = spec.shape[:2]
+        y = spec[:, :, :self.n_lines] * inv_resp[:, None, :self.n_lines]
+        p = (y.reshape(s * c, self.n_lines) @ self._a).reshape(s, c, self.orders.size, -1)
+        ph = np.exp(-2j * np.pi * np.outer(np.asarray(segment_x_m, float), self.orders) / self.circumference_m)
+        return p * ph[:, None, :, None]

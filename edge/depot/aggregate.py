@@ -138,7 +138,7 @@ USABLE_SQL = """
 SELECT *,
        CAST(time_start_utc AS TIMESTAMPTZ) AT TIME ZONE 'UTC' AS t_utc
 FROM summaries
-WHERE schema_version IN (1, 2)
+WHERE schema_version IN (1, 2, 3)
   AND time_start_utc IS NOT NULL
   AND section IS NOT NULL
   AND len(bands_m) = len(levels_db)
@@ -374,13 +374,13 @@ def aggregate_files(paths: Iterable[str | Path], config: AggregateConfig = Aggre
         used = con.execute(f"SELECT count(*) FROM ({USABLE_SQL})").fetchone()[0]
         if used < total:
             reasons = con.execute("""
-                SELECT count(*) FILTER (WHERE schema_version IS NULL OR schema_version NOT IN (1, 2)),
-                       count(*) FILTER (WHERE schema_version IN (1, 2) AND chainage_ref IS DISTINCT FROM 'route'),
-                       count(*) FILTER (WHERE schema_version IN (1, 2) AND (time_start_utc IS NULL OR section IS NULL)),
-                       count(*) FILTER (WHERE schema_version IN (1, 2) AND len(bands_m) IS DISTINCT FROM len(levels_db))
+                SELECT count(*) FILTER (WHERE schema_version IS NULL OR schema_version NOT IN (1, 2, 3)),
+                       count(*) FILTER (WHERE schema_version IN (1, 2, 3) AND chainage_ref IS DISTINCT FROM 'route'),
+                       count(*) FILTER (WHERE schema_version IN (1, 2, 3) AND (time_start_utc IS NULL OR section IS NULL)),
+                       count(*) FILTER (WHERE schema_version IN (1, 2, 3) AND len(bands_m) IS DISTINCT FROM len(levels_db))
                 FROM summaries""").fetchone()
             parts = [f"{n} {what}" for n, what in zip(reasons, (
-                "not schema_version 1 or 2", "not on route chainage (use --include-run-chainage)",
+                "not schema_version 1, 2 or 3", "not on route chainage (use --include-run-chainage)",
                 "without time_start_utc or section", "with bands_m and levels_db of different lengths"))
                 if n and not (what.startswith("not on route") and not config.route_only)]
             warn.write(f"roughlog aggregate: left out {total - used} of {total} records "

@@ -885,10 +885,27 @@ def calibrate_records(records: Iterable[dict], stretches: Sequence[dict], max_si
     A record outside every stretch, or without payload, keeps its levels with
     `track_calibrated` null and quality flag "uncalibrated": nothing is dropped.
     """
+    from edge.depot.coherent import apply_coherent, coherent_rail
+
+    records = list(records)
     wheels = {(w.get("vehicle_id"), w.get("sensor_id"), w.get("channel")): w
               for w in stretches if w.get("kind") == "wheel"}
-    return [remove_wheel(r, wheels[_wheel_key(r)]) if _wheel_key(r) in wheels else r
-            for r in _calibrate_each(records, stretches, max_sigma_db)]
+    cal = _calibrate_each(records, stretches, max_sigma_db)
+    # where the records carry the wheel's complex harmonics (schema_version 3), the bands
+    # down to 0.1 m lose the wheel coherently, its cross term with the rail with it
+    coh = coherent_rail(records, cal, stretches)
+    out = []
+    for r, c in zip(cal, coh):
+        if _wheel_key(r) not in wheels:
+            out.append(r)
+            continue
+        w = wheels[_wheel_key(r)]
+        r = remove_wheel(r, w)
+        if c is not None:
+            r = apply_coherent(r, c, int(r.get("segments_used") or 1),
+                               wheel_harmonics_per_band(float(w["circumference_m"]), r["bands_m"]))
+        out.append(r)
+    return out
 
 
 def _calibrate_each(records: Iterable[dict], stretches: Sequence[dict], max_sigma_db: float) -> list[dict]:

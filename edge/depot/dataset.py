@@ -19,7 +19,7 @@ the manifest line follows. So:
   the file whose manifest line is missing, writing the same part names again;
 - a file whose bytes changed under the same name replaces its old parts.
 
-Records (docs/summary.schema.json, schema_version 1 and 2) are checked line by line
+Records (docs/summary.schema.json, schema_version 1, 2 and 3) are checked line by line
 (`check_record`); a line that is not a usable record is left out with its reason, a
 file with such lines is ingested for the rest and also copied to the quarantine
 ("partial"); a file with none usable, or that cannot be read (a torn compressed
@@ -199,7 +199,7 @@ def check_record(rec: Any) -> dict:
     """A summary record as a row of a part (RECORD_COLUMNS without the source columns).
 
     Raises ValueError naming the first key that makes the record unusable: not an
-    object, schema_version not 1 or 2, no `time_start_utc` (ISO 8601 UTC with Z), no
+    object, schema_version not 1, 2 or 3, no `time_start_utc` (ISO 8601 UTC with Z), no
     integer `section`, chainages not numbers, `bands_m` and `levels_db` not arrays of
     the same length, or a value of the wrong type. These are the records the
     aggregations can use (docs/aggregate.md, What is averaged); nothing else is
@@ -207,8 +207,8 @@ def check_record(rec: Any) -> dict:
     """
     if not isinstance(rec, dict):
         raise ValueError("not a JSON object")
-    if rec.get("schema_version") not in (1, 2) or isinstance(rec.get("schema_version"), bool):
-        raise ValueError(f"schema_version {rec.get('schema_version')!r} is not 1 or 2")
+    if rec.get("schema_version") not in (1, 2, 3) or isinstance(rec.get("schema_version"), bool):
+        raise ValueError(f"schema_version {rec.get('schema_version')!r} is not 1, 2 or 3")
     t = rec.get("time_start_utc")
     if not isinstance(t, str) or not _UTC_RE.match(t):
         raise ValueError(f"time_start_utc {t!r} is not an ISO 8601 UTC time ending in Z")

@@ -258,7 +258,7 @@ def _plain(s: str) -> str:
 SPARK_USABLE_SQL = """
 SELECT *, to_timestamp(time_start_utc) AS t_utc
 FROM summaries
-WHERE schema_version IN (1, 2)
+WHERE schema_version IN (1, 2, 3)
   AND time_start_utc IS NOT NULL
   AND section IS NOT NULL
   AND size(bands_m) = size(levels_db)
