@@ -102,3 +102,24 @@ def test_derived_rail_without_the_wheel_and_its_cross_term():
     assert np.all(np.isfinite(coh))
     assert np.max(np.abs(coh)) < 0.6, np.max(np.abs(coh), axis=0)
     assert np.nanmax(np.abs(inc)) > 1.5
+
+
+def test_a_harmonic_no_section_saw_leaves_the_bands_it_reaches_unsure():
+    """The wheel's harmonics 1-2 (0.35, 0.69 cycle/m) below every PSD's valid lines: their
+    Hann lines reach the 1 m band (0.89-1.12 cycle/m), so its wheel is not known there and the
+    rail is not published; the 0.5 m band, far from them, is. Given the two harmonics, the
+    1 m band is published too."""
+    from edge.depot.calibration import remove_wheel
+
+    bands = [float(b) for b in nominal_wavelengths_m(0.02, 1.0)]
+    nb = len(bands)
+    rec = {"bands_m": bands, "levels_db": [20.0] * nb, "limit_db": [0.0] * nb, "segments_used": 10,
+           "calibration": {"dkappa_cpm": 0.25}}
+    n_h = int(56.2 * CIRC_M)
+    wheel = {"circumference_m": CIRC_M, "levels_db": [0.0] * nb, "sigma_db": [0.05] * nb,
+             "systematic_db": [0.1] * nb, "harmonic_ms_m2": [None, None] + [1e-15] * (n_h - 2)}
+    out = remove_wheel(rec, wheel)
+    assert out["levels_db"][bands.index(1.0)] is None and 1.0 in out["wheel_unsure_bands_m"]
+    assert out["levels_db"][bands.index(0.5)] is not None
+    wheel["harmonic_ms_m2"] = [1e-15] * n_h
+    assert remove_wheel(rec, wheel)["levels_db"][bands.index(1.0)] is not None

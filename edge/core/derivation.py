@@ -112,7 +112,9 @@ class DerivationConfig:
         wheel_circumference_m: inverse mode with calibration_data: the wheel-synchronous
             average of the compensated roughness over each section, modulo this
             circumference, its harmonics' mean squares in the payload (`wheel`;
-            edge.core.wheel, docs/calibration.md). None: not computed.
+            edge.core.wheel, docs/calibration.md), and their complex amplitudes with the
+            segment spectra's projections on the wheel's lines (`wheel.coherent`,
+            schema_version 3: the depot removes the wheel coherently). None: not computed.
         axle_spacing_m: the bogie's other axle this far from the measured one on the same
             rail: the rail is compensated with the coupled |H_c|^2 = |T00|^2 + |T01|^2
             (edge.core.receptance.transfer_magnitude_sq, docs/calibration.md "Wheel-to-wheel

@@ -979,11 +979,14 @@ def wheel_spectra(records: Sequence[dict], stretches: Sequence[dict] = (), min_s
     within about 8 dB of the rail: below, the leak model's error decides); else null: the wheel cannot be told from the rail there.
     Returns one "wheel" record per (vehicle_id, sensor_id, channel).
     """
+    from edge.depot.coherent import coherent_wheel
+
     groups: dict[tuple, list[dict]] = {}
     for rec in records:
         cal = rec.get("calibration")
         if isinstance(cal, dict) and isinstance(cal.get("wheel"), dict):
             groups.setdefault(_wheel_key(rec), []).append(rec)
+    coh_wheel = coherent_wheel(records, stretches)
     out = []
     for key, recs in sorted(groups.items(), key=lambda kv: tuple(str(k) for k in kv[0])):
         circ = float(recs[0]["calibration"]["wheel"]["circumference_m"])
@@ -1111,6 +1114,31 @@ def wheel_spectra(records: Sequence[dict], stretches: Sequence[dict] = (), min_s
         ok_b = has & (mean > min_snr * sem) & (mean > 0)
         if modelled:
             ok_b &= mean >= max_leak * leak_ms
+        c_w = coh_wheel.get(key)
+        coherent_b = np.zeros(lo.size, dtype=bool)
+        if c_w is not None:
+            # the coherent averages (edge.depot.coherent): per pass and stretch the rail
+            # averages away over the sections in amplitude, no leak to take off; they replace
+            # the incoherent estimate in every band whose harmonics they all hold
+            pg = c_w["per_group"]
+            n_c = pg.shape[1]
+            kc = np.arange(1, n_c + 1) / circ
+            for b_i, (a, b) in enumerate(zip(lo, hi)):
+                inb = (kc >= a) & (kc < b)
+                if not inb.any() or b > (n_c + 0.5) / circ:
+                    continue
+                rows = np.all(np.isfinite(pg[:, inb]), axis=1)
+                if rows.sum() < min_sections:
+                    continue
+                bm = pg[rows][:, inb].sum(axis=1)
+                mean[b_i] = bm.mean()
+                sem[b_i] = bm.std(ddof=1) / math.sqrt(rows.sum())
+                n_b[b_i] = int(rows.sum())
+                has[b_i] = True
+                sys_db[b_i] = 1.0
+                coherent_b[b_i] = True
+                ok_b[b_i] = bool(mean[b_i] > min_snr * sem[b_i] and mean[b_i] > 0)
+            h_mean[:n_c] = np.where(np.isfinite(c_w["harmonic_ms_m2"]), c_w["harmonic_ms_m2"], h_mean[:n_c])
         with np.errstate(divide="ignore", invalid="ignore"):
             levels = np.where(ok_b, 10 * np.log10(mean / 1e-12), np.nan)
             sig_db = np.where(ok_b, 10 / math.log(10) * sem / mean, np.nan)
@@ -1129,6 +1157,7 @@ def wheel_spectra(records: Sequence[dict], stretches: Sequence[dict] = (), min_s
             "n_sections_per_band": [int(v) for v in n_b],
             "systematic_db": [float(v) for v in sys_db],
             "harmonic_ms_m2": [float(v) if math.isfinite(v) else None for v in h_mean],
+            "coherent_bands_m": [float(b) for b in bands[coherent_b]],
         })
     return out
 
@@ -1203,6 +1232,12 @@ def remove_wheel(rec: dict, wheel: dict, max_sigma_db: float = 0.75, cross_facto
     # least 0): where the wheel record reports the band, and where it does not (not told
     # from the rail: the mean is not 2 standard errors above 0) with that uncertainty
     msw = wheel_band_ms_in_psd(wheel["harmonic_ms_m2"], wheel["circumference_m"], rec["bands_m"], dk) / 1e-12
+    # a harmonic no section could estimate (below every PSD's valid lines) still spreads its
+    # lines into the bands near it: where it would put 1 % of its power, the band's wheel is
+    # not known (it was taken as 0: the 1 m band came out up to 2.8 dB high on the service day)
+    h_raw = np.array([np.nan if v is None else v for v in wheel["harmonic_ms_m2"]], dtype=float)
+    blind = wheel_band_ms_in_psd(np.where(np.isfinite(h_raw), 0.0, 1.0), wheel["circumference_m"],
+                                 rec["bands_m"], dk) >= 0.01
     known = np.isfinite(wl)
     tol = 10 ** (max_sigma_db / 10) - 1
     sig_w = np.array([np.inf if v is None else v for v in (wheel.get("sigma_db") or [None] * len(levels))],
@@ -1228,7 +1263,7 @@ def remove_wheel(rec: dict, wheel: dict, max_sigma_db: float = 0.75, cross_facto
         x = np.where(seen, msw / rail, 0.0)
         s_sys = sig_abs / rail
         s_rand = np.sqrt(cross_factor * np.maximum(x, 0.0) / (k_seg * n_h))
-        good = np.isfinite(levels) & (rail > 0) & seen & np.isfinite(s_sys)
+        good = np.isfinite(levels) & (rail > 0) & seen & np.isfinite(s_sys) & ~blind
         est = np.where(good, 10 * np.log10(np.maximum(rail, 1e-300)), np.nan)
     sig = np.hypot(s_sys, s_rand)
     own = good & (sig <= tol)

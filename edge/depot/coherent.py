@@ -24,6 +24,7 @@ Pure functions over summary records.
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Sequence
 from functools import lru_cache
 from typing import Any
@@ -36,9 +37,11 @@ from edge.core.receptance import coupled_transfer, transfer, transfer_magnitude_
 from edge.core.spectra import one_sided_density_scale
 from edge.core.wheel import coherent_gram, segment_line_kernel
 
-__all__ = ["MIN_SECTIONS", "coherent_rail", "section_transfer_ratio"]
+__all__ = ["MIN_SECTIONS", "SPEED_RATIO_MAX", "SPREAD_MAX", "apply_coherent", "coherent_rail", "coherent_wheel", "section_transfer_ratio"]
 
 MIN_SECTIONS = 5   # sections of one pass on one track needed to estimate the wheel (z_n)
+SPREAD_MAX = 0.1   # largest RMS relative change of eq. C1's ratio among a section's segments
+SPEED_RATIO_MAX = 1.2   # largest ratio of a section's segment speeds (a stop inside it: not coherent)
 
 
 @lru_cache(maxsize=16)
@@ -95,6 +98,95 @@ def _valid_orders(rec: dict, n_orders: int, circumference_m: float) -> np.ndarra
     return (k >= lo) & (k <= hi)
 
 
+def _pass_groups(originals: Sequence[dict], stretch_ids: Sequence[Any], stretches: Sequence[dict]) -> list[dict]:
+    """The records of one pass, sensor and channel on one fitted stretch, with each section's
+    z_in = a_in / g_in (eq. C1), g_in and where z_in is usable (the harmonic inside the PSD's
+    valid lines, g known and steady over the section's segments)."""
+    by_id = {s.get("stretch_id"): s for s in stretches if s.get("kind") == "stretch"}
+    groups: dict[tuple, list[int]] = {}
+    for i, (o, sid) in enumerate(zip(originals, stretch_ids)):
+        coh = ((o.get("calibration") or {}).get("wheel") or {}).get("coherent")
+        st = by_id.get(sid)
+        if coh is None or st is None or st.get("method") == "transition":
+            continue
+        key = (o.get("run_id"), o.get("vehicle_id"), o.get("sensor_id"), o.get("channel"), sid)
+        groups.setdefault(key, []).append(i)
+    out = []
+    for key, idx in groups.items():
+        if len(idx) < MIN_SECTIONS:
+            continue
+        st = by_id[key[-1]]
+        new = _track_of(st["track"])
+        new_spacing = float(st.get("axle_spacing_m") or 0.0)
+        z, g, valid = [], [], []
+        n_c = min(len(originals[i]["calibration"]["wheel"]["coherent"]["amplitude_re"]) for i in idx)
+        for i in idx:
+            o = originals[i]
+            w = o["calibration"]["wheel"]
+            coh = w["coherent"]
+            circ = float(w["circumference_m"])
+            a = (np.array(coh["amplitude_re"], float) + 1j * np.array(coh["amplitude_im"], float))[:n_c]
+            n = np.arange(1, n_c + 1)
+            sp = [float(v) for v in o["calibration"].get("segment_speeds_mps") or [] if v]
+            if not sp:
+                sp = [float(o.get("speed_mean_mps") or 0.0)]
+            # the ratio at each kept segment's speed: the sum averages the wheel's amplitude
+            # over the segments; where it changes by more than SPREAD_MAX among them (a stop
+            # inside the section), one amplitude does not describe the section (eq. C1)
+            ratios = section_transfer_ratio(np.outer(sp, n) / circ, _track_of(o["calibration"]["track"]), new,
+                                            float(o["calibration"].get("axle_spacing_m") or 0.0), new_spacing)
+            ratios = ratios.reshape(len(sp), n.size)
+            ratio = ratios.mean(axis=0)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                spread = np.sqrt(np.mean(np.abs(ratios - ratio[None, :]) ** 2, axis=0)) / np.abs(ratio)
+            gi = np.sqrt(np.maximum(np.array(coh["harmonic_response"], float)[:n_c], 0.0)) * ratio
+            ok = _valid_orders(o, n_c, circ) & (np.abs(gi) > 0) & (spread <= SPREAD_MAX)
+            # the cells' response |G H| and its phase change with f = n v / C too, and the
+            # payload keeps only their mean over the section: its segments' speeds must agree
+            if max(sp) > SPEED_RATIO_MAX * min(sp):
+                ok[:] = False
+            z.append(np.where(ok, a / np.where(ok, gi, 1.0), 0.0))
+            g.append(gi)
+            valid.append(ok)
+        out.append({"key": key, "idx": idx, "z": np.array(z), "g": np.array(g), "valid": np.array(valid),
+                    "circumference_m": float(originals[idx[0]]["calibration"]["wheel"]["circumference_m"])})
+    return out
+
+
+def coherent_wheel(originals: Sequence[dict], stretches: Sequence[dict]) -> dict[tuple, dict]:
+    """The wheel's harmonics' mean squares from the coherent averages, per (vehicle, sensor,
+    channel): per pass and stretch W_n = 2 (|mean_i z_in|^2 - var_n) (the rail's part of the
+    mean, its scatter over the sections over their number, taken off), then the mean over
+    those groups and its standard error over them. {key: {"harmonic_ms_m2" (N,), "sem_m2" (N,),
+    "groups" (N,) int, "per_group" (G, N) NaN where not seen}}."""
+    from edge.depot.calibration import stretch_for
+
+    sids = []
+    for o in originals:
+        st = stretch_for(o, stretches) if isinstance(o.get("calibration"), dict) else None
+        sids.append(None if st is None else st.get("stretch_id"))
+    per: dict[tuple, list[np.ndarray]] = {}
+    for grp in _pass_groups(originals, sids, stretches):
+        zz, vv = grp["z"], grp["valid"]
+        cnt = vv.sum(axis=0)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            zbar = zz.sum(axis=0) / cnt
+            var = np.where(vv, np.abs(zz - zbar[None, :]) ** 2, 0.0).sum(axis=0) / (cnt - 1) / cnt
+            wn = np.where(cnt >= MIN_SECTIONS, 2.0 * (np.abs(zbar) ** 2 - var), np.nan)
+        per.setdefault(grp["key"][1:4], []).append(wn)
+    out = {}
+    for key, rows in per.items():
+        n_c = min(r.size for r in rows)
+        m = np.array([r[:n_c] for r in rows])
+        seen = np.isfinite(m).sum(axis=0)
+        with np.errstate(invalid="ignore", divide="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            mean = np.nanmean(m, axis=0)
+            sem = np.nanstd(m, axis=0, ddof=1) / np.sqrt(seen)
+        out[key] = {"harmonic_ms_m2": mean, "sem_m2": sem, "groups": seen, "per_group": m}
+    return out
+
+
 def coherent_rail(originals: Sequence[dict], calibrated: Sequence[dict], stretches: Sequence[dict]) -> list[dict | None]:
     """Per record, the rail's band mean squares without the wheel by eq. (C2), in the units of
     the calibrated record, or None where the record has no coherent payload or its pass has
@@ -106,52 +198,21 @@ def coherent_rail(originals: Sequence[dict], calibrated: Sequence[dict], stretch
     Each result: {"bands_m", "rail_ms_m2" (per coherent band, NaN where not valid),
     "error_ms_m2" (E_b, the estimate's own error power), "wheel_ms_m2" (b^H Gamma b)}.
     """
-    by_id = {s.get("stretch_id"): s for s in stretches if s.get("kind") == "stretch"}
-    groups: dict[tuple, list[int]] = {}
-    for i, (o, c) in enumerate(zip(originals, calibrated)):
-        coh = ((o.get("calibration") or {}).get("wheel") or {}).get("coherent")
-        tc = c.get("track_calibrated") or {}
-        st = by_id.get(tc.get("stretch_id"))
-        if coh is None or st is None or st.get("method") == "transition":
-            continue
-        key = (o.get("run_id"), o.get("vehicle_id"), o.get("sensor_id"), o.get("channel"), tc.get("stretch_id"))
-        groups.setdefault(key, []).append(i)
+    sids = [(c.get("track_calibrated") or {}).get("stretch_id") for c in calibrated]
     out: list[dict | None] = [None] * len(originals)
-    for key, idx in groups.items():
-        if len(idx) < MIN_SECTIONS:
-            continue
-        st = by_id[key[-1]]
-        new = _track_of(st["track"])
-        new_spacing = float(st.get("axle_spacing_m") or 0.0)
-        z, g, valid = [], [], []
-        for i in idx:
-            o = originals[i]
-            w = o["calibration"]["wheel"]
-            coh = w["coherent"]
-            circ = float(w["circumference_m"])
-            a = np.array(coh["amplitude_re"], float) + 1j * np.array(coh["amplitude_im"], float)
-            n = np.arange(1, a.size + 1)
-            sp = [float(v) for v in o["calibration"].get("segment_speeds_mps") or [] if v]
-            v = float(np.mean(sp)) if sp else float(o.get("speed_mean_mps") or 0.0)
-            ratio = section_transfer_ratio(n * v / circ, _track_of(o["calibration"]["track"]), new,
-                                           float(o["calibration"].get("axle_spacing_m") or 0.0), new_spacing)
-            gi = np.sqrt(np.maximum(np.array(coh["harmonic_response"], float), 0.0)) * ratio
-            ok = _valid_orders(o, a.size, circ) & (np.abs(gi) > 0)
-            z.append(np.where(ok, a / np.where(ok, gi, 1.0), 0.0))
-            g.append(gi)
-            valid.append(ok)
-        zz, vv = np.array(z), np.array(valid)
+    for grp in _pass_groups(originals, sids, stretches):
+        idx, zz, vv, g = grp["idx"], grp["z"], grp["valid"], grp["g"]
         cnt = vv.sum(axis=0)
         tot = zz.sum(axis=0)
         for r, i in enumerate(idx):
             m = cnt - vv[r]
-            if not np.any(m >= MIN_SECTIONS - 1):
+            if not np.any((m >= MIN_SECTIONS - 1) & vv[r]):
                 continue
             with np.errstate(invalid="ignore", divide="ignore"):
                 zhat = np.where(m > 0, (tot - zz[r]) / np.maximum(m, 1), 0.0)
                 dev = np.where(vv, np.abs(zz - zhat[None, :]) ** 2, 0.0)
                 var_z = np.where(m > 1, dev.sum(axis=0) / np.maximum(m - 1, 1), np.inf) / np.maximum(m, 1)
-            usable = m >= MIN_SECTIONS - 1
+            usable = (m >= MIN_SECTIONS - 1) & vv[r]   # the section's own harmonic too (steady, valid)
             out[i] = _section_removal(originals[i], calibrated[i], np.where(usable, zhat * g[r], 0.0),
                                       np.where(usable, var_z * np.abs(g[r]) ** 2, 0.0), usable)
     return out
