@@ -7,9 +7,11 @@ is skipped saying what is missing.
 
 from __future__ import annotations
 
+import concurrent.futures
 import importlib.util
 import os
 import shutil
+import threading
 
 import pytest
 
@@ -41,17 +43,53 @@ def require_root() -> None:
         missing("this test needs root (network namespaces / iptables)")
 
 
+def _needs_guest(item: pytest.Item) -> bool:
+    return item.get_closest_marker("guest") is not None or "guest_image" in getattr(item, "fixturenames", ())
+
+
+#: The guest image's build, started in the background at collection time (below).
+_guest_build: concurrent.futures.Future | None = None
+
+
+def pytest_collection_modifyitems(session: pytest.Session, config: pytest.Config, items: list[pytest.Item]) -> None:
+    """The tests that boot the qemu guest run last, and a clean checkout (as in CI)
+    starts building the guest image in a background thread as soon as the tests are
+    collected: the build (3-6 minutes, most of it debootstrap and pip waiting on the
+    package mirror) overlaps the rest of the suite instead of adding to it."""
+    global _guest_build
+    guest = [it for it in items if _needs_guest(it)]
+    if not guest:
+        return
+    items[:] = [it for it in items if not _needs_guest(it)] + guest
+    from hil.guest import build_image, cached_image, guest_status
+
+    if guest_status()[0] and cached_image() is None:
+        _guest_build = concurrent.futures.Future()
+        fut = _guest_build
+
+        def build() -> None:
+            try:
+                fut.set_result(build_image())
+            except BaseException as exc:  # noqa: BLE001 - handed to the fixture that waits for it
+                fut.set_exception(exc)
+
+        # a daemon thread: a session that ends early (-x) does not wait for the build
+        threading.Thread(target=build, name="guest-build", daemon=True).start()
+
+
 @pytest.fixture(scope="session")
 def guest_image():
-    """The qemu guest with real SocketCAN (hil/guest.py), built once per session (the
-    first build of a clean checkout, as in CI, takes about a minute); missing tools
-    skip, or fail under CI=true."""
+    """The qemu guest with real SocketCAN (hil/guest.py), built once per session (from
+    a clean checkout, as in CI, in the background while the other tests run); missing
+    tools skip, or fail under CI=true."""
     from hil.guest import GuestError, build_image, guest_status
 
     ok, why = guest_status()
     if not ok:
         missing(f"the vcan guest cannot be built here: {why}")
     try:
+        if _guest_build is not None:
+            return _guest_build.result()
         return build_image()
     except GuestError as exc:
         missing(f"the vcan guest could not be built: {exc}")

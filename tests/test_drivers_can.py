@@ -397,6 +397,7 @@ def _passed_in_guest(request, name: str) -> None:
                                             + res.stdout[-3000:] + res.stderr[-1000:])
 
 
+@pytest.mark.guest
 @pytest.mark.timeout(1500)  # in the guest: software emulation on a loaded host
 def test_vcan0_socketcan_round_trip(request):
     """python-can's socketcan interface, CAN FD on a raw socket, through the drivers.
@@ -602,6 +603,7 @@ def test_link_up_reads_the_interface_flags_in_a_namespace_of_our_own():
     assert p.stdout.split() == ["False", "True", "False", "None"], p.stdout
 
 
+@pytest.mark.guest
 @pytest.mark.timeout(1500)  # in the guest: software emulation on a loaded host
 def test_vcan0_set_down_and_up_the_source_says_so_and_resumes(request):
     """Real SocketCAN (vcan0; in the qemu guest where this kernel has none).

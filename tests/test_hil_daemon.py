@@ -88,6 +88,7 @@ def _vcan_run(request, faults: str | None):
     return run_hil_in_guest(opts, faults_spec=faults, run=run, timeout_s=1200)
 
 
+@pytest.mark.guest
 @pytest.mark.timeout(1500)  # in the guest: software emulation on a loaded host
 def test_hil_paper_2k_over_vcan0(request):
     """The paper's scenario (2 kHz ADC) end to end over real SocketCAN vcan0 (in the
@@ -97,6 +98,7 @@ def test_hil_paper_2k_over_vcan0(request):
     _assert_end_to_end(rep)
 
 
+@pytest.mark.guest
 @pytest.mark.timeout(1500)
 def test_hil_vcan0_set_down_and_up_while_the_daemon_runs(request):
     """A fault only a SocketCAN interface shows: ``ip link set vcan0 down`` for 1 s of the
