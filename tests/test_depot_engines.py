@@ -179,36 +179,45 @@ def test_docs_analyst_queries_run_without_project_code(fleet, spark):
 
 @pytest.fixture(scope="module")
 def calibrated_fleet(tmp_path_factory):
-    """Schema-2 records (the calibration payload) of passes at four speeds over slab track
-    (sim.freqdomain through the true track's H, the real derivation), uploaded by two
-    trams on two days, ingested; and the calibration `roughlog calibrate` fits to them."""
+    """Schema-2 records (the calibration payload, with the wheel's synchronous average) of
+    passes at four speeds over slab track with a wheel 2.136 m round on it (sim.freqdomain
+    through the true track's H, the real derivation), uploaded by two trams on two days,
+    ingested; and the calibration `roughlog calibrate` fits to them (stretch and wheel)."""
     from edge.core.derivation import DerivationConfig, derive_sections
     from edge.core.params import VehicleTrack
     from edge.depot.calibration import calibrate
     from sim.freqdomain import constant_speed_record, random_profile
+    from tests.test_calibration import WHEEL_C_M, _wheel_profile
 
     require_module("pyarrow")
     tmp = tmp_path_factory.mktemp("calibrated")
     base = VehicleTrack()
     truth = VehicleTrack(**{**base.__dict__, "foundation_stiffness_n_per_m2": 300e6})
-    x, r = random_profile(length_m=120.0, dx_m=0.001, seed=3)
+    x, r = random_profile(length_m=200.0, dx_m=0.001, seed=3)
+    cfg = DerivationConfig(calibration_data=True, wheel_circumference_m=WHEEL_C_M)
     recs = []
     for run, v in enumerate((6.0, 9.0, 12.0, 16.0)):
-        rec = constant_speed_record(x, r, v, 4000.0, params=truth, pad_m=5.0)
-        for s in derive_sections(rec.accel_mps2, 4000.0, rec.position_m, DerivationConfig(calibration_data=True)):
-            if s.segments_used == 10 and s.chainage_start_m >= 60.0 and s.chainage_end_m <= 115.0:
-                recs.append(json.loads(json.dumps(s.record(run_id=f"run{run}-{v}"))))
-    assert recs and all(r["schema_version"] == 2 for r in recs)
+        w, _, _ = _wheel_profile(x, phase_m=0.37 * run, level=0.5e-6)
+        rec = constant_speed_record(x, r + w, v, 4000.0, params=truth, pad_m=5.0, drop_above_nyquist=True)
+        for s in derive_sections(rec.accel_mps2, 4000.0, rec.position_m, cfg):
+            if s.segments_used == 10 and s.chainage_start_m >= 60.0 and s.chainage_end_m <= 195.0:
+                recs.append(json.loads(json.dumps(s.record(run_id=f"run{run}-{v}", sensor_id="A1"))))
+    assert recs and all(r["schema_version"] == 2 and r["calibration"].get("wheel") for r in recs)
     files = []
     for vehicle, day in (("T000", "2026-12-07"), ("T001", "2026-12-08")):
         path = tmp / "up" / vehicle / day / "summaries.jsonl"
         path.parent.mkdir(parents=True)
+        # the two trams run the line in opposite directions: their wheels meet the rail
+        # at other angles (combine_passes: the cross terms of the two are independent)
         path.write_text("".join(json.dumps(dict(r, chainage_ref="route", vehicle_id=vehicle,
+                                                direction="up" if vehicle == "T000" else "down",
                                                 time_start_utc=f"{day}T08:{n:02d}:00.000Z")) + "\n"
                                 for n, r in enumerate(recs)))
         files.append(path)
     ingest(tmp / "up", tmp / "ds")
-    stretches, _ = calibrate([dict(r, chainage_ref="route") for r in recs])
+    stretches, _ = calibrate([dict(r, chainage_ref="route", vehicle_id=vehicle)
+                              for vehicle in ("T000", "T001") for r in recs])
+    assert {s["kind"] for s in stretches} == {"stretch", "wheel"}
     cal = tmp / "calibration.jsonl"
     cal.write_text("".join(json.dumps(s) + "\n" for s in stretches))
     return tmp / "ds", files, cal
@@ -216,10 +225,11 @@ def calibrated_fleet(tmp_path_factory):
 
 def test_calibration_over_the_dataset_both_engines(calibrated_fleet, spark):
     """--calibration over the dataset: DuckDB equals `roughlog aggregate --calibration` over
-    the uploaded files, Spark equals DuckDB to 1e-9 dB (by ISO week, the directions apart,
-    30 m RMS sections), and the levels did change."""
+    the uploaded files, Spark equals DuckDB to 1e-9 dB (by ISO week, both directions
+    together, 30 m RMS sections), the levels did change, and they include the rail
+    published only from the combination of a group's passes (combine_passes)."""
     ds, files, cal = calibrated_fleet
-    config = AggregateConfig(by="week", split_direction=True, rms_section_m=30.0)
+    config = AggregateConfig(by="week", split_direction=False, rms_section_m=30.0)
     with open_engine("duckdb") as duck:
         plain = duck.aggregate(ds, config)
         got = duck.aggregate(ds, config, calibration=cal)
@@ -232,3 +242,14 @@ def test_calibration_over_the_dataset_both_engines(calibrated_fleet, spark):
     moved = [abs(a - b) for r in secs for a, b in zip(r["levels_db"], before[(r["direction"], r["section"])])
              if a is not None and b is not None]
     assert max(moved) > 3.0  # the default track's levels were off by several dB on slab track
+    # the equalities above include combine_passes (the rail without the wheel published
+    # where a group's passes make it sure enough): here it publishes bands that no single
+    # pass could, so an engine that skipped it would differ
+    from edge.depot.aggregate import pass_group_key, read_summaries
+    from edge.depot.calibration import calibrate_records, combine_passes, read_calibration
+
+    each = calibrate_records(read_summaries(files), read_calibration(cal))
+    combined = combine_passes(each, key=pass_group_key(config))
+    rescued = sum(a is None and b is not None for r, c in zip(each, combined)
+                  for a, b in zip(r["levels_db"], c["levels_db"]))
+    assert rescued > 0

@@ -395,15 +395,11 @@ def aggregate_files(paths: Iterable[str | Path], config: AggregateConfig = Aggre
     return sections + rms
 
 
-def _aggregate_calibrated(paths: list[Path], config: AggregateConfig, warn: IO[str], progress: bool | None,
-                          calibration: Path) -> list[dict]:
-    """aggregate_files over the records re-compensated with a calibration file."""
-    import tempfile
-
-    from edge.depot.calibration import CalibrationError, calibrate_records, combine_passes, read_calibration
-
+def pass_group_key(config: AggregateConfig):
+    """The key of the passes that the section query (SECTION_SQL) averages into one level:
+    (period, mode, chainage_ref, rail, direction if split, section, chainage span). The
+    depot's engines (edge.depot.query) group by it too before combine_passes."""
     def group(r: dict) -> tuple:
-        # the section query's GROUP BY (SECTION_SQL): the passes averaged into one level
         t = str(r.get("time_start_utc") or "")
         try:
             d = _dt.datetime.fromisoformat(t.replace("Z", "+00:00")).astimezone(_dt.timezone.utc).date()
@@ -413,11 +409,21 @@ def _aggregate_calibrated(paths: list[Path], config: AggregateConfig, warn: IO[s
         return (period, r.get("mode"), r.get("chainage_ref"), r.get("rail") or "",
                 (r.get("direction") or "") if config.split_direction else "", r.get("section"),
                 r.get("chainage_start_m"), r.get("chainage_end_m"))
+    return group
+
+
+def _aggregate_calibrated(paths: list[Path], config: AggregateConfig, warn: IO[str], progress: bool | None,
+                          calibration: Path) -> list[dict]:
+    """aggregate_files over the records re-compensated with a calibration file."""
+    import tempfile
+
+    from edge.depot.calibration import CalibrationError, calibrate_records, combine_passes, read_calibration
 
     try:
         stretches = read_calibration(calibration)
         # the rail without the wheel is surer averaged over a day's passes than in any one
-        records = combine_passes(calibrate_records(read_summaries(paths, warn=warn), stretches), key=group)
+        records = combine_passes(calibrate_records(read_summaries(paths, warn=warn), stretches),
+                                 key=pass_group_key(config))
     except CalibrationError as exc:
         raise AggregateError(str(exc)) from None
     with tempfile.TemporaryDirectory(prefix="roughlog-calibrated-") as tmp:

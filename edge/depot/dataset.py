@@ -286,18 +286,34 @@ def record_from_row(row: dict) -> dict:
     return rec
 
 
-def calibrated_rows(rows: Iterable[dict], stretches: Sequence[dict]) -> Iterator[dict]:
+def calibrated_rows(rows: Iterable[dict], stretches: Sequence[dict], key=None) -> Iterator[dict]:
     """Dataset rows re-compensated with a calibration (edge.depot.calibration.calibrate_records,
     docs/calibration.md): each row as a record, calibrated, checked again; the source and
-    partition columns kept. One row at a time, so an engine can map it over partitions."""
-    from edge.depot.calibration import calibrate_records
+    partition columns kept.
 
-    for row in rows:
-        new = check_record(calibrate_records([record_from_row(row)], stretches)[0])
+    key : None: one row at a time, so an engine can map it over partitions. Else the
+        passes' grouping (edge.depot.aggregate.pass_group_key): the rows are calibrated
+        together and the rail without the wheel is published where the average over a
+        group's passes is sure enough (combine_passes), as `roughlog aggregate
+        --calibration` does; an engine hands in whole groups (all rows of one key).
+    """
+    from edge.depot.calibration import calibrate_records, combine_passes
+
+    def out(row: dict, rec: dict) -> dict:
+        new = check_record(rec)
         for k in ("source_file", "source_sha256", "source_line", *PARTITION_KEYS):
             if k in row:
                 new[k] = row[k]
-        yield new
+        return new
+
+    if key is None:
+        for row in rows:
+            yield out(row, calibrate_records([record_from_row(row)], stretches)[0])
+        return
+    rows = list(rows)
+    recs = combine_passes(calibrate_records([record_from_row(r) for r in rows], stretches), key=key)
+    for row, rec in zip(rows, recs):
+        yield out(row, rec)
 
 
 # --- the upload root ---------------------------------------------------------------

@@ -119,7 +119,8 @@ class QueryEngine(abc.ABC):
 
     A subclass defines `summaries` (the dataset's days as a view), `_run` (one of the
     two aggregations over it), `_calibrate` (the view replaced by its rows
-    re-compensated, edge.depot.dataset.calibrated_rows) and `_count`.
+    re-compensated and the passes of each group combined, edge.depot.dataset.calibrated_rows
+    with edge.depot.aggregate.pass_group_key) and `_count`.
     """
 
     name = "abstract"
@@ -133,8 +134,9 @@ class QueryEngine(abc.ABC):
         """The "section" or "rms" aggregation over `summaries` (docs/aggregate.schema.json)."""
 
     @abc.abstractmethod
-    def _calibrate(self, stretches: list[dict]) -> None:
-        """Replace `summaries` by its rows re-compensated with the calibration `stretches`."""
+    def _calibrate(self, stretches: list[dict], config: AggregateConfig) -> None:
+        """Replace `summaries` by its rows re-compensated with the calibration `stretches`,
+        the passes that `config`'s section query averages combined (combine_passes)."""
 
     @abc.abstractmethod
     def _count(self) -> int:
@@ -156,7 +158,7 @@ class QueryEngine(abc.ABC):
                 stretches = read_calibration(calibration)
             except CalibrationError as exc:
                 raise DatasetError(str(exc)) from None
-            self._calibrate(stretches)
+            self._calibrate(stretches, config)
         out = self._run(config, "section") + self._run(config, "rms")
         if stretches is not None:
             from edge.depot.aggregate import attach_tracks
@@ -215,13 +217,14 @@ class DuckDBEngine(QueryEngine):
     def _count(self) -> int:
         return int(self._con.execute("SELECT count(*) FROM summaries").fetchone()[0])
 
-    def _calibrate(self, stretches: list[dict]) -> None:
+    def _calibrate(self, stretches: list[dict], config: AggregateConfig) -> None:
         import pyarrow as pa
 
+        from edge.depot.aggregate import pass_group_key
         from edge.depot.dataset import arrow_schema, calibrated_rows
 
         rows = self._con.sql("SELECT * FROM summaries").to_arrow_table().to_pylist()
-        self._calibrated = pa.Table.from_pylist(list(calibrated_rows(rows, stretches)),
+        self._calibrated = pa.Table.from_pylist(list(calibrated_rows(rows, stretches, key=pass_group_key(config))),
                                                 schema=arrow_schema(partitions=True))
         self._con.register("summaries_calibrated", self._calibrated)
         self._con.execute("CREATE OR REPLACE TEMP VIEW summaries AS SELECT * FROM summaries_calibrated")
@@ -457,19 +460,24 @@ class SparkEngine(QueryEngine):
     def _count(self) -> int:
         return int(self._spark.sql("SELECT count(*) FROM summaries").collect()[0][0])
 
-    def _calibrate(self, stretches: list[dict]) -> None:
-        # the re-compensation runs in Spark's Python workers, partition by partition
-        # (on a cluster, roughlog[depot] must be installed on the executors)
+    def _calibrate(self, stretches: list[dict], config: AggregateConfig) -> None:
+        # the re-compensation runs in Spark's Python workers, one group of passes at a time
+        # (the section query's key: combine_passes needs a group's passes together; on a
+        # cluster, roughlog[depot] must be installed on the executors)
+        from edge.depot.aggregate import pass_group_key
+
         schema = _spark_schema()
         names = schema.fieldNames()
+        key = pass_group_key(config)
 
-        def calibrate_partition(rows):
+        def calibrate_group(group):
             from edge.depot.dataset import calibrated_rows
 
-            for new in calibrated_rows((r.asDict() for r in rows), stretches):
+            for new in calibrated_rows(list(group[1]), stretches, key=key):
                 yield tuple(new.get(n) for n in names)
 
-        rdd = self._spark.table("summaries").rdd.mapPartitions(calibrate_partition)
+        rdd = (self._spark.table("summaries").rdd.map(lambda r: r.asDict())
+               .groupBy(key).flatMap(calibrate_group))
         self._spark.createDataFrame(rdd, schema).createOrReplaceTempView("summaries")
 
     def _run(self, config: AggregateConfig, which: str) -> list[dict]:
