@@ -38,7 +38,7 @@ import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable
+from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 
@@ -338,6 +338,9 @@ class HilReport:
     samples_withheld: int = 0
     samples_in_raw: int = 0
     samples_lost_unexpected: int = 0
+    # linkdown only: frames whose send() the kernel accepted while `ip link set down` ran
+    # and then dropped (hil.vm.check_link_flap; docs/hil.md, "The link flap")
+    samples_dropped_at_link_down: int = 0
     samples_wrong: int = 0
     samples_after_restart: int = 0
     adc: dict = field(default_factory=dict)
@@ -389,7 +392,9 @@ class HilReport:
         out.append(f"  samples: sent {self.samples_sent}, withheld by the harness {self.samples_withheld}, "
                    f"in the daemon's raw files {self.samples_in_raw}, lost unexpectedly "
                    f"{self.samples_lost_unexpected}, wrong values {self.samples_wrong}; NMEA lines in raw "
-                   f"{self.nmea_in_raw}")
+                   f"{self.nmea_in_raw}"
+                   + (f"; dropped by the kernel as the link went down {self.samples_dropped_at_link_down}"
+                      if self.samples_dropped_at_link_down else ""))
         if self.discarded_total:
             out.append(f"  segments discarded: {self.discarded_total}")
         for s in self.sections:
@@ -845,6 +850,28 @@ def read_raw(data_dir: Path, n_channels: int) -> tuple[dict[int, np.ndarray], in
     return samples, nmea, problems, dup
 
 
+def take_link_down_drops(absent: np.ndarray, refused_from: Sequence[int], max_slots: int) -> int:
+    """Of the sample slots `absent` from the raw files (not withheld), those the kernel
+    dropped as a SocketCAN interface went down; clears them in `absent`, returns how many.
+
+    `ip link set down` takes the interface's queue away before sends are refused: the
+    frames accepted in that moment never arrive (measured in the guest by
+    bench/vcan_link_flap.py, docs/hil.md "The link-flap fault": after most flaps a run
+    of frames, every run just before the first refused send). They are lost on the
+    wire, not by the daemon, which must count them (hil.vm.check_link_flap). Taken only
+    as a run of slots ending right before a refused run's first slot (`refused_from`),
+    at most `max_slots` long (1 s).
+    """
+    taken = 0
+    for start in refused_from:
+        j = start - 1
+        while j >= 0 and absent[j] and start - j <= max_slots:
+            absent[j] = False
+            taken += 1
+            j -= 1
+    return taken
+
+
 def _check_outputs(run: Any, adc: EmulatedAdc, gps: EmulatedGps, data_dir: Path, report: HilReport, rig,
                    down: list[tuple[float, float]], opts: HilOptions) -> None:
     # 1. raw files: every delivered sample at its counter with its value
@@ -877,15 +904,19 @@ def _check_outputs(run: Any, adc: EmulatedAdc, gps: EmulatedGps, data_dir: Path,
         in_down[lo:hi] = True
     overrun = int(report.rig.get("adapter", {}).get("frames_overrun", 0)) if report.rig else 0
     wrong = 0
-    missing = 0
+    absent = np.zeros(n_frames_slots, bool)  # not in the raw files, not withheld, not while down
     for idx in range(n_frames_slots):
         c = first + idx
         row = samples.get(c)
         if row is None:
             if not withheld[idx] and not in_down[idx]:
-                missing += 1
+                absent[idx] = True
         elif not np.array_equal(row, sent_counts[idx]):
             wrong += 1
+    if opts.faults.link_down is not None:
+        report.samples_dropped_at_link_down = take_link_down_drops(
+            absent, [c0 - first for c0, _ in adc.counters.samples_withheld], max_slots=int(rate))
+    missing = int(absent.sum())
     if down:
         after = first + int(math.ceil(down[-1][1] * rate))
         report.samples_after_restart = sum(1 for c in samples if c >= after)
@@ -1183,6 +1214,7 @@ def _reported(rep: HilReport) -> dict:
         "sections": len(rep.sections),
         "daemon_exit_codes": rep.daemon_exit_codes,
         "samples_lost_unexpectedly": rep.samples_lost_unexpected,
+        "samples_dropped_at_link_down": rep.samples_dropped_at_link_down,
         "samples_after_restart": rep.samples_after_restart,
         "wall_s": round(rep.wall_s, 1),
     }

@@ -314,7 +314,11 @@ def check_link_flap(report: HilReport) -> None:
     down and up; the ADC's sends were refused meanwhile (those samples withheld); the
     daemon lived through it (its socket's ENETDOWN seen as a bus error, the link counted
     down, its state not 'link down' at the end), counted exactly the samples that never
-    came as lost, recorded every sample that did, before and after, and stopped cleanly."""
+    came as lost, recorded every sample that did, before and after, and stopped cleanly.
+
+    "Never came" includes the frames the kernel accepted from the ADC's send() while
+    `ip link set down` ran and then dropped (`samples_dropped_at_link_down`: a run of
+    frames just before the first refused send; `hil.harness._check_outputs`)."""
     from hil.harness import find_values, source_status
 
     def need(cond: bool, why: str) -> None:
@@ -328,8 +332,10 @@ def check_link_flap(report: HilReport) -> None:
     need(report.samples_withheld > 0, "samples that never reached the daemon (refused by the down interface)")
     adc = source_status(report.daemon_status, "adc")
     lost = adc.get("samples_lost")
-    need(lost == report.samples_withheld,
-         f"the daemon counts {report.samples_withheld} samples lost (those refused), it says {lost}")
+    edge = report.samples_dropped_at_link_down
+    need(lost == report.samples_withheld + edge,
+         f"the daemon counts {report.samples_withheld + edge} samples lost (the {report.samples_withheld} refused "
+         f"and the {edge} the kernel dropped as the link went down), it says {lost}")
     errors = [v for v in find_values(report.daemon_status, "reopens", "bus_errors") if isinstance(v, int)]
     need(bool(errors) and max(errors) > 0, f"the daemon saw the interface go (reopens/bus_errors {adc.get('reopens')}"
                                            f"/{adc.get('bus_errors')})")
@@ -338,8 +344,9 @@ def check_link_flap(report: HilReport) -> None:
     # at the end the ADC has stopped: 'silent' is right then, 'link down' or 'not open' is not
     need(adc.get("state") in ("open", "silent"),
          f"the daemon's ADC state not 'link down' at the end (it says {adc.get('state')!r})")
-    need(report.samples_lost_unexpected == 0 and report.samples_in_raw == report.samples_sent > 0,
-         "every sample sent, before and after the interface was down, in the raw files")
+    need(report.samples_lost_unexpected == 0 and report.samples_in_raw == report.samples_sent - edge > 0,
+         "every sample sent, before and after the interface was down, in the raw files (but those the kernel "
+         "dropped as the link went down)")
     need(report.daemon_exit_codes == [0] and report.daemon_starts == 1, "the daemon ran through it and exited 0")
 
 

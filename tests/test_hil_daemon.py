@@ -133,6 +133,39 @@ def test_a_link_flap_that_did_not_happen_fails_its_check():
     assert len(rep.failures) == 6, rep.failures
 
 
+def test_frames_dropped_as_the_link_goes_down_are_only_those_just_before_a_refusal():
+    """hil.harness.take_link_down_drops: a run of absent slots ending right before a
+    refused run is the kernel's (bench/vcan_link_flap.py, docs/hil.md);
+    one ending elsewhere, or longer than the bound, stays an unexpected loss."""
+    import numpy as np
+
+    from hil.harness import take_link_down_drops
+
+    absent = np.zeros(100, bool)
+    absent[37:40] = True   # just before the refusal at 40: the kernel's
+    absent[60:62] = True   # before the refusal at 63, with slot 62 delivered: not
+    absent[70:90] = True   # 20 before the refusal at 90, over the bound of 10: 10 taken
+    assert take_link_down_drops(absent, [40, 63, 90], max_slots=10) == 3 + 10
+    assert list(np.flatnonzero(absent)) == [60, 61, *range(70, 80)]
+    # a link-flap report with those taken: the daemon must count them lost too
+    from hil.harness import HilReport
+    from hil.vm import check_link_flap
+
+    rep = HilReport(scenario="paper", bus="vcan", speedup=1.0, faults="linkdown=2:1")
+    rep.rig = {"link_changes": [{"state": "down", "rc": 0}, {"state": "up", "rc": 0}]}
+    rep.adc = {"send_errors": 3}
+    rep.samples_withheld, rep.samples_dropped_at_link_down = 90, 30
+    rep.samples_sent, rep.samples_in_raw = 1000, 970
+    rep.daemon_exit_codes, rep.daemon_starts = [0], 1
+    status = {"name": "adc", "samples_lost": 90, "reopens": 0, "bus_errors": 1, "link_downs": 1, "state": "open"}
+    rep.daemon_status = {"sources": [status]}
+    check_link_flap(rep)
+    assert len(rep.failures) == 1 and "samples lost" in rep.failures[0], rep.failures
+    rep.failures, status["samples_lost"] = [], 120
+    check_link_flap(rep)
+    assert rep.failures == []
+
+
 def test_hil_paper_over_udp_multicast_in_a_namespace(paper_run):
     require_root()
     require_tool("ip")
