@@ -110,7 +110,7 @@ def test_schema_1_and_2_ingest_and_read_back(tmp_path):
 def test_check_record_names_what_is_wrong():
     rec = next(fleet_day_records(SPEC, 0, 0))
     check_record(rec)
-    for change, words in [({"schema_version": 3}, "schema_version 3"),
+    for change, words in [({"schema_version": 4}, "schema_version 4"),
                           ({"time_start_utc": "2026-12-07 05:00:00"}, "time_start_utc"),
                           ({"levels_db": [1.0]}, "same length"),
                           ({"section": 1.5}, "section"),
@@ -133,7 +133,7 @@ def test_quarantine_with_reasons(tmp_path):
     # not summaries at all, and records of a schema we do not know
     (up / "T000" / day / "notes.jsonl").write_text("hello\nworld\n")
     (up / "T000" / day / "future.jsonl").write_text(
-        "".join(json.dumps({**json.loads(g), "schema_version": 3}) + "\n" for g in good))
+        "".join(json.dumps({**json.loads(g), "schema_version": 4}) + "\n" for g in good))
     # not at {vehicle}/{date}/{name}
     (up / "stray.jsonl").write_text(good[0])
     (up / "T000" / day / "raw-1.mcap").write_bytes(b"\x89MCAP0\r\n")  # raw: not ingested, not quarantined
@@ -148,7 +148,7 @@ def test_quarantine_with_reasons(tmp_path):
     assert torn["rejected_lines"][0][0] == 6 and "torn" in torn["rejected_lines"][0][1]
     assert "cannot be read" in by_file[f"T000/{day}/cut.jsonl.gz"]["reason"]
     assert "not JSON" in by_file[f"T000/{day}/notes.jsonl"]["reason"]
-    assert "schema_version 3 is not 1 or 2" in by_file[f"T000/{day}/future.jsonl"]["reason"]
+    assert "schema_version 4 is not 1, 2 or 3" in by_file[f"T000/{day}/future.jsonl"]["reason"]
     assert "{vehicle}/{date}/{name}" in by_file["stray.jsonl"]["reason"]
     for rel, e in by_file.items():
         q = ds / e["quarantine"]

@@ -202,7 +202,7 @@ def calibrated_fleet(tmp_path_factory):
         for s in derive_sections(rec.accel_mps2, 4000.0, rec.position_m, cfg):
             if s.segments_used == 10 and s.chainage_start_m >= 60.0 and s.chainage_end_m <= 195.0:
                 recs.append(json.loads(json.dumps(s.record(run_id=f"run{run}-{v}", sensor_id="A1"))))
-    assert recs and all(r["schema_version"] == 2 and r["calibration"].get("wheel") for r in recs)
+    assert recs and all(r["schema_version"] == 3 and r["calibration"].get("wheel") for r in recs)
     files = []
     for vehicle, day in (("T000", "2026-12-07"), ("T001", "2026-12-08")):
         path = tmp / "up" / vehicle / day / "summaries.jsonl"

@@ -118,7 +118,7 @@ def _pass_groups(originals: Sequence[dict], stretch_ids: Sequence[Any], stretche
         st = by_id[key[-1]]
         new = _track_of(st["track"])
         new_spacing = float(st.get("axle_spacing_m") or 0.0)
-        z, g, valid = [], [], []
+        z, g, valid, speeds = [], [], [], []
         n_c = min(len(originals[i]["calibration"]["wheel"]["coherent"]["amplitude_re"]) for i in idx)
         for i in idx:
             o = originals[i]
@@ -148,7 +148,9 @@ def _pass_groups(originals: Sequence[dict], stretch_ids: Sequence[Any], stretche
             z.append(np.where(ok, a / np.where(ok, gi, 1.0), 0.0))
             g.append(gi)
             valid.append(ok)
+            speeds.append(float(np.mean(sp)))
         out.append({"key": key, "idx": idx, "z": np.array(z), "g": np.array(g), "valid": np.array(valid),
+                    "speed_mps": np.array(speeds),
                     "circumference_m": float(originals[idx[0]]["calibration"]["wheel"]["circumference_m"])})
     return out
 
@@ -201,16 +203,20 @@ def coherent_rail(originals: Sequence[dict], calibrated: Sequence[dict], stretch
     sids = [(c.get("track_calibrated") or {}).get("stretch_id") for c in calibrated]
     out: list[dict | None] = [None] * len(originals)
     for grp in _pass_groups(originals, sids, stretches):
-        idx, zz, vv, g = grp["idx"], grp["z"], grp["valid"], grp["g"]
-        cnt = vv.sum(axis=0)
-        tot = zz.sum(axis=0)
+        idx, zz, vv, g, v = grp["idx"], grp["z"], grp["valid"], grp["g"], grp["speed_mps"]
         for r, i in enumerate(idx):
-            m = cnt - vv[r]
+            # the other sections at the section's speed (within SPEED_RATIO_MAX): the cells'
+            # response G H, whose phase the payload does not keep, is then the same in them
+            # (a slow stretch at 2.7 m/s estimated from sections at 6 m/s was 3.3 dB off)
+            pool = (np.maximum(v, v[r]) <= SPEED_RATIO_MAX * np.minimum(v, v[r]))
+            pool[r] = False
+            vp = vv & pool[:, None]
+            m = vp.sum(axis=0)
             if not np.any((m >= MIN_SECTIONS - 1) & vv[r]):
                 continue
             with np.errstate(invalid="ignore", divide="ignore"):
-                zhat = np.where(m > 0, (tot - zz[r]) / np.maximum(m, 1), 0.0)
-                dev = np.where(vv, np.abs(zz - zhat[None, :]) ** 2, 0.0)
+                zhat = np.where(m > 0, np.where(vp, zz, 0.0).sum(axis=0) / np.maximum(m, 1), 0.0)
+                dev = np.where(vp, np.abs(zz - zhat[None, :]) ** 2, 0.0)
                 var_z = np.where(m > 1, dev.sum(axis=0) / np.maximum(m - 1, 1), np.inf) / np.maximum(m, 1)
             usable = (m >= MIN_SECTIONS - 1) & vv[r]   # the section's own harmonic too (steady, valid)
             out[i] = _section_removal(originals[i], calibrated[i], np.where(usable, zhat * g[r], 0.0),
