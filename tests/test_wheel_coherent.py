@@ -51,7 +51,10 @@ def test_projections_and_gram_equal_the_spectrum_without_the_wheel():
         seg_x.append(s * step * dx)
     spec = np.array(specs)[:, None, :]
     inv = np.tile(1.0 / resp, (10, 1))
-    p = setup.projections(spec, inv, seg_x).mean(axis=0)[0]           # (orders, bands)
+    pp = setup.projections(spec, inv, seg_x).mean(axis=0)[0]          # (pairs,)
+    p = np.zeros((n.size, len(setup.ranges)), complex)                # (orders, bands)
+    for k, (i0, i1) in enumerate(setup.ranges):
+        p[i0:i1, k] = pp[setup.offsets[k]:setup.offsets[k + 1]]
     gam = coherent_gram(setup.kernel, setup.scale, setup.band_w, 1.0 / resp[:setup.n_lines], n, seg_x, CIRC_M)
     w_b = setup.band_w
     ms = np.mean(np.abs(spec[:, 0, :setup.n_lines]) ** 2 * scale[:setup.n_lines] / resp[:setup.n_lines], axis=0) @ w_b.T

@@ -1437,8 +1437,8 @@ class SectionDeriver:
                         "segment_x_m": [round(v, 4) for v in acc.seg_x],
                         "cell_m": float(self._dx), "segment_cells": int(self._nc),
                         "bands": [{"band_m": float(self.bands_m[bi]), "order0": int(coh.orders[i0]) if i1 > i0 else 1,
-                                   "re": [float(f"{v:.5g}") for v in proj[ch, i0:i1, k].real],
-                                   "im": [float(f"{v:.5g}") for v in proj[ch, i0:i1, k].imag]}
+                                   "re": [float(f"{v:.5g}") for v in proj[ch, coh.offsets[k]:coh.offsets[k + 1]].real],
+                                   "im": [float(f"{v:.5g}") for v in proj[ch, coh.offsets[k]:coh.offsets[k + 1]].imag]}
                                   for k, (bi, (i0, i1)) in enumerate(zip(coh.band_index, coh.ranges))]}
         out = []
         for ch in range(c):

@@ -177,14 +177,26 @@ class CoherentSetup:
         self.band_w = bw[:, :self.n_lines]
         self.scale = np.asarray(scale, dtype=float)[:self.n_lines]
         self.ranges = coherent_orders_per_band(self.kernel, self.band_w)
-        a = self.scale[:, None, None] * np.conj(self.kernel).T[:, :, None] * self.band_w.T[:, None, :]
-        self._a = np.ascontiguousarray(a.reshape(self.n_lines, -1))   # (L, N * B)
+        # only the (harmonic, band) pairs kept: band k holds pairs offsets[k] .. offsets[k + 1]
+        pair_n = np.concatenate([np.arange(i0, i1) for i0, i1 in self.ranges]).astype(int)
+        pair_b = np.concatenate([np.full(i1 - i0, k) for k, (i0, i1) in enumerate(self.ranges)]).astype(int)
+        self.offsets = np.concatenate([[0], np.cumsum([i1 - i0 for i0, i1 in self.ranges])]).astype(int)
+        self._pair_orders = self.orders[pair_n].astype(float)
+        a = self.scale[:, None] * np.conj(self.kernel[pair_n]).T * self.band_w[pair_b].T    # (L, pairs)
+        # real and imaginary parts apart: a real product without BLAS threads (as edge.core.wheel's sums)
+        self._ar = np.ascontiguousarray(np.hstack([a.real, a.imag]))
+        self._ai = np.ascontiguousarray(np.hstack([-a.imag, a.real]))
 
     def projections(self, spec: np.ndarray, inv_resp: np.ndarray, segment_x_m) -> np.ndarray:
-        """P[s, c, n, b] of segments s (spec (S, C, >= L) their rfft, inv_resp (S, L) 1 / response
-        per line, segment_x_m (S,) their first cells' left edges) [unit^2]."""
+        """P[s, c, pair] of segments s (spec (S, C, >= L) their rfft, inv_resp (S, L) 1 / response
+        per line, segment_x_m (S,) their first cells' left edges) [unit^2]; the pairs of band k
+        are offsets[k] .. offsets[k + 1], harmonics ranges[k]."""
         s, c = spec.shape[:2]
         y = spec[:, :, :self.n_lines] * inv_resp[:, None, :self.n_lines]
-        p = (y.reshape(s * c, self.n_lines) @ self._a).reshape(s, c, self.orders.size, -1)
-        ph = np.exp(-2j * np.pi * np.outer(np.asarray(segment_x_m, float), self.orders) / self.circumference_m)
-        return p * ph[:, None, :, None]
+        y = y.reshape(s * c, self.n_lines)
+        ri = np.einsum("sl,lk->sk", y.real, self._ar, optimize=False)
+        ri += np.einsum("sl,lk->sk", y.imag, self._ai, optimize=False)
+        n_p = self._pair_orders.size
+        p = (ri[:, :n_p] + 1j * ri[:, n_p:]).reshape(s, c, n_p)
+        ph = np.exp(-2j * np.pi * np.outer(np.asarray(segment_x_m, float), self._pair_orders) / self.circumference_m)
+        return p * ph[:, None, :]
