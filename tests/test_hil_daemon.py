@@ -104,8 +104,9 @@ def test_hil_vcan0_set_down_and_up_while_the_daemon_runs(request):
     """A fault only a SocketCAN interface shows: ``ip link set vcan0 down`` for 1 s of the
     lead-in, then up. The ADC's sends are refused meanwhile; the daemon sees its
     socket fail (ENETDOWN), says 'link down' and counts it, takes the frames again
-    when the link is up, counts exactly the refused samples lost, keeps every other
-    sample and exits 0 (hil.vm.check_link_flap)."""
+    when the link is up, counts exactly the samples that never came lost (the refused,
+    and those the kernel dropped as the link went down), keeps every other sample and
+    exits 0 (hil.vm.check_link_flap)."""
     from hil.vm import LINK_FLAP
 
     rep = _vcan_run(request, LINK_FLAP)
@@ -114,7 +115,8 @@ def test_hil_vcan0_set_down_and_up_while_the_daemon_runs(request):
     assert rep.samples_withheld > 0 and rep.samples_lost_unexpected == 0 and rep.samples_wrong == 0, text
     assert [c["state"] for c in rep.rig["link_changes"]] == ["down", "up"], text
     adc = next(s for s in rep.daemon_status["sources"] if s["name"] == "adc")
-    assert adc["link_downs"] == 1 and adc["samples_lost"] == rep.samples_withheld, text
+    assert adc["link_downs"] == 1, text
+    assert adc["samples_lost"] == rep.samples_withheld + rep.samples_dropped_at_link_down, text
 
 
 def test_a_link_flap_that_did_not_happen_fails_its_check():
