@@ -10,47 +10,18 @@ segment covers it, band levels per EN 15610 (edge.core.bands; docs/derivation.md
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 
 from edge.core.bands import level_db
 from edge.core.deriver.record import Section
+from edge.core.deriver.state import DeriverState, _SectionAccumulator
 from edge.core.quality import band_uncertainty_db, section_flags
 from edge.core.wheel import decimation_response, harmonic_mean_squares
 
 
-class _SectionAccumulator:
-    """Sums over the kept segments of one section (all channels)."""
-
-    def __init__(self, index: int, n_channels: int, n_lines: int):
-        self.index = index
-        self.used = 0
-        self.discarded: dict[str, int] = {}
-        self.sum_r = np.zeros((n_channels, n_lines))
-        self.sum_p = np.zeros((n_channels, n_lines))
-        self.valid = np.ones(n_lines, dtype=bool)
-        self.sum_ms = np.zeros(n_channels)
-        self.sum_n = np.zeros((n_channels, n_lines))  # noise roughness PSD (when a noise model is known)
-        self.noise_segments = 0
-        self.noise_measured = False
-        self.speeds: list[float] = []      # v1, v2 of segments with kinematics (<= 2K values)
-        self.v_avgs: list[float] = []
-        self.kept_v: list[float] = []      # v_avg of the kept segments (<= K values)
-        self.sync_sum: np.ndarray | None = None   # wheel harmonics' tapered sums (C, harmonics), complex
-        self.sync_u1 = 0.0                         # sum of the taper weights
-        self.sync_resp: np.ndarray | None = None  # sum over the segments of the cells' response per line
-        self.sync_u2 = 0.0                         # sum of the squared taper weights
-        self.t0 = math.inf
-        self.t1 = -math.inf
-        self.u0 = math.inf
-        self.u1 = -math.inf
-        self.resolved = 0
-
-    def discard(self, reason: str) -> None:
-        self.discarded[reason] = self.discarded.get(reason, 0) + 1
-
-
-class SectionAssembly:
+class SectionAssembly(DeriverState):
     """SectionDeriver's part that adds kept and discarded segments to their sections and emits them."""
 
     def _sections_of(self, g: int) -> range:
@@ -82,6 +53,7 @@ class SectionAssembly:
                     acc.sync_resp = np.array(resp_j, dtype=float)
                     acc.sync_u2 = float(sync[2])
                 else:
+                    assert acc.sync_resp is not None  # set with sync_sum
                     acc.sync_sum += sync[0]
                     acc.sync_u1 += float(sync[1])
                     acc.sync_resp += resp_j
@@ -154,7 +126,7 @@ class SectionAssembly:
             elif acc.noise_segments:
                 quality.append("snr-unknown")
             levels = level_db(ms)
-            rms = np.sqrt(acc.sum_ms / acc.used)
+            rms: np.ndarray | list[Any] = np.sqrt(acc.sum_ms / acc.used)
             if np.any(np.isnan(levels[0])):
                 quality.append("bands-limited")
         else:
@@ -181,6 +153,7 @@ class SectionAssembly:
         start = acc.index * cfg.section_hop_m
         wheel = None
         if acc.sync_sum is not None:
+            assert cfg.wheel_circumference_m is not None  # the sums exist only with a circumference
             hm = harmonic_mean_squares(acc.sync_sum, acc.sync_u1)
             # the cells carry the response |G H|^2 sinc^4 sinc^2 (as the segment spectra)
             resp = (acc.sync_resp if acc.sync_resp is not None else np.ones(self._n_lines)) / acc.used

@@ -13,13 +13,13 @@ import math
 
 import numpy as np
 
-from edge.core.deriver.assembly import _SectionAccumulator
 from edge.core.deriver.record import Section
+from edge.core.deriver.state import DeriverState, _SectionAccumulator
 
 _CHUNK = 8192          # most input samples processed at a time (bounds the buffer)
 
 
-class StagingBuffers:
+class StagingBuffers(DeriverState):
     """SectionDeriver's part that owns the staging chunk and the sample buffer."""
 
     def _init_buffers(self) -> None:

@@ -17,12 +17,13 @@ from edge.core.inverse import cell_means
 from edge.core.lazy import lazy_module
 from edge.core.spectra import one_sided_density_scale
 from edge.core.wheel import harmonic_basis, sync_harmonic_sums
+from edge.core.deriver.state import DeriverState
 
 sfft = lazy_module("scipy.fft")  # imported at first use: DerivationConfig alone stays cheap (docs/performance.md)
 _STRETCHES = 32        # inverse mode: stretches of a segment with their own speed in the response
 
 
-class InverseMode:
+class InverseMode(DeriverState):
     """SectionDeriver's inverse-mode part: the cells and the batched periodograms in distance."""
 
     def _init_inverse(self, cfg, l: float) -> None:
@@ -111,6 +112,7 @@ class InverseMode:
         e_new += a + self._base
         e_new /= self.fs
         if reuse:
+            assert cache is not None  # reuse > 0 only from a cache
             off = k0 - cache[0]
             cells = np.concatenate([cache[1][:, off:off + reuse], c_new], axis=1)
             edge_t = np.concatenate([cache[2][off:off + reuse], e_new])
@@ -148,8 +150,9 @@ class InverseMode:
         for j in range(n_b):  # B <= _BATCH copies (a strided view costs more to set up)
             x[j] = cells[:, j * cps: j * cps + nc]
         x -= np.add.reduce(x, axis=2, keepdims=True) / nc  # the mean, as ndarray.mean
-        sync = None
+        sync: list[tuple] | None = None
         if self._wheel_bins:
+            assert self.config.wheel_circumference_m is not None  # _wheel_bins > 0 only with a circumference
             # the first step of each segment: the kept segments' cells without overlap
             n_step, q = self._wheel_step_cells, self._wheel_dec
             sync = [sync_harmonic_sums(x[j, :, :n_step].reshape(n_ch, n_step // q, q).mean(axis=2),

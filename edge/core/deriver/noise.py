@@ -15,11 +15,12 @@ import numpy as np
 
 from edge.core.lazy import lazy_module
 from edge.core.spectra import one_sided_density_scale
+from edge.core.deriver.state import DeriverState
 
 sfft = lazy_module("scipy.fft")  # imported at first use: DerivationConfig alone stays cheap (docs/performance.md)
 
 
-class NoiseEstimate:
+class NoiseEstimate(DeriverState):
     """SectionDeriver's part that knows the acceleration noise PSD (model or standstill measurement)."""
 
     def _init_noise(self, cfg) -> None:
@@ -65,6 +66,7 @@ class NoiseEstimate:
 
     def _standstill_noise(self, a: np.ndarray, pe: np.ndarray, v: np.ndarray) -> None:
         """Feed the standstill noise estimator: runs of valid samples without movement."""
+        assert self._nw_buf is not None  # called only when the standstill is measured (_ingest)
         n = a.shape[0]
         with np.errstate(invalid="ignore"):  # -inf - -inf before the first position: NaN, not still
             steps = np.diff(pe)

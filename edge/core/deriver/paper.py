@@ -11,9 +11,10 @@ from __future__ import annotations
 import numpy as np
 
 from edge.core.receptance import transfer_magnitude_sq
+from edge.core.deriver.state import DeriverState
 
 
-class PaperMode:
+class PaperMode(DeriverState):
     """SectionDeriver's paper-mode part."""
 
     def _paper_noise(self, nseg: int, valid: np.ndarray) -> np.ndarray:
