@@ -986,7 +986,9 @@ def wheel_spectra(records: Sequence[dict], stretches: Sequence[dict] = (), min_s
         cal = rec.get("calibration")
         if isinstance(cal, dict) and isinstance(cal.get("wheel"), dict):
             groups.setdefault(_wheel_key(rec), []).append(rec)
-    coh_wheel = coherent_wheel(records, stretches)
+    sids = [None if st is None else st.get("stretch_id")
+            for st in (stretch_for(r, stretches) if isinstance(r.get("calibration"), dict) else None for r in records)]
+    coh_wheel = coherent_wheel(records, stretches, sids)
     out = []
     for key, recs in sorted(groups.items(), key=lambda kv: tuple(str(k) for k in kv[0])):
         circ = float(recs[0]["calibration"]["wheel"]["circumference_m"])

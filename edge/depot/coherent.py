@@ -155,20 +155,16 @@ def _pass_groups(originals: Sequence[dict], stretch_ids: Sequence[Any], stretche
     return out
 
 
-def coherent_wheel(originals: Sequence[dict], stretches: Sequence[dict]) -> dict[tuple, dict]:
+def coherent_wheel(originals: Sequence[dict], stretches: Sequence[dict],
+                   stretch_ids: Sequence[Any]) -> dict[tuple, dict]:
     """The wheel's harmonics' mean squares from the coherent averages, per (vehicle, sensor,
     channel): per pass and stretch W_n = 2 (|mean_i z_in|^2 - var_n) (the rail's part of the
     mean, its scatter over the sections over their number, taken off), then the mean over
     those groups and its standard error over them. {key: {"harmonic_ms_m2" (N,), "sem_m2" (N,),
-    "groups" (N,) int, "per_group" (G, N) NaN where not seen}}."""
-    from edge.depot.calibration import stretch_for
-
-    sids = []
-    for o in originals:
-        st = stretch_for(o, stretches) if isinstance(o.get("calibration"), dict) else None
-        sids.append(None if st is None else st.get("stretch_id"))
+    "groups" (N,) int, "per_group" (G, N) NaN where not seen}}; stretch_ids: the stretch each
+    record lies in (edge.depot.calibration.stretch_for), None outside every stretch."""
     per: dict[tuple, list[np.ndarray]] = {}
-    for grp in _pass_groups(originals, sids, stretches):
+    for grp in _pass_groups(originals, stretch_ids, stretches):
         zz, vv = grp["z"], grp["valid"]
         cnt = vv.sum(axis=0)
         with np.errstate(invalid="ignore", divide="ignore"):
