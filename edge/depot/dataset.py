@@ -286,6 +286,23 @@ def record_from_row(row: dict) -> dict:
     return rec
 
 
+def calibrated_row(row: dict, rec: dict) -> dict:
+    """A calibrated record as a dataset row: checked again, the row's source and partition
+    columns kept."""
+    new = check_record(rec)
+    for k in ("source_file", "source_sha256", "source_line", *PARTITION_KEYS):
+        if k in row:
+            new[k] = row[k]
+    return new
+
+
+def pass_key(r: dict) -> tuple:
+    """The rows of one pass of one sensor channel: the coherent wheel removal
+    (edge.depot.coherent) needs them together (an engine that hands calibrate_records one
+    section's passes at a time calibrates by pass first, then combines by section)."""
+    return (r.get("run_id"), r.get("vehicle_id"), r.get("sensor_id"), r.get("channel"))
+
+
 def calibrated_rows(rows: Iterable[dict], stretches: Sequence[dict], key=None) -> Iterator[dict]:
     """Dataset rows re-compensated with a calibration (edge.depot.calibration.calibrate_records,
     docs/calibration.md): each row as a record, calibrated, checked again; the source and
@@ -299,13 +316,7 @@ def calibrated_rows(rows: Iterable[dict], stretches: Sequence[dict], key=None) -
     """
     from edge.depot.calibration import calibrate_records, combine_passes
 
-    def out(row: dict, rec: dict) -> dict:
-        new = check_record(rec)
-        for k in ("source_file", "source_sha256", "source_line", *PARTITION_KEYS):
-            if k in row:
-                new[k] = row[k]
-        return new
-
+    out = calibrated_row
     if key is None:
         for row in rows:
             yield out(row, calibrate_records([record_from_row(row)], stretches)[0])

@@ -461,23 +461,37 @@ class SparkEngine(QueryEngine):
         return int(self._spark.sql("SELECT count(*) FROM summaries").collect()[0][0])
 
     def _calibrate(self, stretches: list[dict], config: AggregateConfig) -> None:
-        # the re-compensation runs in Spark's Python workers, one group of passes at a time
-        # (the section query's key: combine_passes needs a group's passes together; on a
-        # cluster, roughlog[depot] must be installed on the executors)
+        # the re-compensation runs in Spark's Python workers, one pass at a time (the
+        # coherent wheel removal needs a pass's sections together), then the combination
+        # one group of passes at a time (the section query's key: combine_passes needs a
+        # group's passes together; on a cluster, roughlog[depot] must be installed on the executors)
         from edge.depot.aggregate import pass_group_key
 
         schema = _spark_schema()
         names = schema.fieldNames()
         key = pass_group_key(config)
 
-        def calibrate_group(group):
-            from edge.depot.dataset import calibrated_rows
+        def calibrate_pass(group):
+            # a whole pass first: the coherent wheel removal estimates the wheel over it
+            from edge.depot.calibration import calibrate_records
+            from edge.depot.dataset import record_from_row
 
-            for new in calibrated_rows(list(group[1]), stretches, key=key):
-                yield tuple(new.get(n) for n in names)
+            rows = list(group[1])
+            return list(zip(rows, calibrate_records([record_from_row(r) for r in rows], stretches)))
+
+        def combine_group(group):
+            from edge.depot.calibration import combine_passes
+            from edge.depot.dataset import calibrated_row
+
+            pairs = list(group[1])
+            for (row, _), rec in zip(pairs, combine_passes([p[1] for p in pairs], key=key)):
+                yield tuple(calibrated_row(row, rec).get(n) for n in names)
+
+        from edge.depot.dataset import pass_key
 
         rdd = (self._spark.table("summaries").rdd.map(lambda r: r.asDict())
-               .groupBy(key).flatMap(calibrate_group))
+               .groupBy(pass_key).flatMap(calibrate_pass)
+               .groupBy(lambda pr: key(pr[1])).flatMap(combine_group))
         self._spark.createDataFrame(rdd, schema).createOrReplaceTempView("summaries")
 
     def _run(self, config: AggregateConfig, which: str) -> list[dict]:
