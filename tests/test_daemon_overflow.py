@@ -48,6 +48,7 @@ def test_stalled_pipeline_overflows_the_queue_flags_sections_and_stops_the_watch
     stall = {"at": None, "done": False}
     try:
         daemon.start()
+        assert daemon.pipeline_built.wait(60)  # built by the pipeline thread after READY
         real_push = daemon.pipeline.push_block
 
         def fake_stalled_push_block(block):

@@ -3,9 +3,10 @@
 Checked through `sys.modules` in a fresh interpreter, not by a wall-clock threshold: what
 the start path imports is the same on a loaded machine as on a quiet one. Up to the
 constructed `Daemon` (configuration with a derivation table, the daemon, the drivers)
-nothing of scipy.signal (about 1 s), scipy.stats, scipy.fft, matplotlib, duckdb or pandas
-is imported: they wait until a filter is designed (`Daemon.start()` builds the pipeline)
-or a plot drawn.
+nothing of scipy.signal (about 1.3 s), scipy.stats, scipy.fft (0.6 s), matplotlib, duckdb or
+pandas is imported; and the daemon's derivation itself (the pipeline `Daemon.start()` builds,
+with a route too, fed samples and fixes until it has derived sections) imports none of them
+either: edge.core.dsp does what it needed of scipy.signal and scipy.fft (issue 21).
 """
 
 from __future__ import annotations
@@ -38,9 +39,23 @@ cfg = config_from_mapping({
 })
 Daemon(cfg)
 print(json.dumps(sorted(sys.modules)))
-# then what Daemon.start() does first: the check below must see scipy.signal now
+# then the derivation the daemon runs: both derivers built and fed until they give sections
+import numpy as np
 from edge.core.derivation import SectionDeriver
-SectionDeriver(10000.0, cfg.derivation, 4)
+from edge.core.route_sections import RouteSectionDeriver
+fs = 2000.0
+rng = np.random.default_rng(0)
+a = rng.standard_normal((int(30 * fs), 2))
+x = np.arange(a.shape[0]) * (10.0 / fs)
+sections = []
+for make in (SectionDeriver, RouteSectionDeriver):
+    d = make(fs, cfg.derivation, 2)
+    for i in range(0, a.shape[0], 1000):
+        sections += d.feed(a[i:i + 1000], x[i:i + 1000])
+    sections += d.flush()
+assert len(sections) > 4, len(sections)
+if "scipy.signal" in sys.modules or "scipy.fft" in sys.modules:  # say who imported it
+    raise SystemExit("heavy import")
 print(json.dumps(sorted(sys.modules)))
 """
 
@@ -54,14 +69,19 @@ def _modules_after(code: str, *args: str) -> tuple[set[str], set[str]]:
     return set(json.loads(lines[-2])), set(json.loads(lines[-1]))
 
 
+# scipy's compiled second-order-section kernel, loaded from its file alone (edge.core.dsp):
+# a 1 ms extension module, not the package around it
+KERNEL = "scipy.signal._sosfilt"
+
+
 def _heavy(modules: set[str]) -> list[str]:
-    return sorted(m for m in modules if any(m == h or m.startswith(h + ".") for h in HEAVY))
+    return sorted(m for m in modules if m != KERNEL and any(m == h or m.startswith(h + ".") for h in HEAVY))
 
 
 def test_daemon_start_path_imports_nothing_heavy(tmp_path):
     at_start, after_deriver = _modules_after(START_PATH, str(tmp_path / "data"))
     assert "edge.service.daemon" in at_start and "edge.core.derivation" in at_start  # the path was really walked
     assert _heavy(at_start) == []
-    # the same check sees scipy.signal once a deriver is built (what Daemon.start() does):
-    # the lazy imports defer it, they do not lose it
-    assert "scipy.signal" in after_deriver and "scipy.fft" in after_deriver
+    # the derivation walked (its modules are there), and still nothing heavy
+    assert {"edge.core.inverse", "edge.core.spectra", "edge.core.route_sections", "edge.core.dsp"} <= after_deriver
+    assert _heavy(after_deriver) == []

@@ -32,9 +32,9 @@ import numpy as np
 
 from edge.core.bands import (EXTENSIONS, BandGrid, band_edges, exact_centres_cpm, iso3095_limit_db,
                         level_db, nominal_wavelengths_m)
-from edge.core.lazy import lazy_module
 
 from edge.core.quality import band_uncertainty_db, band_variance_factors, section_flags
+from edge.core import dsp
 from edge.core.inverse import StreamingPrewhitener, cell_means, design_prewhitening, identity_prewhitening
 from edge.core.params import ParameterError, SampleRateError, VehicleTrack, min_sample_rate_hz
 from edge.core.receptance import transfer_magnitude_sq
@@ -43,7 +43,7 @@ from edge.core.spectra import SegmentSpectra, one_sided_density_scale
 from edge.core.utc import utc_iso
 from edge.core.wheel import decimation_response, harmonic_basis, harmonic_mean_squares, sync_harmonic_sums
 
-sfft = lazy_module("scipy.fft")  # imported at first use: DerivationConfig alone stays cheap (docs/performance.md)
+sfft = dsp.fft  # scipy.fft's transform without its 0.6 s import (edge.core.dsp, docs/performance.md)
 
 SCHEMA_VERSION = 1
 CALIBRATION_SCHEMA_VERSION = 2  # records carrying the `calibration` payload (docs/calibration.md)
@@ -541,8 +541,7 @@ class SectionDeriver:
         self._nw_count = 0
         if measure:
             self._nw_psd = np.zeros((self.n_channels, self._nw // 2 + 1))
-            from scipy import signal as _sg
-            self._nw_win = _sg.get_window("hann", self._nw)
+            self._nw_win = dsp.hann_periodic(self._nw)  # scipy.signal.get_window("hann", n), not its import
             self._nw_scale = one_sided_density_scale(self._nw, self.fs, float(np.sum(self._nw_win ** 2)))
             jj = np.arange(self._nw // 2 + 1)
             self._nw_smooth = (np.clip(np.minimum(np.floor(jj / 1.06), jj - 1), 1, None).astype(np.intp),
@@ -566,8 +565,7 @@ class SectionDeriver:
                                                    self._dx * self._wheel_dec, cfg.wheel_circumference_m,
                                                    self._wheel_harmonics, orders=self._wheel_orders)
                 self._wheel_bins = self._wheel_harmonics
-            from scipy import signal as _signal
-            self._cell_window = _signal.get_window("hann", nc)
+            self._cell_window = dsp.hann_periodic(nc)
             s2 = float(np.sum(self._cell_window ** 2))
             k_top = min(self._n_lines, nc // 2 + 1)
             self._cell_scale = one_sided_density_scale(nc, 1.0 / self._dx, s2, self._n_lines)

@@ -37,22 +37,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from edge.core.lazy import lazy_module
+from edge.core import dsp
 from edge.core.params import VehicleTrack
 from edge.core.receptance import transfer, transfer_magnitude_sq
 
-# imported at first use: importing this module (DerivationConfig's) stays cheap at start-up
-sfft = lazy_module("scipy.fft")
-signal = lazy_module("scipy.signal")
-
-
-def _load_sosfilt_kernel():
-    """The compiled kernel behind scipy.signal.sosfilt (in place on (signals, n), zi (signals, sections, 2)), or None."""
-    try:
-        from scipy.signal._sosfilt import _sosfilt
-    except ImportError:  # pragma: no cover - a scipy without the private kernel
-        return None
-    return _sosfilt
+# the design and the stream without importing scipy.signal (1.3 s) or scipy.fft (0.6 s):
+# edge.core.dsp computes what they did in the same arithmetic (docs/performance.md, start-up)
+sfft = dsp.fft
 
 _TABLE_POINTS = 1 << 17  # fine grid for |G_2 H|^2: fs / 2^17 spacing (0.076 Hz at 10 kHz)
 
@@ -138,7 +129,7 @@ class Prewhitening:
     def response(self, freq_hz) -> np.ndarray:
         """Exact complex response G(f) of the cascade, with the delay D removed (direct sums)."""
         f = np.atleast_1d(np.asarray(freq_hz, dtype=float))
-        g1 = signal.sosfreqz(self.sos, worN=f, fs=self.sample_rate_hz)[1]
+        g1 = dsp.sos_response(self.sos, f, self.sample_rate_hz)
         n = np.arange(self.taps.size) - self.delay_samples
         g2 = np.exp(-2j * np.pi * np.outer(f, n) / self.sample_rate_hz) @ self.taps
         return g1 * g2
@@ -152,7 +143,7 @@ class Prewhitening:
         """
         f = np.asarray(freq_hz, dtype=float)
         f1 = np.atleast_1d(f)
-        g1 = signal.sosfreqz(self.sos, worN=f1, fs=self.sample_rate_hz)[1]
+        g1 = dsp.sos_response(self.sos, f1, self.sample_rate_hz)
         g1sq = g1.real ** 2 + g1.imag ** 2
         if self.taps.size == 1:
             h = transfer(2 * np.pi * f1, self.params)
@@ -211,8 +202,7 @@ def design_prewhitening(sample_rate_hz: float, params: VehicleTrack = VehicleTra
     if not (math.isfinite(settle_fit_s) and settle_fit_s >= 0):
         raise ValueError(f"settle_fit_s must be finite and >= 0, got {settle_fit_s!r}")
     wc = 2 * np.pi * corner_hz
-    z, p, k = signal.bilinear_zpk([], [-wc] * 2, 1.0, fs)
-    sos = signal.zpk2sos(z, p, k)
+    sos = dsp.double_pole_sos(corner_hz, fs)  # 1 / (s + w_c)^2, bilinear
 
     m = 2 * int(round(fir_duration_s * fs / 2)) + 1
     m = max(m, 3)
@@ -226,16 +216,16 @@ def design_prewhitening(sample_rate_hz: float, params: VehicleTrack = VehicleTra
     # is 0.83 at 0.16 f_s): G_2 also undoes that, so that G H ~ 1 up to its top at any rate
     i_top = int(np.searchsorted(f, top_hz))
     n_w = min(i_top + 1, f.size)  # through the top, so that the magnitude held above it is continuous
-    g1_d = signal.sosfreqz(sos, worN=f[:n_w], fs=fs)[1]
+    g1_d = dsp.sos_response(sos, f[:n_w], fs)
     inv_q[:n_w] *= (1.0 / (1j * w[:n_w] + wc) ** 2) / g1_d
     if i_top < f.size:
         inv_q[i_top:] *= np.abs(inv_q[i_top]) / np.abs(inv_q[i_top:])
     taps = np.fft.irfft(inv_q * np.exp(-2j * np.pi * f * d / fs), nf)[:m]
-    taps = taps * signal.windows.tukey(m, 0.5)
+    taps = taps * dsp.tukey(m, 0.5)
 
     # settling of G_1: envelope of its impulse response
     n_imp = int(60 / corner_hz * fs / (2 * np.pi)) + 16
-    imp = signal.sosfilt(sos, np.r_[1.0, np.zeros(n_imp - 1)])
+    imp = dsp.sosfilt(sos, np.r_[1.0, np.zeros(n_imp - 1)])
     env = np.abs(imp)
     above = np.nonzero(env > settle_rel * env.max())[0]
     settle = int(above[-1] + 1) + m
@@ -266,7 +256,7 @@ def _zero_input_responses(sos: np.ndarray, n: int) -> np.ndarray:
     for j in range(2 * n_s):
         zi = np.zeros((n_s, 2))
         zi.flat[j] = 1.0
-        phi[j] = signal.sosfilt(sos, np.zeros(n), zi=zi)[0]
+        phi[j] = dsp.sosfilt(sos, np.zeros(n), zi=zi)[0]
     return phi
 
 
@@ -302,7 +292,7 @@ def settle_initial_state(sos: np.ndarray, u: np.ndarray, n_fit: int) -> tuple[np
     zeros = np.zeros(n)
     for c in range(u.shape[0]):
         # Phi^T s_hat and the state it ends in from one run, so that the two agree exactly
-        y, dz[c] = signal.sosfilt(sos, zeros, zi=s_hat[:, c].reshape(n_s, 2))
+        y, dz[c] = dsp.sosfilt(sos, zeros, zi=s_hat[:, c].reshape(n_s, 2))
         out[c] = u[c] - y
     return out, dz
 
@@ -333,15 +323,15 @@ def prewhiten(accel, design: Prewhitening) -> np.ndarray:
     if design.fit_samples and n:
         # as the stream does it: the first K outputs settled, the rest from the corrected state
         k = min(n, design.fit_samples)
-        u0, zf = signal.sosfilt(design.sos, a[:k], axis=0, zi=np.zeros((design.sos.shape[0], 2, a.shape[1])))
+        u0, zf = dsp.sosfilt(design.sos, a[:k], axis=0, zi=np.zeros((design.sos.shape[0], 2, a.shape[1])))
         u0, dz = settle_initial_state(design.sos, u0.T, k)
         if k < n:
-            u1 = signal.sosfilt(design.sos, a[k:], axis=0, zi=zf - np.moveaxis(dz, 0, 2))[0]
+            u1 = dsp.sosfilt(design.sos, a[k:], axis=0, zi=zf - np.moveaxis(dz, 0, 2))[0]
             u = np.concatenate([u0.T, u1])
         else:
             u = u0.T
     else:
-        u = signal.sosfilt(design.sos, a, axis=0)
+        u = dsp.sosfilt(design.sos, a, axis=0)
     m, d = design.taps.size, design.delay_samples
     up = np.concatenate([np.repeat(u[:1], m - 1, axis=0), u, np.repeat(u[-1:], d, axis=0)])
     y = np.stack([np.convolve(up[:, c], design.taps)[m - 1 + d: m - 1 + d + n] for c in range(a.shape[1])], axis=1)
@@ -370,7 +360,6 @@ class StreamingPrewhitener:
         self._block = self._nfft - (m - 1)
         self._taps_f = sfft.rfft(design.taps, self._nfft)[None, :]
         self._sos = np.ascontiguousarray(design.sos, dtype=float)
-        self._kernel = _load_sosfilt_kernel()
         self._zi: np.ndarray | None = None
         # FIR input window (channel-first): the last M-1 IIR outputs, then up to `block` new ones
         self._buf = np.zeros((self.n_channels, self._nfft))
@@ -394,13 +383,9 @@ class StreamingPrewhitener:
             # scipy's kernel keeps its state as (signals, sections, 2)
             self._zi = np.zeros((self.n_channels, self.design.sos.shape[0], 2))
         u = at - self._a0  # a fresh C-contiguous (C, n) array, filtered in place
-        if self._kernel is not None:
-            # the kernel scipy.signal.sosfilt runs, called directly on our own array: the
-            # same arithmetic without the wrapper's copies of x and zi (about 10 % of G)
-            self._kernel(self._sos, u, self._zi)
-        else:  # pragma: no cover - a scipy without the private kernel
-            u, zi = signal.sosfilt(self._sos, u, axis=-1, zi=np.moveaxis(self._zi, 1, 0))
-            self._zi = np.ascontiguousarray(np.moveaxis(zi, 0, 1))
+        # the kernel scipy.signal.sosfilt runs, called directly on our own array: the
+        # same arithmetic without the wrapper's copies of x and zi (about 10 % of G)
+        dsp.sosfilt_inplace(self._sos, u, self._zi)
         return u
 
     def resettle_cf(self) -> np.ndarray:

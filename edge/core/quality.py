@@ -27,16 +27,14 @@ import math
 import numpy as np
 
 from edge.core.bands import band_weights
-from edge.core.lazy import lazy_module
-
-signal = lazy_module("scipy.signal")  # imported at first use: the daemon's start path stays light (docs/performance.md)
+from edge.core.dsp import hann_periodic  # scipy.signal.get_window("hann", n) without its import (docs/performance.md)
 
 UNCERTAINTY_TOLERANCE_DB = 1.0  # a band whose level is uncertain by more than this is flagged
 
 
 def window_correlations(n: int = 4096, overlap: float = 0.5) -> tuple[np.ndarray, float]:
     """(|r_m|^2 for m = 0, 1, 2, ..., the overlap correlation rho) of the periodic Hann of length n."""
-    w = signal.get_window("hann", n)
+    w = hann_periodic(n)
     w2 = w * w
     s2 = float(np.sum(w2))
     r = np.fft.fft(w2) / s2  # r_m for every lag; Hann: 1, -2/3, 1/6, 0, ...

@@ -50,10 +50,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from edge.core import dsp
 from edge.core.derivation import DerivationConfig, Section, SectionDeriver
-from edge.core.lazy import lazy_module
-
-signal = lazy_module("scipy.signal")  # imported at first use (start-up: docs/performance.md)
 
 __all__ = ["RouteSection", "RouteSectionDeriver"]
 
@@ -102,6 +100,7 @@ class RouteSectionDeriver:
         SectionDeriver(self.fs, self.config, self.n_channels, anti_alias=self.anti_alias)
         self.direction_window_m = float(direction_window_m)
         self._alpha = 1.0 - math.exp(-1.0 / (anchor_time_constant_s * self.fs))
+        self._section = np.array([[self._alpha, 0.0, 0.0, 1.0, self._alpha - 1.0, 0.0]])
         self._hop = self.config.section_hop_m
         self._seg_step = self.config.segment_step_m
         self._seg_len = self.config.segment_length_m
@@ -255,8 +254,9 @@ class RouteSectionDeriver:
             target = p[a:b] - sigma * s[a:b]
             if self._offset is None:
                 self._offset = float(target[0])
-            filtered, _ = signal.lfilter([self._alpha], [1.0, self._alpha - 1.0], target,
-                                  zi=[(1.0 - self._alpha) * self._offset])
+            # y_n = alpha x_n + (1 - alpha) y_(n-1) as one section (scipy.signal.lfilter's
+            # arithmetic, without its import: edge.core.dsp)
+            filtered, _ = dsp.sosfilt(self._section, target, zi=[[(1.0 - self._alpha) * self._offset, 0.0]])
             c[a:b] = sigma * s[a:b] + filtered
             self._offset = float(filtered[-1])
             no_speed = ~have_speed[a:b]

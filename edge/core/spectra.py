@@ -26,12 +26,11 @@ from collections import OrderedDict
 
 import numpy as np
 
+from edge.core import dsp
 from edge.core.inverse import Prewhitening
-from edge.core.lazy import lazy_module
 
-# imported at first use (start-up cost: docs/performance.md)
-sfft = lazy_module("scipy.fft")
-signal = lazy_module("scipy.signal")
+# scipy.fft's transform and scipy.signal's window without their imports (start-up: docs/performance.md)
+sfft = dsp.fft
 
 
 def one_sided_density_scale(n_samples: int, sample_rate_hz: float, window_sq_sum: float,
@@ -112,7 +111,7 @@ class SegmentSpectra:
         if hit is not None:
             self._cache.move_to_end(n)
             return hit
-        w = signal.get_window("hann", n)
+        w = dsp.hann_periodic(n)
         s2 = float(np.sum(w * w))
         k_max = min(self.n_lines, n // 2 + 1)  # Nyquist line k = N/2 is valid
         scale = one_sided_density_scale(n, self.fs, s2, k_max)

@@ -343,6 +343,9 @@ class Daemon:
         self.adc: AdcInput | None = None
         self.gps: GpsInput | None = None
         self.pipeline = None
+        # set by the pipeline thread once it has built the first pipeline (or refused it):
+        # READY does not wait for it (docs/performance.md, start-up)
+        self.pipeline_built = threading.Event()
         self._pipeline_key: tuple | None = None
         self._pipeline_refused: tuple | None = None
         self._utc_offset_s: float | None = None
@@ -410,12 +413,11 @@ class Daemon:
         self.adc = AdcInput(cfg, self.timescale, bus=self._adc_bus)
         self.gps = GpsInput(cfg, self.timescale) if cfg.gps.enabled else None
         self.raw = RawStore(st, self.run_id, self._raw_metadata(self.adc.adc_config), on_closed=self._closed_file)
-        # built here, before any thread of ours receives: building it imports scipy.signal
-        # (about 1 s), and done in the pipeline thread while the ADC thread receives, that
-        # import starved the receiving thread of the GIL on a loaded machine, its frames
-        # waited past the receive-time plausibility window and the clock fit went wrong
-        # (docs/performance.md, start-up)
-        self._pipeline_for(self.adc.adc_config)  # ready for the first fix; rebuilt if the ADC says otherwise
+        # the pipeline is built by the pipeline thread, after READY, while the ADC thread
+        # already receives: its blocks wait in adc_q (bounded; ~0.1 s of numpy work, no
+        # heavy import since edge.core.dsp: the frames do not outlive the receive-time
+        # window, which a 1 s scipy.signal import there once made them do at load 20);
+        # docs/performance.md, start-up
         # 6. threads
         for name, target in (("adc", self._adc_loop), ("pipeline", self._pipeline_loop),
                              ("storage", self._storage_loop)):
@@ -555,6 +557,14 @@ class Daemon:
                            f"dropped so far; the sections they fall in are flagged queue-overflow")
 
     def _pipeline_loop(self) -> None:
+        assert self.adc is not None
+        # first the pipeline for the ADC's configuration (rebuilt if its blocks say otherwise),
+        # before any fix or block is taken: they wait in their queues meanwhile
+        try:
+            self._pipeline_for(self.adc.adc_config)
+        except Exception as exc:  # noqa: BLE001 - the raw data is still recorded
+            self.error(f"pipeline: building: {type(exc).__name__}: {exc}")
+        self.pipeline_built.set()
         next_dog = 0.0
         next_status = time.monotonic() + STATUS_EVERY_S
         dog_every = self.notifier.watchdog_interval_s or 5.0
