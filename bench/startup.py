@@ -6,8 +6,15 @@ set to an AF_UNIX datagram socket of ours), its ADC on python-can's `virtual` in
 wall time from exec to the READY=1 datagram, `--repeat` times, interleaved with two
 baselines in the same run: the bare interpreter (`python -c pass`) and the interpreter
 importing numpy and python-can (what any daemon of ours must import). Printed: median and
-spread (min-max) of each, the load average, and the slowest imports of the start path
-(`python -X importtime`, cumulative, one run).
+spread (min-max) of each, the per-round ratio to the numpy + python-can baseline, the load
+average, and the slowest imports of the start path (`python -X importtime`, cumulative, one run).
+
+Bytecode: an installed roughlog has its modules compiled at install (pip writes the .pyc
+files), as numpy and python-can have theirs. This machine's shell sets
+PYTHONDONTWRITEBYTECODE=1 and runs the tree from source, which would make every start
+compile ours again; so every child here runs with a bytecode cache of its own
+(PYTHONPYCACHEPREFIX in the bench's temporary directory, filled by the warm-up exec), and
+`--source-too` adds the same figure without it (compiled at every start) for comparison.
 
 Run: python bench/startup.py [--repeat 7]
 """
@@ -51,9 +58,19 @@ START_PATH = ("edge.cli", "edge.commands.run", "edge.service.config", "edge.serv
               "drivers.can_source", "drivers.nmea", "can")
 
 
-def _env() -> dict:
+_PYCACHE: list[str] = []  # the bench's bytecode cache directory, once made
+_PROC_CPU: list[float] = []  # CPU of the whole daemon process (all its threads) at each READY
+
+
+def _env(bytecode: bool = True) -> dict:
     env = dict(os.environ)
     env["PYTHONPATH"] = str(ROOT) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    if bytecode and _PYCACHE:
+        env.pop("PYTHONDONTWRITEBYTECODE", None)
+        env["PYTHONPYCACHEPREFIX"] = _PYCACHE[0]
+    elif not bytecode:
+        env["PYTHONDONTWRITEBYTECODE"] = "1"
+        env.pop("PYTHONPYCACHEPREFIX", None)
     return env
 
 
@@ -65,7 +82,7 @@ def _cpu_s(pid: int, tid: int | None = None) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def time_to_ready(workdir: Path, timeout_s: float = 60.0) -> tuple[float, float]:
+def time_to_ready(workdir: Path, timeout_s: float = 60.0, bytecode: bool = True) -> tuple[float, float]:
     """(wall s from exec of the daemon to its READY=1, CPU s of its main thread by then).
 
     The main thread's CPU time is the start path's own work (the derivation's filter design
@@ -77,7 +94,7 @@ def time_to_ready(workdir: Path, timeout_s: float = 60.0) -> tuple[float, float]
     with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as s:
         s.bind(str(sock_path))
         s.settimeout(timeout_s)
-        env = _env()
+        env = _env(bytecode)
         env["NOTIFY_SOCKET"] = str(sock_path)
         with open(workdir / "daemon.log", "ab") as log:
             t0 = time.perf_counter()
@@ -87,6 +104,7 @@ def time_to_ready(workdir: Path, timeout_s: float = 60.0) -> tuple[float, float]
                 while True:
                     if s.recv(4096).startswith(b"READY=1"):
                         wall = time.perf_counter() - t0
+                        _PROC_CPU.append(_cpu_s(proc.pid))
                         return wall, _cpu_s(proc.pid, proc.pid)
             finally:
                 # SIGTERM right after READY (a loaded machine may take its time to stop)
@@ -123,12 +141,16 @@ def slowest_imports(n: int = 8) -> list[tuple[int, str]]:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--repeat", type=int, default=7)
+    ap.add_argument("--source-too", action="store_true",
+                    help="also measure exec to READY with no bytecode cache (every module compiled at start)")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory(prefix="roughlog-startup-") as d:
         work = Path(d)
+        _PYCACHE.append(str(work / "pycache"))
         (work / "cfg.toml").write_text(CONFIG.format(dir=d, pid=os.getpid()))
-        warm = time_to_ready(work)[0]  # first exec: cold page cache for .pyc files
-        ready, cpu, bare, libs, libs_cpu = [], [], [], [], []
+        load0 = os.getloadavg()
+        warm = time_to_ready(work)[0]  # first exec: compiles into the bytecode cache, cold page cache
+        ready, cpu, bare, libs, libs_cpu, src, ratio, proc_cpu = [], [], [], [], [], [], [], []
         for _ in range(args.repeat):
             bare.append(time_exec("pass")[0])
             w, c = time_exec("import numpy, can")
@@ -137,13 +159,24 @@ def main() -> int:
             w, c = time_to_ready(work)
             ready.append(w)
             cpu.append(c)
+            proc_cpu.append(_PROC_CPU[-1])
+            ratio.append(w / libs[-1])
+            if args.source_too:
+                src.append(time_to_ready(work, bytecode=False)[0])
         load = os.getloadavg()
-        print(f"startup: load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}, first (warm-up) exec to READY "
-              f"{warm:.3f} s, excluded")
-        print(f"startup: exec to READY=1 (roughlog run, CAN virtual, GPS off): {_fmt(ready)}; goal <= {GOAL_S} s: "
-              f"{'meets' if statistics.median(ready) <= GOAL_S else 'MISSES'}")
+        print(f"startup: load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} (at the start {load0[0]:.2f}), "
+              f"first (warm-up, compiling) exec to READY {warm:.3f} s, excluded")
+        print(f"startup: exec to READY=1 (roughlog run, CAN virtual, GPS off, bytecode compiled as installed): "
+              f"{_fmt(ready)}; goal <= {GOAL_S} s: {'meets' if statistics.median(ready) <= GOAL_S else 'MISSES'}")
+        print(f"startup: ratio exec to READY / baseline numpy + python-can, per round: median "
+              f"{statistics.median(ratio):.2f} (min {min(ratio):.2f}, max {max(ratio):.2f})")
+        if src:
+            print(f"startup: exec to READY=1 without a bytecode cache (PYTHONDONTWRITEBYTECODE=1: ours compiled "
+                  f"at every start): {_fmt(src)}")
         print(f"startup: CPU of the daemon's main thread at READY=1 (its own start path, load-independent): "
               f"{_fmt(cpu)}")
+        print(f"startup: CPU of the whole daemon process at READY=1 (all threads; the pipeline thread builds the "
+              f"derivation meanwhile): {_fmt(proc_cpu)}")
         print(f"startup: baseline bare interpreter (python -c pass): {_fmt(bare)}")
         print(f"startup: baseline interpreter + import numpy, can: {_fmt(libs)}; its CPU {_fmt(libs_cpu)}")
         print(f"startup: ours beyond numpy + python-can: {statistics.median(ready) - statistics.median(libs):.3f} s "

@@ -44,7 +44,7 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
         prog="roughlog",
         description="Rail roughness spectra (EN 15610 one-third octaves, dB re 1 um) from axle-box vibration.",
     )
-    parser.add_argument("--version", action="version", version=f"roughlog {version()}")
+    parser.add_argument("--version", action=_VersionAction)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     for name, (module_name, help_text) in COMMANDS.items():
@@ -53,6 +53,19 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
         if only is None or only == name:
             importlib.import_module(module_name).configure(p)
     return parser
+
+
+class _VersionAction(argparse.Action):
+    """`--version`: the version looked up when asked for, not at every start (importlib.metadata
+    costs 30-60 ms: the daemon's start-up, docs/performance.md)."""
+
+    def __init__(self, option_strings, dest=argparse.SUPPRESS, default=argparse.SUPPRESS,
+                 help="show program's version number and exit"):
+        super().__init__(option_strings=option_strings, dest=dest, default=default, nargs=0, help=help)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        print(f"roughlog {version()}")
+        parser.exit()
 
 
 def version() -> str:

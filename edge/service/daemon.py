@@ -35,7 +35,6 @@ import os
 import signal
 import threading
 import time
-import uuid
 from pathlib import Path
 from typing import Any, Callable
 
@@ -164,7 +163,8 @@ def _utc_iso(t_s: float | None) -> str | None:
 def default_run_id(vehicle_id: str | None) -> str:
     """``<vehicle>-<UTC start>``: unique per start, and carrying the date the uploader files it under."""
     stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
-    return f"{vehicle_id or 'roughlog'}-{stamp}-{uuid.uuid4().hex[:4]}"
+    # 2 random bytes, as uuid4().hex[:4] gave, without uuid's import (start-up: docs/performance.md)
+    return f"{vehicle_id or 'roughlog'}-{stamp}-{os.urandom(2).hex()}"
 
 
 # ---------------------------------------------------------------------------
