@@ -22,6 +22,7 @@ Pure functions, no I/O.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -32,8 +33,13 @@ from edge.core.dsp import hann_periodic  # scipy.signal.get_window("hann", n) wi
 UNCERTAINTY_TOLERANCE_DB = 1.0  # a band whose level is uncertain by more than this is flagged
 
 
+@functools.lru_cache(maxsize=8)
 def window_correlations(n: int = 4096, overlap: float = 0.5) -> tuple[np.ndarray, float]:
-    """(|r_m|^2 for m = 0, 1, 2, ..., the overlap correlation rho) of the periodic Hann of length n."""
+    """(|r_m|^2 for m = 0, 1, 2, ..., the overlap correlation rho) of the periodic Hann of length n.
+
+    Cached (a few configurations per process) and returned read-only: every section's
+    uncertainty asks for it, and computing it (a 4096-point window and FFT, 0.75 ms) was
+    a quarter of the derivation's CPU time (docs/performance.md)."""
     w = hann_periodic(n)
     w2 = w * w
     s2 = float(np.sum(w2))
@@ -41,6 +47,7 @@ def window_correlations(n: int = 4096, overlap: float = 0.5) -> tuple[np.ndarray
     r2 = np.abs(r[: n // 2]) ** 2
     shift = round(overlap * n)
     rho = float(np.sum(w[shift:] * w[: n - shift]) / s2) if 0 < shift < n else 0.0
+    r2.setflags(write=False)
     return r2, rho
 
 
