@@ -28,6 +28,15 @@ time is the fairer figure.
 
 Usage: python bench/sim.py [--ivp-length-m 2] [--full-ivp] [--seed 1]
 
+``--ratio [--repeat 5]``: the fair figure of the comparison (issue 21): BLAS/OpenMP
+threads pinned to one for both sides before numpy is imported (solve_ivp's dense LU
+otherwise takes both cores, counted against it in CPU time), one warm-up round of each
+reported apart (solve_ivp's first run in a process is much slower than the next ones),
+then interleaved rounds on the short record of `simulate` (auto, 40 kHz internal: the
+setting at least as accurate as Radau rtol 0.05) and `solve_ivp` (Radau, rtol 0.05):
+CPU per round, the ratio per round (median and spread), each side's accuracy against
+the exact reference, the load average.
+
 ``--varying``: a pass at varying speed (5 m/s + 1.6 m/s^2 over the paper's 30.5 m
 profile, Table 2), today's stepper (sim.model.simulate, method "step") beside the
 fast pass (sim.route_model.PassModel: closed-form impulse responses + FFT
@@ -50,6 +59,11 @@ import time
 # would shadow the `sim` package: drop that entry before importing the simulator.
 _HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path[:] = [p for p in sys.path if os.path.abspath(p or os.curdir) != _HERE]
+
+# one thread for both sides: BLAS/OpenMP pools are sized when numpy is imported, so the
+# limits are set before that import (afterwards they do nothing); the caller may override
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
 
 import numpy as np
 import scipy.linalg as sla
@@ -303,8 +317,58 @@ def whole_day(out_dir: str) -> None:
     print(_load())
 
 
+def fair_ratio(seed: int, length_m: float, repeat: int) -> None:
+    """`--ratio`: simulate (auto, 40 kHz) against solve_ivp (Radau, rtol 0.05), interleaved, threads pinned."""
+    import statistics
+
+    params = VehicleTrack()
+    opt = ModelOptions()
+    profile = generate_profile(RoughnessSpec(), seed=seed)
+    mesh = _build_mesh(params, opt)
+    duration = length_m / V_MPS
+
+    def one_sim():
+        return timed_sim(profile, length_m, "auto", min_internal_rate_hz=40000.0)
+
+    def one_ivp():
+        t0, c0 = time.perf_counter(), time.process_time()
+        acc, _, nfev, nlu = ivp(mesh, params, profile, V_MPS, duration, FS_HZ, 0.05)
+        return acc, time.perf_counter() - t0, time.process_time() - c0
+
+    load0 = os.getloadavg()
+    res_w, wall_sw, cpu_sw = one_sim()
+    acc_w, wall_iw, cpu_iw = one_ivp()
+    ref = reference(mesh, params, res_w.roughness_m, FS_HZ, V_MPS)
+    _, l_ref = band_levels(ref, FS_HZ, V_MPS, len(ref))
+    err_s = float(np.max(np.abs(band_levels(res_w.accel_mps2, FS_HZ, V_MPS, len(ref))[1] - l_ref)))
+    err_i = float(np.max(np.abs(band_levels(acc_w, FS_HZ, V_MPS, len(ref))[1] - l_ref)))
+    sim_cpu, ivp_cpu, ratios = [], [], []
+    for _ in range(repeat):
+        sim_cpu.append(one_sim()[2])
+        ivp_cpu.append(one_ivp()[2])
+        ratios.append(ivp_cpu[-1] / sim_cpu[-1])
+    load = os.getloadavg()
+
+    def fmt(xs):
+        return f"median {statistics.median(xs):.3f} s (min {min(xs):.3f}, max {max(xs):.3f}, n={len(xs)})"
+
+    print(f"sim ratio: load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} (at the start {load0[0]:.2f}); threads "
+          f"OMP={os.environ.get('OMP_NUM_THREADS')} OPENBLAS={os.environ.get('OPENBLAS_NUM_THREADS')}; "
+          f"{length_m:g} m = {duration:g} s simulated, {repeat} interleaved rounds after one warm-up round")
+    print(f"sim ratio warm-up round (excluded): simulate {cpu_sw:.3f} s CPU ({wall_sw:.3f} s wall), solve_ivp "
+          f"{cpu_iw:.3f} s CPU ({wall_iw:.3f} s wall)")
+    print(f"sim ratio [simulate auto, internal rate 40 kHz, max |dL| {err_s:.4f} dB]: {fmt(sim_cpu)} CPU")
+    print(f"sim ratio baseline [solve_ivp Radau rtol=0.05, max |dL| {err_i:.4f} dB]: {fmt(ivp_cpu)} CPU")
+    print(f"sim ratio solve_ivp / simulate CPU, per round: median {statistics.median(ratios):.1f}x "
+          f"(min {min(ratios):.1f}, max {max(ratios):.1f}); goal >= 20x: "
+          f"{'meets' if statistics.median(ratios) >= 20 else 'MISSES'}"
+          f"{'' if err_s <= err_i else ' (the simulate setting is LESS accurate here)'}")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--ratio", action="store_true", help="the repeated, thread-pinned simulate / solve_ivp ratio")
+    ap.add_argument("--repeat", type=int, default=5, help="with --ratio: interleaved rounds after the warm-up")
     ap.add_argument("--ivp-length-m", type=float, default=2.0, help="length for the solve_ivp comparison [m]")
     ap.add_argument("--full-ivp", action="store_true", help="also run solve_ivp (rtol 0.05) on the full 30.5 m")
     ap.add_argument("--seed", type=int, default=1)
@@ -313,6 +377,9 @@ def main(argv=None) -> int:
     ap.add_argument("--day-pass", type=int, default=11, help="with --varying: which pass of the built-in day to time")
     ap.add_argument("--day", metavar="DIR", default=None, help="write the built-in service day to DIR and time it")
     args = ap.parse_args(argv)
+    if args.ratio:
+        fair_ratio(args.seed, args.ivp_length_m, args.repeat)
+        return 0
     if args.validation:
         validation()
         return 0
@@ -384,7 +451,8 @@ def main(argv=None) -> int:
                 continue
             best = min(ok, key=lambda r: r[2])
             print(f"ratio [{label}] {name.split(' (')[0]} ({err:.4f} dB) / {best[0]} ({best[3]:.4f} dB, equal or "
-                  f"better accuracy): {wall / best[1]:.1f}x wall, {cpu / best[2]:.1f}x cpu")
+                  f"better accuracy): {wall / best[1]:.1f}x wall, {cpu / best[2]:.1f}x cpu (one run each, "
+                  f"solve_ivp's the first in the process: --ratio gives the repeated figure)")
         if label == "short" and "full" in results:
             # solve_ivp's cost grows in proportion to the simulated time (fixed step-size regime)
             for name, wall, cpu, err in rows:
