@@ -104,3 +104,28 @@ def test_fft_is_scipys_transform():
         assert np.array_equal(a, b)
     assert np.max(np.abs(a - b)) <= 1e-13 * np.max(np.abs(b))
     assert math.isclose(float(np.sum(x[0] ** 2)), float(np.sum(np.abs(np.fft.fft(x[0])) ** 2)) / 4000, rel_tol=1e-12)
+
+
+def test_scipy_signal_imported_after_the_kernel_alone_still_works():
+    # the daemon loads the kernel without scipy.signal; a later `import scipy.signal` in the
+    # same process (a plot, a depot command) must share it, not fail on a second load
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    code = """
+import sys
+import numpy as np
+from edge.core import dsp
+assert dsp._sosfilt_kernel() is not None and "scipy.signal" not in sys.modules
+from scipy import signal
+sos = dsp.double_pole_sos(0.5, 1e4)
+x = np.random.default_rng(0).standard_normal((2, 500))
+assert np.array_equal(signal.sosfilt(sos, x), dsp.sosfilt(sos, x))
+print("ok")
+"""
+    root = Path(__file__).resolve().parents[1]
+    env = dict(os.environ, PYTHONPATH=str(root) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=600)
+    assert r.returncode == 0 and r.stdout.strip() == "ok", r.stderr
