@@ -6,9 +6,10 @@ the daemon builds its derivation at every start (docs/performance.md, start-up).
 derivation needs of them is small: the periodic Hann window, a Tukey window, the
 frequency response of second-order sections, the bilinear transform of a double real
 pole, and the second-order-section recursion. They are computed here with numpy in the
-same arithmetic, in the same order, as scipy 1.11-1.17 does (equal to the last bit on
-numpy >= 2, tests/test_dsp.py checks it against scipy.signal); the recursion is scipy's
-own compiled kernel, loaded from its file without the package around it.
+same arithmetic, in the same order, as scipy.signal does (tests/test_dsp.py checks them
+equal to the installed scipy.signal's to the last bit, and against closed forms); the
+recursion is scipy's own compiled kernel, loaded from its file without the package
+around it (scipy.signal.sosfilt itself where that file is not found).
 
 All functions are pure (the inputs are not modified) except `sosfilt_inplace`.
 """
