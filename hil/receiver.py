@@ -13,15 +13,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import signal
 import sys
-import threading
 import time
 
 
 def main(argv: list[str] | None = None) -> int:
     from drivers.can_adc import AdcDecoder
     from drivers.can_source import BusConfig, CanSource
+    from edge.service.daemon import SignalFlag
 
     p = argparse.ArgumentParser(prog="python -m hil.receiver", description=__doc__.splitlines()[0])
     p.add_argument("bus", help="INTERFACE:CHANNEL[,key=value...] (drivers.can_source.BusConfig.parse)")
@@ -30,9 +29,10 @@ def main(argv: list[str] | None = None) -> int:
                    help="exit this long after the last frame (0: only on SIGTERM)")
     args = p.parse_args(argv)
 
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    # the handler only records the signal; the loop below polls it at get_batch's 50 ms
+    # timeout (an Event.set() in the handler can wait for ever on a lock the main thread
+    # holds: a second SIGTERM arriving inside the first handler's set(); SignalFlag)
+    stop = SignalFlag().install()
     dec = AdcDecoder(args.adc_id)
     src = CanSource(BusConfig.parse(args.bus)).start()
     t_open = time.monotonic() + 10
@@ -54,7 +54,7 @@ def main(argv: list[str] | None = None) -> int:
             samples_ok += b.n_samples - b.n_lost
             samples_lost += b.n_lost
 
-    while not stop.is_set():
+    while not stop:
         msgs, rx = src.get_batch(4096, 0.05)
         now = time.monotonic()
         if msgs:
