@@ -1,22 +1,35 @@
-"""Soak: the daemon's storage, status and wire decoders together, for `--minutes`, under
-hostile input and a disk filled and freed twice (issue 16). Prints counters that must add up.
+"""Soak: the whole daemon, in real time, for `--minutes`, under hostile input, a disk filled and
+freed twice and an upload in progress (issue 16). Prints counters that must add up.
 
-What runs, in real time, in one process:
+What runs, in one process:
 
-- the daemon's own storage thread (`Daemon._storage_loop`, its quota, `SummaryStore`,
-  `RawStore`) on a tmpfs this script mounts (root) as the data directory;
-- the ADC: `AdcEncoder` frames at 4 channels x 10 kHz over CAN FD, FUZZED on the way
-  (frames dropped, duplicated, swapped, re-sent with an overlapping counter, random ids and
-  lengths and bytes in between) into the real `AdcDecoder`; its blocks go to storage;
-- the GPS: RMC+GGA at 10 Hz into the real `NmeaDecoder`, with hostile sentences between
-  (impossible dates, checksummed garbage, binary noise, over-long lines);
-- summary records at about the rate of 4 channels of 22 m sections at 15 m/s;
-- the status server (`StatusServer` on `Daemon.status`) polled by 8 clients every 50 ms;
+- the real daemon (`edge.service.daemon.Daemon.start`: its ADC, pipeline, storage and upload
+  threads, its status server, its quota) with its data directory on a tmpfs this script
+  mounts (root), deriving sections from what it receives and writing summary records;
+- the ADC: `AdcEncoder` frames at 4 channels x 10 kHz over CAN FD on a python-can
+  ``virtual`` bus into the daemon's CAN source, FUZZED on the way (frames dropped,
+  duplicated, swapped, re-sent with an overlapping counter; frames of random id, length
+  and bytes in between);
+- the GPS: RMC+GGA at 10 Hz on a real pty, the tram moving north at 15 m/s, with a hostile
+  sentence in every epoch (impossible dates, checksummed garbage, binary noise, over-long
+  lines);
+- the depot: a real nginx on loopback (`tests.upload_helpers.Nginx`, as the upload tests
+  use); the daemon uploads its closed summaries and raw files to it, raw files at a capped
+  rate (`--upload-bps`) so that a transfer is in progress most of the time, also while the
+  disk is full;
+- the status socket polled by 8 clients every 50 ms;
 - the disk filled to 100 % (dd, kept full) at 20 % and 60 % of the run for 10 % of it each,
   then freed.
 
-Not in it: an upload in progress (the uploader's faults are in tests/test_upload_*.py), and
-the derivation itself (records are synthetic; `bench/daemon.py` runs the whole daemon).
+Afterwards it counts what is on the disk and on the depot: ADC slots sent = decoded +
+flagged lost; raw messages (accel, NMEA, fixes) the daemon's raw store took = in its files (counted as each
+closed, before the quota could delete it) + lost with a given-up chunk; samples decoded =
+samples in raw files + those of the blocks flagged as not recorded (status
+``disk.raw_samples_not_recorded``) + those of the messages lost with a given-up chunk (none
+unless some were); sections derived = unique
+records in the summaries + pending + flagged lost, none duplicated, no torn line; every
+closed summaries file on the depot with the same SHA-256 (but the one closed at the stop,
+which waits for the next start). The figures are in the issue's note and CHANGELOG.
 
     python bench/soak.py --minutes 30
 """
@@ -25,8 +38,12 @@ from __future__ import annotations
 
 import argparse
 import collections
+import datetime as _dt
+import hashlib
 import json
+import logging
 import os
+import queue
 import sys
 import tempfile
 import threading
@@ -36,21 +53,24 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path[:] = [str(ROOT)] + [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
 
+import can
 import numpy as np
-from mcap.reader import make_reader
 
-from drivers.can_adc import SAMPLE_ID_FD, AdcDecoder, AdcEncoder
-from drivers.nmea import NmeaDecoder
+from drivers.can_adc import AdcEncoder
 from drivers.types import AdcConfig
 from edge.formats import rawlog
 from edge.service.config import MiB, config_from_mapping
 from edge.service.daemon import Daemon
-from edge.service.status import StatusServer, query_status
-from edge.service.storage import Quota, RawStore, SummaryStore, record_key
+from edge.service.status import query_status
+from edge.service.storage import record_key
+from hil.ptypair import PtyPair
 from tests.fs_helpers import DiskHog, small_tmpfs
+from tests.upload_helpers import Nginx
 
 RATE_HZ = 10000.0
 N_CH = 4
+SPEED_MPS = 15.0
+FD_LENGTHS = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)  # what a CAN FD frame can carry
 
 
 def _sentence(body: str) -> bytes:
@@ -60,56 +80,97 @@ def _sentence(body: str) -> bytes:
     return f"${body}*{cs:02X}\r\n".encode()
 
 
-def _runs(valid: np.ndarray) -> int:
-    """Runs of True in `valid`: the accel messages `RawWriter.write_sample_block` writes for a block."""
-    v = np.concatenate(([False], np.asarray(valid, bool)))
-    return int(np.count_nonzero(v[1:] & ~v[:-1]))
+def _nmea_epoch(t_utc_s: float, north_m: float) -> bytes:
+    """RMC + GGA for UTC `t_utc_s` (to 0.1 s), `north_m` north of 48 07.038 N 11 31.000 E, at 15 m/s."""
+    tenths = int(round(t_utc_s * 10))
+    d = _dt.datetime.fromtimestamp(tenths // 10, _dt.timezone.utc)
+    tod = f"{d:%H%M%S}.{tenths % 10}0"
+    lat_min = 7.038 + north_m / 1852.0  # one minute of latitude is 1852 m
+    lat = f"48{lat_min:08.5f}"
+    knots = SPEED_MPS * 3600.0 / 1852.0
+    return (_sentence(f"GPRMC,{tod},A,{lat},N,01131.000,E,{knots:.2f},0.0,{d:%d%m%y},,,A")
+            + _sentence(f"GPGGA,{tod},{lat},N,01131.000,E,1,08,0.9,545.4,M,46.9,M,,"))
 
 
-def _accel_firsts(path: Path) -> list[int]:
-    with open(path, "rb") as f:
-        reader = make_reader(f)
-        return [rawlog.decode_accel_block(m.data).first_counter
-                for _, _, m in reader.iter_messages(topics=[rawlog.TOPIC_ACCEL])]
+def _raw_counts(path: Path) -> tuple[int, int]:
+    """(messages but the metadata, samples) in a raw file, read with the project's reader."""
+    n_msg = n_samples = 0
+    for item in rawlog.RawReader(path):
+        if not isinstance(item, rawlog.RunMetadata):
+            n_msg += 1
+        if isinstance(item, rawlog.AccelBlock):
+            n_samples += int(item.counts.shape[0])
+    return n_msg, n_samples
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--minutes", type=float, default=30.0)
     ap.add_argument("--tmpfs-mib", type=int, default=48)
+    ap.add_argument("--upload-bps", type=int, default=250_000, help="the uploader's bandwidth cap, bytes/s")
     args = ap.parse_args(argv)
     run_s = args.minutes * 60.0
     print(f"soak: {args.minutes:g} min, load average at start {os.getloadavg()[0]:.2f} (cores {os.cpu_count()})")
     work = Path(tempfile.mkdtemp(prefix="roughlog-soak-"))
-    with small_tmpfs(work / "mnt", args.tmpfs_mib * MiB) as mnt:
-        cfg = config_from_mapping({"vehicle": {"id": "soak-tram"}, "storage": {
-            "data_dir": str(mnt / "data"), "quota_bytes": 1024 * MiB, "reserve_bytes": 1 * MiB,
-            "rotate_interval_s": 60.0, "chunk_size_bytes": 64 * 1024}}, source="soak")
-        d = Daemon(cfg, run_id="soak")
+    logging.basicConfig(filename=str(work / "daemon.log"), level=logging.INFO,
+                        format="%(asctime)s %(levelname)s %(message)s")
+    channel = f"soak-adc-{os.getpid()}"
+    with small_tmpfs(work / "mnt", args.tmpfs_mib * MiB) as mnt, Nginx(work / "depot") as depot, \
+            PtyPair() as gps_pty, \
+            can.Bus(interface="virtual", channel=channel, receive_own_messages=False) as tx_bus:
+        cfg = config_from_mapping({
+            "vehicle": {"id": "soak-tram"},
+            "sources": {"adc": {"kind": "can", "sample_rate_hz": RATE_HZ, "adc_id": 0,
+                                "can": {"interface": "virtual", "channel": channel, "fd": True}},
+                        "gps": {"port": gps_pty.slave_path, "baud": 115200}},
+            "channels": [{"id": i, "axle_box": box, "side": side, "scale_mps2_per_count": 0.01}
+                         for i, (box, side) in enumerate((("1L", "left"), ("1R", "right"),
+                                                          ("2L", "left"), ("2R", "right")))],
+            "storage": {"data_dir": str(mnt / "data"), "quota_bytes": 1024 * MiB, "reserve_bytes": 1 * MiB,
+                        "rotate_interval_s": 60.0, "chunk_size_bytes": 64 * 1024},
+            "status": {"socket": str(work / "status.sock")},
+            "upload": {"base_url": depot.url, "send_raw": True, "bandwidth_bytes_per_s": args.upload_bps,
+                       "backoff_initial_s": 2.0, "backoff_max_s": 30.0}}, source="soak")
         st = cfg.storage
-        for p in (st.data_dir, st.raw_dir, st.summaries_dir):
-            p.mkdir(parents=True, exist_ok=True)
-        closed_blocks: dict[str, int] = {}
+        d = Daemon(cfg, run_id="soak")
+        # Each closed raw file is counted (in a thread of ours, promptly) before the quota may
+        # delete it: the daemon's own hook, called as it is, then the path noted.
+        closed_raw: "queue.Queue[Path]" = queue.Queue()
+        counted: dict[str, tuple[int, int]] = {}
+        gone_before_counted: list[str] = []
+        hook = d._closed_file
 
-        def on_raw_closed(p: Path) -> None:
-            closed_blocks[p.name] = len(_accel_firsts(p))
+        def on_closed(p: Path) -> None:
+            hook(p)
+            if p.suffix == ".mcap":
+                closed_raw.put(p)
 
-        d.quota = Quota(st, log=lambda m: None)
-        d.summaries = SummaryStore(st.summaries_dir, d.run_id)
-        d.raw = RawStore(st, d.run_id, rawlog.RunMetadata(sample_rate_hz=RATE_HZ,
-                                                          scale_mps2_per_count=(0.01,) * N_CH, run_id=d.run_id),
-                         on_closed=on_raw_closed)
-        storage = threading.Thread(target=d._storage_loop, name="storage", daemon=True)
-        storage.start()
-        status = StatusServer(work / "status.sock", d.status, log=lambda m: None)
-        status.start()
+        d._closed_file = on_closed  # type: ignore[method-assign]
+
+        def counter() -> None:
+            while True:
+                p = closed_raw.get()
+                if p is None:
+                    return
+                try:
+                    counted[p.name] = _raw_counts(p)
+                except FileNotFoundError:
+                    gone_before_counted.append(p.name)
+
+        counting = threading.Thread(target=counter, name="raw-counter", daemon=True)
+        counting.start()
+        d.start()
         stop = threading.Event()
-        polls = collections.Counter()
+        polls: collections.Counter = collections.Counter()
 
         def poller() -> None:
             while not stop.is_set():
                 try:
-                    s = query_status(status.path, timeout_s=5.0)
+                    s = query_status(cfg.status.socket, timeout_s=5.0)
                     polls["ok" if "disk" in s else "bad"] += 1
                 except Exception:  # noqa: BLE001 - counted
                     polls["failed"] += 1
@@ -123,17 +184,14 @@ def main(argv: list[str] | None = None) -> int:
 
         acfg = AdcConfig(adc_id=0, sample_rate_hz=RATE_HZ, n_channels=N_CH, scale_mps2_per_count=0.01)
         enc = AdcEncoder(acfg, fd=True)
-        dec = AdcDecoder(0, acfg)
-        nmea = NmeaDecoder()
         rng = np.random.default_rng(16)
-        fuzz = collections.Counter()
-        n = collections.Counter()
+        fuzz: collections.Counter = collections.Counter()
+        n: collections.Counter = collections.Counter()
+        upload_busy = 0
         t0 = time.monotonic()
         tick_s = 0.02
         k = 0
-        rec_i = 0
         full_now = False
-        epoch_ds = 0
         while (now := time.monotonic()) - t0 < run_s:
             el = now - t0
             want_full = any(a <= el < b for a, b in fills)
@@ -143,85 +201,69 @@ def main(argv: list[str] | None = None) -> int:
                 n["fills" if want_full else "frees"] += 1
             # ADC: tick_s of samples, frames fuzzed
             counts = rng.integers(-2000, 2000, size=(int(RATE_HZ * tick_s), N_CH)).astype(np.int16)
-            msgs = enc.feed(counts)
-            ids = [SAMPLE_ID_FD] * len(msgs)
-            datas = [bytes(m.data) for m in msgs]
-            out_ids, out_datas = [], []
-            for i, data in enumerate(datas):
+            out: list[can.Message] = []
+            for m in enc.feed(counts):
                 r = rng.random()
                 if r < 0.002:
                     fuzz["dropped"] += 1
                     continue
-                out_ids.append(ids[i])
-                out_datas.append(data)
+                out.append(m)
                 if r < 0.004:
                     fuzz["duplicated"] += 1
-                    out_ids.append(ids[i])
-                    out_datas.append(data)
+                    out.append(m)
                 elif r < 0.006:
                     fuzz["overlapping"] += 1
-                    c = int.from_bytes(data[:4], "little") + int(rng.integers(1, enc.k))
-                    out_ids.append(ids[i])
-                    out_datas.append(c.to_bytes(4, "little") + data[4:])
+                    c = int.from_bytes(m.data[:4], "little") + int(rng.integers(1, enc.k))
+                    out.append(can.Message(arbitration_id=m.arbitration_id, is_extended_id=False, is_fd=True,
+                                           bitrate_switch=True, data=c.to_bytes(4, "little") + bytes(m.data[4:])))
                 elif r < 0.010:
                     fuzz["garbage"] += 1
-                    out_ids.append(int(rng.integers(-1, 0x800)))
-                    out_datas.append(rng.bytes(int(rng.integers(0, 65))))
-            if len(out_ids) > 2 and rng.random() < 0.05:
+                    out.append(can.Message(arbitration_id=int(rng.integers(0, 0x800)), is_extended_id=False,
+                                           is_fd=True, data=rng.bytes(FD_LENGTHS[int(rng.integers(0, 16))])))
+            if len(out) > 2 and rng.random() < 0.05:
                 fuzz["swapped"] += 1
-                out_ids[0], out_ids[1] = out_ids[1], out_ids[0]
-                out_datas[0], out_datas[1] = out_datas[1], out_datas[0]
-            blocks = dec.decode_frames(np.array(out_ids, np.int64), out_datas, np.full(len(out_ids), now))
-            blocks += dec.poll(now)
-            for b in blocks:
-                n["blocks"] += _runs(b.valid)  # the raw file holds one accel message per run of valid rows
-                if not d.store_q.put(("block", b, time.time_ns())):
-                    n["blocks_queue_dropped"] += 1
-            # GPS at 10 Hz, hostile sentences between
+                out[0], out[1] = out[1], out[0]
+            for m in out:
+                tx_bus.send(m)
+            # GPS at 10 Hz, a hostile sentence before each epoch
             if k % 5 == 0:
-                epoch_ds = (epoch_ds + 1) % 864000  # tenths of a second: no float drift to "60.00"
-                hh, rem = divmod(epoch_ds, 36000)
-                mm, ds = divmod(rem, 600)
-                tod = f"{hh:02d}{mm:02d}{ds // 10:02d}.{ds % 10}0"
-                good = (_sentence(f"GPRMC,{tod},A,4807.038,N,01131.000,E,10.0,84.4,160126,,,A")
-                        + _sentence(f"GPGGA,{tod},4807.038,N,01131.000,E,1,08,0.9,545.4,M,46.9,M,,"))
                 n["gps_epochs_sent"] += 1
+                good = _nmea_epoch(time.time(), SPEED_MPS * el)
                 hostile = [_sentence("GPRMC,123519,A,4807.038,N,01131.000,E,022.4,084.4,310299,003.1,W"),
-                           _sentence(f"GPZDA,{tod},32,13,20{int(rng.integers(0, 99)):02d},00,00"),
+                           _sentence(f"GPZDA,123519.00,32,13,20{int(rng.integers(0, 99)):02d},00,00"),
                            rng.bytes(int(rng.integers(1, 80))),
                            b"$GPGGA," + b"9" * 400 + b"\r\n",
                            _sentence("".join(chr(int(c)) for c in rng.integers(32, 127, 40)))]
-                h = hostile[int(rng.integers(0, len(hostile)))]
                 n["gps_hostile_sent"] += 1
-                for f in nmea.feed(h + b"\r\n" + good, now):
-                    n["gps_fixes_valid" if f.valid else "gps_fixes_void"] += 1
-            # records: ~11 per second (4 channels, a 22 m section every 1.5 s at 15 m/s)
-            while rec_i < int(el * 11):
-                d.store_q.put_always(("record", {"run_id": "soak", "vehicle_id": "soak-tram", "channel": rec_i % 4,
-                                                 "section": rec_i // 4, "time_start_utc": f"t{rec_i}",
-                                                 "bands_db": [round(float(x), 2) for x in rng.normal(0, 5, 40)]}))
-                rec_i += 1
+                gps_pty.write(hostile[int(rng.integers(0, len(hostile)))] + b"\r\n" + good, timeout_s=0.05)
+            if k % 50 == 0:  # once a second: is a transfer in progress?
+                n["upload_samples"] += 1
+                upload_busy += depot.body_in_progress()
             k += 1
             time.sleep(max(0.0, t0 + k * tick_s - time.monotonic()))
         fuzz_s = time.monotonic() - t0
         hog.close()
-        blocks = dec.flush()
-        for b in blocks:
-            n["blocks"] += _runs(b.valid)
-            d.store_q.put_always(("block", b, time.time_ns()))
-        for f in nmea.flush(time.monotonic()):
-            n["gps_fixes_valid" if f.valid else "gps_fixes_void"] += 1
-        time.sleep(3.0)  # storage drains, the quota sees the space, raw files given up are salvaged
+        # the summaries files closed so far reach the depot (the uploader's idle poll is 30 s)
+        t_wait = time.monotonic()
+        while time.monotonic() - t_wait < 240.0:
+            up = d.status()["upload"] or {}
+            if up.get("queue_summary_files") == 0 and time.monotonic() - t_wait > 5.0:
+                break
+            time.sleep(1.0)
+        wait_s = time.monotonic() - t_wait
         stop.set()
         for t in pollers:
             t.join(10)
-        final = d.status()["disk"]
-        d._pipeline_done.set()
-        storage.join(60)
-        status.close()
+        status_served = d.status_server.served if d.status_server else -1
+        status_dropped = d.status_server.dropped_slow if d.status_server else -1
+        final = d.status()
+        stopped = d.stop()
+        closed_raw.put(None)  # type: ignore[arg-type]
+        counting.join(120)
+        c = d.adc.totals() if d.adc else None
+        gstats = d.gps.reader.stats if d.gps else None
 
-        # count what is on disk
-        on_disk = {p.name: len(_accel_firsts(p)) for p in st.raw_dir.glob("*.mcap")}
+        # count what is on disk and on the depot
         recs = []
         torn = 0
         for p in st.summaries_dir.glob("*.jsonl"):
@@ -231,40 +273,67 @@ def main(argv: list[str] | None = None) -> int:
                 except ValueError:
                     torn += 1
         keys = {record_key(r) for r in recs}
-        c = dec.counters
+        on_depot = {Path(rel).name: sha for rel, sha in depot.files().items()}
+        summaries = sorted(st.summaries_dir.glob("*.jsonl"))
+        last_summary = max(summaries, key=lambda p: p.stat().st_mtime_ns, default=None)
+        sum_up = [p for p in summaries if on_depot.get(p.name) == _sha256(p)]
+        sum_not = [p for p in summaries if p not in sum_up]
+        recs_up = sum(len(p.read_bytes().splitlines()) for p in sum_up)
+        raw_files = sorted(st.raw_dir.glob("*.mcap"))
+        raw_up = [p for p in raw_files if on_depot.get(p.name) == _sha256(p)]
+        raw_up_deleted = [name for name in counted if name not in {p.name for p in raw_files} and name in on_depot]
+        assert c is not None and gstats is not None
         slots_sent = enc.counter
-        blocks_in_files = sum(on_disk.values())
-        blocks_in_deleted = sum(v for name, v in closed_blocks.items() if name not in on_disk)
+        msgs_counted = sum(v[0] for v in counted.values())
+        samples_counted = sum(v[1] for v in counted.values())
+        disk = final["disk"]
+        raw = d.raw
+        assert raw is not None
+        not_recorded = d.raw_samples_not_recorded
+        in_lost_chunks = c.samples_ok - samples_counted - not_recorded
 
-        print(f"run {fuzz_s:.0f} s; disk filled {n['fills']} times, freed {n['frees']}; "
-              f"load average at end {os.getloadavg()[0]:.2f}")
+        print(f"run {fuzz_s:.0f} s (+ {wait_s:.0f} s for the uploads); disk filled {n['fills']} times, freed "
+              f"{n['frees']}; load average at end {os.getloadavg()[0]:.2f}")
         print(f"adc fuzz: {dict(fuzz)}")
         print(f"adc slots sent {slots_sent} = decoded valid {c.samples_ok} + flagged lost {c.samples_lost} "
               f"(+ {slots_sent - c.samples_ok - c.samples_lost} unaccounted); frames in {c.frames_in}: "
               f"consistent {c.consistent()} (ok {c.frames_ok}, duplicated {c.frames_duplicated}, late {c.frames_late},"
-              f" unknown id {c.unknown_id}, bad length {c.bad_length})")
-        print(f"raw accel messages {n['blocks']} = in closed files {blocks_in_files} + in files the quota deleted "
-              f"{blocks_in_deleted} (raw_deleted {final['raw_deleted']}) + skipped while paused "
-              f"{d.raw_skipped_full} (blocks) + queue dropped {n['blocks_queue_dropped']} + lost with a given-up chunk "
-              f"<= {d.raw.messages_lost} (difference {n['blocks'] - blocks_in_files - blocks_in_deleted - d.raw_skipped_full - n['blocks_queue_dropped']})")
-        print(f"records produced {rec_i} = unique in closed files {len(keys)} + pending {len(d.records_pending)} + "
-              f"lost {d.records_lost} (difference {rec_i - len(keys) - len(d.records_pending) - d.records_lost}); "
-              f"lines {len(recs)} (duplicates {len(recs) - len(keys)}), torn {torn}; write errors "
-              f"summaries {d.summary_write_errors}, raw {d.raw_write_errors}; .partial left "
+              f" unknown id {c.unknown_id}, bad length {c.bad_length}, bad config {c.bad_config})")
+        print(f"raw messages taken {raw.messages_accepted} = in files counted at close {msgs_counted} + lost with a "
+              f"given-up chunk {raw.messages_lost} + in files deleted before counted ({len(gone_before_counted)} files) "
+              f"(difference {raw.messages_accepted - msgs_counted - raw.messages_lost}); raw files closed "
+              f"{len(counted)}, deleted by the quota {disk['raw_deleted']}, abandoned {raw.files_abandoned}")
+        print(f"samples decoded {c.samples_ok} = in raw files {samples_counted} + in blocks not recorded "
+              f"{not_recorded} (raw items skipped while full {disk['raw_skipped_full']}, queue dropped "
+              f"{disk['raw_dropped']}) + in the {raw.messages_lost} messages lost with given-up chunks "
+              f"{in_lost_chunks}")
+        print(f"sections derived {d.sections_done} = unique records on disk {len(keys)} + pending "
+              f"{len(d.records_pending)} + lost {d.records_lost} (difference "
+              f"{d.sections_done - len(keys) - len(d.records_pending) - d.records_lost}); lines {len(recs)} "
+              f"(duplicates {len(recs) - len(keys)}), torn {torn}; write errors summaries {d.summary_write_errors}, "
+              f"raw {d.raw_write_errors}; .partial left "
               f"{len(list(st.summaries_dir.glob('*.partial')) + list(st.raw_dir.glob('*.partial')))}")
-        print(f"gps: epochs sent {n['gps_epochs_sent']}, valid fixes out {n['gps_fixes_valid']}, void "
-              f"{n['gps_fixes_void']}; hostile sent {n['gps_hostile_sent']}; malformed {dict(nmea.stats.malformed)};"
-              f" consistent {nmea.stats.consistent()}")
-        print(f"status: polls ok {polls['ok']}, failed {polls['failed']}, bad {polls['bad']}; served {status.served}, "
-              f"dropped slow {status.dropped_slow}, errors {status.errors}")
-        accounted = blocks_in_files + blocks_in_deleted + d.raw_skipped_full + n["blocks_queue_dropped"]
-        ok = (c.consistent() and slots_sent == c.samples_ok + c.samples_lost and torn == 0
-              and blocks_in_files + blocks_in_deleted <= n["blocks"]
-              # raw_skipped_full counts blocks, a block split by gaps is several messages: at most
-              # one more per frame the fuzzer dropped or moved (an upper bound, not an equality)
-              <= accounted + d.raw.messages_lost + fuzz["dropped"] + fuzz["swapped"] + fuzz["overlapping"]
-              and len(recs) == len(keys) and rec_i == len(keys) + len(d.records_pending) + d.records_lost
-              and polls["failed"] == 0 and nmea.stats.consistent())
+        print(f"upload: summaries files {len(summaries)}, on the depot identical {len(sum_up)} ({recs_up} records), "
+              f"not {len(sum_not)} ({', '.join(p.name for p in sum_not) or '-'}; closed at the stop: "
+              f"{last_summary.name if last_summary else '-'}); raw files on disk {len(raw_files)}, of them on the "
+              f"depot identical {len(raw_up)}, deleted by the quota after upload {len(raw_up_deleted)}; a transfer "
+              f"in progress at {upload_busy} of {n['upload_samples']} one-second samples; last error "
+              f"{(final['upload'] or {}).get('last_error')!r}")
+        print(f"gps: epochs sent {n['gps_epochs_sent']}, hostile sent {n['gps_hostile_sent']}; daemon: sentences "
+              f"{gstats.sentences}, malformed {dict(gstats.malformed)}, fixes {gstats.fixes} (valid "
+              f"{gstats.valid_fixes}); consistent {gstats.consistent()}")
+        print(f"status: polls ok {polls['ok']}, failed {polls['failed']}, bad {polls['bad']}; served {status_served}, "
+              f"dropped slow {status_dropped}; daemon errors {final['errors_total']}, stopped cleanly {stopped}; "
+              f"RSS {final['memory']['rss_bytes'] / 2**20:.1f} MiB")
+        ok = (c.consistent() and slots_sent >= c.samples_ok + c.samples_lost
+              and slots_sent - c.samples_ok - c.samples_lost <= fuzz["dropped"] * enc.k  # the trailing drops only
+              and raw.messages_accepted >= msgs_counted + raw.messages_lost
+              and (raw.messages_accepted == msgs_counted + raw.messages_lost or gone_before_counted)
+              and in_lost_chunks >= 0 and (in_lost_chunks == 0 or raw.messages_lost > 0)
+              and torn == 0 and len(recs) == len(keys) and d.sections_done > 0
+              and d.sections_done == len(keys) + len(d.records_pending) + d.records_lost
+              and len(sum_up) >= 1 and all(p == last_summary for p in sum_not)
+              and polls["failed"] == 0 and gstats.consistent() and stopped)
         print("soak: PASS" if ok else "soak: FAIL")
         return 0 if ok else 1
 

@@ -131,6 +131,9 @@ def assert_nothing_lost(d: Daemon, feeder: "Feeder", blocks_resumed: int) -> Non
     # messages_lost also counts the records' raw copies: an upper bound on blocks lost
     assert len(firsts) + d.raw_skipped_full <= feeder.blocks <= len(firsts) + d.raw_skipped_full + \
         d.raw.messages_lost
+    # the feeder's only raw items are blocks of BLOCK valid samples: the samples the raw files miss
+    assert d.raw_samples_not_recorded == d.raw_skipped_full * BLOCK
+    assert d.status()["disk"]["raw_samples_not_recorded"] == d.raw_samples_not_recorded
 
 
 def test_real_full_disk_across_a_rotation_loses_and_duplicates_nothing(tmp_path):

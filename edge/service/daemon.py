@@ -323,6 +323,9 @@ class Daemon:
         self.samples_dropped_queue = 0
         self.raw_dropped = 0
         self.raw_skipped_full = 0
+        # valid ADC samples of the blocks counted in raw_dropped or raw_skipped_full: what the
+        # raw files miss, in samples (bench/soak.py adds the decoded samples up with it)
+        self.raw_samples_not_recorded = 0
         self.sections_done = 0
         self.sections_overflow = 0
         self.records_written = 0
@@ -590,6 +593,7 @@ class Daemon:
                         self._guarded(pipeline.push_block, b)
                     if not self.store_q.put(("block", b, log_ns)):
                         self.raw_dropped += 1
+                        self.raw_samples_not_recorded += int(np.count_nonzero(b.valid))
             except Exception as exc:  # noqa: BLE001 - a bad block must not end the measurement
                 self.error(f"pipeline: {type(exc).__name__}: {exc}")
             if not self.stop_event.is_set() and self._stop_when is not None and self._stop_when():
@@ -760,7 +764,7 @@ class Daemon:
             self._append_record(item[1])
             return
         if not self._raw_recording():
-            self.raw_skipped_full += 1
+            self._skipped(item)
             return
         taken = self.raw.messages_accepted
         try:
@@ -769,10 +773,15 @@ class Daemon:
             # skipped only if no writer took it: a failed fsync or close comes after the
             # writer took the message, and the given-up file accounts for it (salvage)
             if self.raw.messages_accepted == taken:
-                self.raw_skipped_full += 1
+                self._skipped(item)
             self._raw_write_failed(exc)
         else:
             self._raw_backoff_s = 0.0
+
+    def _skipped(self, item: tuple) -> None:
+        self.raw_skipped_full += 1
+        if item[0] == "block":
+            self.raw_samples_not_recorded += int(np.count_nonzero(item[1].valid))
 
     def _store_raw(self, kind: str, item: tuple) -> None:
         if kind == "block":
@@ -963,6 +972,7 @@ class Daemon:
         disk.update({"data_dir": str(cfg.storage.data_dir), "quota_bytes": cfg.storage.quota_bytes,
                      "reserve_bytes": cfg.storage.reserve_bytes, "raw_dropped": self.raw_dropped,
                      "raw_skipped_full": self.raw_skipped_full,
+                     "raw_samples_not_recorded": self.raw_samples_not_recorded,
                      "raw_file": self.raw.path.name if self.raw and self.raw.path else None,
                      "summaries_file": self.summaries.path.name if self.summaries and self.summaries.path else None,
                      "records_pending": len(self.records_pending), "records_lost": self.records_lost,
