@@ -180,7 +180,8 @@ def sustained(sustain_s: float) -> None:
     base = sustained_rate(lambda p: open_host_bus(p, fd=True), sustain_s)
     ours = sustained_rate(lambda p: BusConfig("slcan", p, {"bitrate": 500_000, "fd": True}).open(), sustain_s)
     print(f"sustained 64-byte FD frames/s over the link ({sustain_s:g} s, no overrun, none late): python-can "
-          f"slcanBus {base:.0f} (baseline), SlcanBus {ours:.0f}, ratio {ours / max(base, 1.0):.1f} ({_load()})")
+          f"slcanBus {base:.0f} (baseline), SlcanBus {ours:.0f}, ratio {f'{ours / base:.1f}' if base else '-'} "
+          f"({_load()})")
 
 
 if __name__ == "__main__":

@@ -6,6 +6,8 @@
   first big free);
 - the pipeline's histories and the summaries' duplicate keys take their memory
   when built, not while they fill (tracemalloc);
+- the pipeline's buffers are resident once built (`edge.service.memory.prefault`): no page
+  of them is left for the run to map later, which is what made the RSS creep;
 - the real daemon, alone in a process of its own (`hil.looped.LoopedDaemon`), reports
   its memory in its status, with malloc tuned, and its RSS level after warm-up stays
   within the issue's 2 MB over minutes of run.
@@ -86,6 +88,81 @@ def test_fixed_ring_keeps_the_newest_rows_oldest_first():
         FixedRing(0, 2)
 
 
+def _rss_anon_mib() -> float:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("RssAnon:"):
+                return int(line.split()[1]) / 1024
+    raise AssertionError("no RssAnon in /proc/self/status")
+
+
+class _Holder:
+    """An object of this project's package (prefault walks those) holding arrays."""
+
+    __module__ = "edge.test_holder"
+
+    def __init__(self) -> None:
+        self.buf = np.zeros((4, 1 << 18))          # 8 MiB, mapped on first write
+        self.nested = {"a": [np.zeros(1 << 18)]}   # 2 MiB, two levels down
+        self.buf[0, :8] = np.arange(8)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="RSS from /proc")
+def test_prefault_makes_the_buffers_resident_and_keeps_their_contents():
+    h = _Holder()
+    before = _rss_anon_mib()
+    touched = memory.prefault(h)
+    grown = _rss_anon_mib() - before
+    assert touched == 10 << 20
+    assert 9.0 < grown < 11.5, grown                # np.zeros had left ~10 MiB unmapped
+    np.testing.assert_array_equal(h.buf[0, :8], np.arange(8))
+    assert not h.buf[1:].any() and not h.nested["a"][0].any()
+    again = _rss_anon_mib()
+    memory.prefault(h)
+    assert _rss_anon_mib() - again < 0.5             # nothing left to map
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="RSS from /proc")
+def test_the_daemons_pipeline_has_no_page_left_to_map_after_prefault():
+    """The reference load's pipeline (4 channels at 10 kHz) as the daemon builds it: after
+    `prefault`, writing a byte into every page of every array it holds maps nothing more
+    (before, ~18 MiB of its buffers were unmapped: the RSS creep)."""
+    from edge.service.config import config_from_mapping
+    from edge.service.daemon import Daemon
+
+    cfg = config_from_mapping({"vehicle": {"id": "mem"}, "sources": {"adc": {"sample_rate_hz": 10000.0}}},
+                              source="test")
+    d = Daemon(cfg, run_id="mem")
+    pipeline = d._make_pipeline(10000.0, 4)
+    arrays = []
+    seen: set[int] = set()
+
+    def collect(o, depth=0):
+        if depth > 6 or id(o) in seen:
+            return
+        seen.add(id(o))
+        if isinstance(o, np.ndarray):
+            arrays.append(o)
+        elif isinstance(o, (list, tuple)):
+            for x in o:
+                collect(x, depth + 1)
+        elif isinstance(o, dict):
+            for x in o.values():
+                collect(x, depth + 1)
+        elif type(o).__module__.startswith("edge") and hasattr(o, "__dict__"):
+            for x in vars(o).values():
+                collect(x, depth + 1)
+
+    assert memory.prefault(pipeline) > 16 << 20
+    collect(pipeline)
+    before = _rss_anon_mib()
+    for a in arrays:
+        if a.flags.c_contiguous and a.flags.writeable and a.nbytes >= 4096:
+            b = a.reshape(-1).view(np.uint8)
+            b[::4096] = b[::4096].copy()
+    assert _rss_anon_mib() - before < 0.5
+
+
 def test_histories_and_dedup_keys_take_no_memory_while_they_fill(tmp_path):
     from edge.service.storage import DEDUP_WINDOW, SummaryStore
 
@@ -156,12 +233,10 @@ def run_and_sample_rss(tmp_path, wall_s: float = 42.0, speedup: float = 10.0):
     return samples, last
 
 
-# Open (CHANGELOG): the suite's run at load 1-6 measured a trend of +3.65 MB from minute 2
-# to 6.7 (level 134.4 -> 137.6 MiB). A 40 min run at 10x: the growth is anonymous memory
-# outside malloc's (malloc in use flat at 54-56 MiB, file-backed pages flat at 42.5 MiB),
-# i.e. Python objects: +2.6 MiB in the first 10 min of run, +1.4 MiB in the next 30. Not
-# found yet; not strict, so a run that holds shows XPASS.
-@pytest.mark.xfail(raises=AssertionError, strict=False, reason="RSS growth of Python objects, open (CHANGELOG)")
+# Found (issue 16): the growth was the pipeline's buffers becoming resident as the run first
+# reached into them (np.zeros: pages mapped on first write; the derivation's sample buffer is
+# sized for a segment at the slowest speed), +2.16 MB over this window before the daemon
+# prefaulted them (edge.service.memory.prefault), +0.50 MB after, in the same conditions.
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="RSS from /proc")
 def test_daemon_rss_is_flat_after_warm_up(tmp_path):
     """The real daemon alone in its process, fed the short 4-channel scenario lap after lap at

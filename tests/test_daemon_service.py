@@ -50,6 +50,7 @@ class NotifyListener:
         self.sock.close()
 
 
+@pytest.mark.load  # the daemon end to end of the load step (CI runs it again with four CPU hogs)
 def test_notify_status_check_and_sigterm(tmp_path, cache):
     data = tmp_path / "data"
     listener = NotifyListener(tmp_path / "notify")

@@ -46,6 +46,7 @@ def _assert_end_to_end(rep) -> None:
         assert errs and max(abs(e) for e in errs) <= TOL_DB, text
 
 
+@pytest.mark.load  # the HIL of the load step (CI runs it again with four CPU hogs)
 def test_hil_paper_over_slcan_on_a_pty(paper_run):
     """The acceptance test: the paper's scenario end to end over an emulated USB-CAN
     adapter (slcan on a pty), at real-time pace (python-can reads slcan byte by byte)."""

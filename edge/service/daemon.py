@@ -360,6 +360,7 @@ class Daemon:
         self.last_records: collections.deque = collections.deque(maxlen=64)
         self.on_record: Callable[[dict], None] | None = None
         self.malloc_tuned = False
+        self.pipeline_resident_bytes = 0
         self.trims = 0
         self.trim_cpu_s = 0.0
 
@@ -491,6 +492,9 @@ class Daemon:
             self._take(self.pipeline.flush())
         try:
             self.pipeline = self._make_pipeline(*key)
+            # its buffers resident now, not as the run first reaches into them (a slow RSS
+            # creep of up to their size otherwise: edge.service.memory.prefault)
+            self.pipeline_resident_bytes = memory.prefault(self.pipeline)
             self._pipeline_key = key
             self._pipeline_refused = None
         except ValueError as exc:
@@ -1009,7 +1013,8 @@ class Daemon:
                        "storage": len(self.store_q), "storage_high_water": self.store_q.high_water},
             "pipeline": pipeline_status, "disk": disk, "upload": upload,
             "recovery": [r.describe() for r in self.recovery],
-            "memory": {**memory.process_memory(), "malloc_tuned": self.malloc_tuned, "trims": self.trims,
+            "memory": {**memory.process_memory(), "malloc_tuned": self.malloc_tuned,
+                       "pipeline_resident_bytes": self.pipeline_resident_bytes, "trims": self.trims,
                        "trim_cpu_s": self.trim_cpu_s},
             "errors_total": self._error_count, "last_errors": errors,
         }

@@ -166,3 +166,62 @@ def process_memory() -> dict[str, int | None]:
         out["malloc_free_bytes"] = info.free_bytes
         out["malloc_mmapped_bytes"] = info.mmapped_bytes
     return out
+
+
+def prefault(obj: object, max_depth: int = 6) -> int:
+    """Make every page of the numpy arrays reachable from `obj` resident now; the bytes of
+    the arrays made so.
+
+    Why: ``np.zeros`` takes large buffers from ``calloc`` (mmap), whose pages the kernel
+    maps only when first written. A buffer sized for the worst case — the derivation's
+    sample buffer holds a segment at the slowest speed (`SectionDeriver`: 4 x 202 786
+    samples at 10 kHz, twice, 18 MiB with the others at the reference load) — then becomes
+    resident only as the run first reaches into it: the RSS creeps up for as long as new
+    high-water marks come (found: +2.6 MiB in the first 100 min of run, +1.4 MiB in the
+    next 300, always below that size). Touched when built, the memory is taken once, at
+    start, and a later growth of the RSS is a real one (docs/operations.md, memory).
+
+    Walks the attributes of objects of this project's packages (``edge``, ``drivers``)
+    and the lists, tuples and dicts they hold, `max_depth` levels down. Each page's first
+    byte is written back with its own value: the contents do not change. Not thread-safe
+    against writers of those arrays: call it on an object no other thread uses yet.
+    """
+    import numpy as np
+
+    page = 4096
+    seen: set[int] = set()
+    touched = 0
+
+    def walk(o: object, depth: int) -> None:
+        nonlocal touched
+        if depth > max_depth or id(o) in seen:
+            return
+        seen.add(id(o))
+        if isinstance(o, np.ndarray):
+            if o.flags.c_contiguous and o.flags.writeable and o.nbytes >= page:
+                b = o.reshape(-1).view(np.uint8)
+                b[::page] = b[::page].copy()  # a copy: numpy skips assigning an array to itself
+                touched += o.nbytes
+            return
+        if isinstance(o, (list, tuple)):
+            for x in o:
+                walk(x, depth + 1)
+        elif isinstance(o, dict):
+            for x in o.values():
+                walk(x, depth + 1)
+        elif (type(o).__module__ or "").split(".")[0] in ("edge", "drivers"):
+            # object.__getattribute__: a lazy proxy's __getattr__ (edge.core.lazy) is not called
+            try:
+                attrs = list(object.__getattribute__(o, "__dict__").values())
+            except AttributeError:
+                attrs = []
+            for name in getattr(type(o), "__slots__", ()):
+                try:
+                    attrs.append(object.__getattribute__(o, name))
+                except AttributeError:
+                    pass
+            for x in attrs:
+                walk(x, depth + 1)
+
+    walk(obj, 0)
+    return touched
