@@ -57,9 +57,14 @@ def configure(parser: argparse.ArgumentParser) -> None:
 GUEST_DEFAULT_SCENARIO = "paper-2k"
 
 #: FD frames per second each bus carries to the daemon with margin on a loaded 2-core
-#: machine (the daemon reads python-can's slcan byte by byte: at 1000 FD frames/s it
-#: fell seconds behind; bench/hil.py measures the receive path alone).
-FRAME_BUDGET = {"slcan": 400.0, "udp_multicast": 1500.0, "vcan": 3000.0}
+#: machine. slcan: a quarter of what the whole link (emulated adapter, pty, the daemon's
+#: chunked `drivers.slcan_bus.SlcanBus`) sustained at load 7.6, `python bench/slcan.py
+#: --only-sustained`: "python-can slcanBus 0 (baseline), SlcanBus 3000" frames/s (the old
+#: 400 was for python-can's byte-by-byte reader, which held not even 250 there). Half
+#: (4.5x for one channel at 10 kHz) was too much: at load 15-17 `roughlog hil --bus slcan`
+#: lost 2610 and 10140 samples to the CAN source's silence reopens; at 2x it lost none at
+#: load 18.8. udp_multicast, vcan: bench/hil.py measures the receive path alone.
+FRAME_BUDGET = {"slcan": 750.0, "udp_multicast": 1500.0, "vcan": 3000.0}
 MAX_AUTO_SPEEDUP = 8.0
 
 
