@@ -7,7 +7,7 @@ by line, no record is duplicated (by key, nor two records over the same time), a
 sections missing are those in flight at a kill (every hole in the record times contains a kill).
 
 8 cuts of the 1 km `line` scenario (85 s of run at real time) in the suite, the issue's 20
-under the `soak` marker, and 2 cuts of a 30 s run in the `load` step (CI runs it again with
+under the `soak` marker, and 2 cuts of a 25 s run in the `load` step (CI runs it again with
 four CPU hogs).
 """
 
@@ -179,16 +179,16 @@ def test_sigkill_8_times_during_the_line_run(tmp_path, cache):
     powercut_run(tmp_path, None, n_kills=8, seed=11, cache=cache)
 
 
-#: 450 m at a constant 15 m/s: 30 s of run, three daemon lives
-SHORT_LINE = SHORT_SCENARIO.replace("length_m = 300.0", "length_m = 450.0").replace("end_m = 300.0", "end_m = 450.0")
+#: 375 m at a constant 15 m/s: 25 s of run, three daemon lives
+SHORT_LINE = SHORT_SCENARIO.replace("length_m = 300.0", "length_m = 375.0").replace("end_m = 300.0", "end_m = 375.0")
 
 
 @pytest.mark.load
 def test_sigkill_twice_during_a_short_run(tmp_path, cache):
-    """The power cut of the load step (four CPU hogs in CI): 2 SIGKILLs in 30 s of run, the
+    """The power cut of the load step (four CPU hogs in CI): 2 SIGKILLs in 25 s of run, the
     first two lives long enough to derive (the plan adapts to the measured start-up), the same
     checks as the 8 and the 20 cuts."""
-    assert "length_m = 450.0" in SHORT_LINE and "end_m = 450.0" in SHORT_LINE
+    assert "length_m = 375.0" in SHORT_LINE and "end_m = 375.0" in SHORT_LINE
     powercut_run(tmp_path, SHORT_LINE, n_kills=2, seed=5, cache=cache)
 
 
