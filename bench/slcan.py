@@ -15,10 +15,10 @@ Prints:
    emulated ADC sends) for `--sustain-s`, doubled from 250/s until the adapter
    overruns or the reader is more than 1 s behind; the highest rate that held, for
    python-can's reader (baseline) and SlcanBus. `edge.commands.hil.FRAME_BUDGET`
-   ("slcan") is set from this figure measured with four CPU hogs (its comment).
+   ("slcan") is set from this figure measured on a loaded machine (its comment).
 The load average is printed with each part: the machine is shared.
 
-    python bench/slcan.py [--opens 50] [--listen-s 1.0]
+    python bench/slcan.py [--opens 50] [--listen-s 1.0] [--sustain-s 3] [--only-sustained]
 """
 
 from __future__ import annotations
