@@ -184,6 +184,34 @@ def test_real_full_disk_across_a_rotation_loses_and_duplicates_nothing(tmp_path)
         assert_nothing_lost(d, feeder, blocks_resumed)
 
 
+def test_a_file_closed_while_the_disk_is_full_is_queued_for_upload_when_room_returns(tmp_path):
+    """Found by bench/soak.py: the outbox's state is on the data disk, so a summaries file
+    closed while it was full could not be queued and waited for the next start's scan (6 of
+    31 files in 30 min). Now it is retried from the storage loop and queued once there is room."""
+    from edge.upload import Outbox
+
+    with small_tmpfs(tmp_path / "mnt", 2 * MiB) as mnt:
+        d = _daemon(mnt / "data")
+        d.outbox = Outbox(d.config.storage.data_dir / "outbox")
+        d.summaries = SummaryStore(d.config.storage.summaries_dir, d.run_id, on_closed=d._closed_file)
+        hog = DiskHog(mnt)
+        try:
+            d._append_record(_record(0))
+            hog.fill()
+            closed = d.summaries.rotate()
+            assert closed is not None and closed.exists()
+            assert d.outbox.entries() == [] and d.status()["disk"]["files_not_queued_for_upload"] == 1
+            d._storage_repair(time.monotonic())  # still full: it stays waiting
+            assert d.outbox.entries() == []
+            hog.free()
+            d._storage_repair(time.monotonic())
+        finally:
+            hog.close()
+            d.outbox.close()
+        assert [e.name for e in d.outbox.entries()] == [closed.name]
+        assert d.status()["disk"]["files_not_queued_for_upload"] == 0
+
+
 def test_records_lost_counts_exactly_what_did_not_fit_in_memory(tmp_path):
     with small_tmpfs(tmp_path / "mnt", 2 * MiB) as mnt:
         d = _daemon(mnt / "data", pending_max=5)

@@ -326,6 +326,8 @@ class Daemon:
         # valid ADC samples of the blocks counted in raw_dropped or raw_skipped_full: what the
         # raw files miss, in samples (bench/soak.py adds the decoded samples up with it)
         self.raw_samples_not_recorded = 0
+        # closed files the outbox could not take (its state is on the data disk), to retry
+        self._unqueued: collections.deque = collections.deque(maxlen=4096)
         self.sections_done = 0
         self.sections_overflow = 0
         self.records_written = 0
@@ -511,8 +513,28 @@ class Daemon:
         if self.outbox is not None:
             try:
                 self.outbox.add(path)
-            except Exception as exc:  # noqa: BLE001 - the file stays; `scan` at next start finds it
-                self.error(f"outbox: could not queue {path.name}: {exc}")
+            except Exception as exc:  # noqa: BLE001 - retried from the storage loop (_queue_unqueued)
+                # the outbox's state lives on the data disk: full, it cannot take the file
+                # (found by bench/soak.py: every summaries file closed while the disk was
+                # full waited for the next start's scan, not uploaded for the rest of the run)
+                if len(self._unqueued) == self._unqueued.maxlen:
+                    LOG.warning("outbox: %s waits for the next start's scan (more than %d files to queue)",
+                                self._unqueued[0].name, self._unqueued.maxlen)
+                self._unqueued.append(path)
+                self.error(f"outbox: could not queue {path.name}: {exc}; retried when there is room")
+
+    def _queue_unqueued(self) -> None:
+        """Queue the closed files the outbox could not take (a full disk), oldest first, until
+        one fails again."""
+        while self._unqueued and self.outbox is not None:
+            path = self._unqueued[0]
+            if path.exists():
+                try:
+                    self.outbox.add(path)
+                except Exception:  # noqa: BLE001 - still no room: the next pass tries again
+                    return
+                LOG.info("outbox: %s queued after the disk had room again", path.name)
+            self._unqueued.popleft()  # queued, or gone (a raw file the quota deleted)
 
     def _is_uploaded(self, path: Path) -> bool:
         return bool(self.outbox is not None and self.outbox.is_uploaded(path))
@@ -745,6 +767,8 @@ class Daemon:
                 (LOG.info if r.result != "failed" else LOG.warning)("storage: %s", r.describe())
         if self.summaries.damaged:
             self.summaries.repair()
+        if self._unqueued:
+            self._queue_unqueued()
 
     def _raw_recording(self) -> bool:
         return self.quota.state.raw_recording and not self._raw_hold_until
@@ -977,6 +1001,7 @@ class Daemon:
                      "reserve_bytes": cfg.storage.reserve_bytes, "raw_dropped": self.raw_dropped,
                      "raw_skipped_full": self.raw_skipped_full,
                      "raw_samples_not_recorded": self.raw_samples_not_recorded,
+                     "files_not_queued_for_upload": len(self._unqueued),
                      "raw_file": self.raw.path.name if self.raw and self.raw.path else None,
                      "summaries_file": self.summaries.path.name if self.summaries and self.summaries.path else None,
                      "records_pending": len(self.records_pending), "records_lost": self.records_lost,
