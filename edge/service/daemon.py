@@ -323,6 +323,11 @@ class Daemon:
         self.samples_dropped_queue = 0
         self.raw_dropped = 0
         self.raw_skipped_full = 0
+        # valid ADC samples of the blocks counted in raw_dropped or raw_skipped_full: what the
+        # raw files miss, in samples (bench/soak.py adds the decoded samples up with it)
+        self.raw_samples_not_recorded = 0
+        # closed files the outbox could not take (its state is on the data disk), to retry
+        self._unqueued: collections.deque = collections.deque(maxlen=4096)
         self.sections_done = 0
         self.sections_overflow = 0
         self.records_written = 0
@@ -360,6 +365,7 @@ class Daemon:
         self.last_records: collections.deque = collections.deque(maxlen=64)
         self.on_record: Callable[[dict], None] | None = None
         self.malloc_tuned = False
+        self.pipeline_resident_bytes = 0
         self.trims = 0
         self.trim_cpu_s = 0.0
 
@@ -490,6 +496,9 @@ class Daemon:
             self._take(self.pipeline.flush())
         try:
             self.pipeline = self._make_pipeline(*key)
+            # its buffers resident now, not as the run first reaches into them (a slow RSS
+            # creep of up to their size otherwise: edge.service.memory.prefault)
+            self.pipeline_resident_bytes = memory.prefault(self.pipeline)
             self._pipeline_key = key
             self._pipeline_refused = None
         except ValueError as exc:
@@ -506,8 +515,28 @@ class Daemon:
         if self.outbox is not None:
             try:
                 self.outbox.add(path)
-            except Exception as exc:  # noqa: BLE001 - the file stays; `scan` at next start finds it
-                self.error(f"outbox: could not queue {path.name}: {exc}")
+            except Exception as exc:  # noqa: BLE001 - retried from the storage loop (_queue_unqueued)
+                # the outbox's state lives on the data disk: full, it cannot take the file
+                # (found by bench/soak.py: every summaries file closed while the disk was
+                # full waited for the next start's scan, not uploaded for the rest of the run)
+                if len(self._unqueued) == self._unqueued.maxlen:
+                    LOG.warning("outbox: %s waits for the next start's scan (more than %d files to queue)",
+                                self._unqueued[0].name, self._unqueued.maxlen)
+                self._unqueued.append(path)
+                self.error(f"outbox: could not queue {path.name}: {exc}; retried when there is room")
+
+    def _queue_unqueued(self) -> None:
+        """Queue the closed files the outbox could not take (a full disk), oldest first, until
+        one fails again."""
+        while self._unqueued and self.outbox is not None:
+            path = self._unqueued[0]
+            if path.exists():
+                try:
+                    self.outbox.add(path)
+                except Exception:  # noqa: BLE001 - still no room: the next pass tries again
+                    return
+                LOG.info("outbox: %s queued after the disk had room again", path.name)
+            self._unqueued.popleft()  # queued, or gone (a raw file the quota deleted)
 
     def _is_uploaded(self, path: Path) -> bool:
         return bool(self.outbox is not None and self.outbox.is_uploaded(path))
@@ -600,6 +629,7 @@ class Daemon:
                         self._guarded(pipeline.push_block, b)
                     if not self.store_q.put(("block", b, log_ns)):
                         self.raw_dropped += 1
+                        self.raw_samples_not_recorded += int(np.count_nonzero(b.valid))
             except Exception as exc:  # noqa: BLE001 - a bad block must not end the measurement
                 self.error(f"pipeline: {type(exc).__name__}: {exc}")
             if not self.stop_event.is_set() and self._stop_when is not None and self._stop_when():
@@ -747,6 +777,8 @@ class Daemon:
                 (LOG.info if r.result != "failed" else LOG.warning)("storage: %s", r.describe())
         if self.summaries.damaged:
             self.summaries.repair()
+        if self._unqueued:
+            self._queue_unqueued()
 
     def _raw_recording(self) -> bool:
         return self.quota.state.raw_recording and not self._raw_hold_until
@@ -770,7 +802,7 @@ class Daemon:
             self._append_record(item[1])
             return
         if not self._raw_recording():
-            self.raw_skipped_full += 1
+            self._skipped(item)
             return
         taken = self.raw.messages_accepted
         try:
@@ -779,10 +811,15 @@ class Daemon:
             # skipped only if no writer took it: a failed fsync or close comes after the
             # writer took the message, and the given-up file accounts for it (salvage)
             if self.raw.messages_accepted == taken:
-                self.raw_skipped_full += 1
+                self._skipped(item)
             self._raw_write_failed(exc)
         else:
             self._raw_backoff_s = 0.0
+
+    def _skipped(self, item: tuple) -> None:
+        self.raw_skipped_full += 1
+        if item[0] == "block":
+            self.raw_samples_not_recorded += int(np.count_nonzero(item[1].valid))
 
     def _store_raw(self, kind: str, item: tuple) -> None:
         if kind == "block":
@@ -973,6 +1010,8 @@ class Daemon:
         disk.update({"data_dir": str(cfg.storage.data_dir), "quota_bytes": cfg.storage.quota_bytes,
                      "reserve_bytes": cfg.storage.reserve_bytes, "raw_dropped": self.raw_dropped,
                      "raw_skipped_full": self.raw_skipped_full,
+                     "raw_samples_not_recorded": self.raw_samples_not_recorded,
+                     "files_not_queued_for_upload": len(self._unqueued),
                      "raw_file": self.raw.path.name if self.raw and self.raw.path else None,
                      "summaries_file": self.summaries.path.name if self.summaries and self.summaries.path else None,
                      "records_pending": len(self.records_pending), "records_lost": self.records_lost,
@@ -1009,7 +1048,8 @@ class Daemon:
                        "storage": len(self.store_q), "storage_high_water": self.store_q.high_water},
             "pipeline": pipeline_status, "disk": disk, "upload": upload,
             "recovery": [r.describe() for r in self.recovery],
-            "memory": {**memory.process_memory(), "malloc_tuned": self.malloc_tuned, "trims": self.trims,
+            "memory": {**memory.process_memory(), "malloc_tuned": self.malloc_tuned,
+                       "pipeline_resident_bytes": self.pipeline_resident_bytes, "trims": self.trims,
                        "trim_cpu_s": self.trim_cpu_s},
             "errors_total": self._error_count, "last_errors": errors,
         }
