@@ -216,14 +216,14 @@ class AdcDecoder:
         self.config = config
         self.last_config_frame: AdcConfig | None = None
         self.counters = DriverCounters()
-        kw = dict(reorder_window_frames=reorder_window_frames, hold_s=hold_s,
-                  max_gap_slots=max_gap_slots)
-        self._seq = {False: Sequencer(16, self.counters, **kw), True: Sequencer(32, self.counters, **kw)}
+        self._seq = {fd: Sequencer(32 if fd else 16, self.counters, reorder_window_frames=reorder_window_frames,
+                                   hold_s=hold_s, max_gap_slots=max_gap_slots) for fd in (False, True)}
         # (is_fd, payload, receive time) of sample frames seen before any configuration
         self._unconfigured: deque[tuple[bool, bytes, float]] = deque(maxlen=int(max_unconfigured_frames))
 
     def _meta(self) -> dict:
         c = self.config
+        assert c is not None  # samples are decoded only once configured
         return dict(scale_mps2_per_count=c.scale_mps2_per_count, sample_rate_hz=c.sample_rate_hz,
                     adc_id=self.adc_id)
 

@@ -112,7 +112,7 @@ class Sequencer:
         self._hist_pos = int((self._hist_pos + n) % h.size)
 
     # ------------------------------------------------------------------ API
-    def push(self, wire: np.ndarray, lengths: np.ndarray, values: list[np.ndarray],
+    def push(self, wire: np.ndarray, lengths: np.ndarray, values: list[np.ndarray] | np.ndarray,
              rx_s: np.ndarray, n_channels: int, meta: dict) -> list[SampleBlock]:
         """Accept a batch of valid sample frames (arrival order) and return the
         blocks that are now complete.

@@ -122,6 +122,7 @@ class SerialAdcDecoder:
 
     def _meta(self) -> dict:
         c = self.config
+        assert c is not None  # samples are decoded only once configured
         return dict(scale_mps2_per_count=c.scale_mps2_per_count, sample_rate_hz=c.sample_rate_hz,
                     adc_id=self.adc_id)
 
@@ -135,7 +136,10 @@ class SerialAdcDecoder:
     def _parse(self, rx_s: float, final: bool) -> list[SampleBlock]:
         c = self.counters
         buf = self._buf
-        wire, lens, vals, ts = [], [], [], []
+        wire: list[int] = []
+        lens: list[int] = []
+        vals: list[np.ndarray] = []
+        ts: list[float] = []
         out: list[SampleBlock] = []
         pos = 0
         nbuf = len(buf)
@@ -227,6 +231,7 @@ class SerialAdcDecoder:
     def _push(self, wire, lens, vals, ts) -> list[SampleBlock]:
         if not wire:
             return []
+        assert self.config is not None  # frames before the first configuration are held, not decoded
         out = self._seq.push(np.asarray(wire, np.int64), np.asarray(lens, np.int64), list(vals),
                              np.asarray(ts, np.float64), self.config.n_channels, self._meta())
         for pending in (wire, lens, vals, ts):
@@ -254,6 +259,7 @@ class SerialAdcDecoder:
         self._unconfigured.clear()
         c = self.counters
         c.frames_unconfigured -= len(held)
+        assert self.config is not None  # called by _set_config
         nch = self.config.n_channels
         fit = [h for h in held if h[1].shape[1] == nch]
         c.bad_config += len(held) - len(fit)

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import threading
 import time
-from typing import Callable
+from typing import Any, Callable
 
 
 class SerialReader:
@@ -48,7 +48,7 @@ class SerialReader:
         self.is_open = False
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
-        self._ser = None
+        self._ser: Any = None  # a serial.Serial once open (pyserial has no type information)
 
     def start(self) -> "SerialReader":
         self._thread.start()

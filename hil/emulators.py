@@ -697,7 +697,7 @@ class EmulatedGps(PacedThread):
         Send only every n-th epoch (a 10 Hz run played by a 5 Hz receiver: 2).
     """
 
-    def __init__(self, port: PtyPair, sentences: Sequence[tuple[float, str]], *,
+    def __init__(self, port: PtyPair, sentences: Sequence[tuple[float, str] | tuple[float, str, int]], *,
                  faults: GpsFaults = GpsFaults(), speedup: float = 1.0,
                  latency_s: float = 0.0, rate_divisor: int = 1) -> None:
         super().__init__("hil-gps", speedup)

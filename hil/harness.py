@@ -146,10 +146,11 @@ def load_sim_dir(path: str | Path) -> LoadedRun:
 
     d = Path(path)
     raw, truth = d / "raw.mcap", d / "truth.csv"
-    for f in (raw, truth):
-        if not f.is_file():
-            raise ValueError(f"{d}: no {f.name} (expected the output of `roughlog sim --out {d}`)")
-    blocks, lines = [], []
+    for need_file in (raw, truth):
+        if not need_file.is_file():
+            raise ValueError(f"{d}: no {need_file.name} (expected the output of `roughlog sim --out {d}`)")
+    blocks: list[rawlog.AccelBlock] = []
+    lines: list[tuple[float, str]] = []
     meta = None
     reader = rawlog.RawReader(raw)
     for item in reader:
@@ -688,7 +689,8 @@ def _play(opts: HilOptions, run: Any, rig, gps_pty: PtyPair, work: Path, report:
                     report.fail(f"after SIGKILL at {t_kill:.2f} s: {why}")
                     break
             if not daemon.alive():
-                report.fail(f"the daemon died during the run (exit code {daemon.proc.returncode})")
+                report.fail(f"the daemon died during the run (exit code "
+                            f"{daemon.proc.returncode if daemon.proc is not None else '-'})")
                 break
             time.sleep(0.05)
     finally:
@@ -742,6 +744,7 @@ def _min_rate(cfg: dict) -> float:
 def _check_refusal(daemon: DaemonProcess, report: HilReport) -> None:
     """A daemon configured below the minimum rate must refuse to start, saying why."""
     try:
+        assert daemon.proc is not None  # started by _run_with
         rc = daemon.proc.wait(30)
     except Exception:  # noqa: BLE001 - still running: that is the failure
         rc = None
@@ -1033,7 +1036,7 @@ def check_expectation(case: str, report: HilReport, alone: bool = True) -> None:
     any_valid = [s for s in report.sections if any(v is not None for v in s.levels_db)]
     withheld_frames = int(a.get("frames_dropped", 0)) + int(a.get("frames_bus_off", 0))
 
-    def need(cond: bool, why: str) -> None:
+    def need(cond: object, why: str) -> None:  # cond: anything with a truth value
         if not cond:
             report.fail(f"[{case}] expected: {why}")
 
@@ -1082,7 +1085,7 @@ def check_expectation(case: str, report: HilReport, alone: bool = True) -> None:
         need(flagged or refused, "the low rate refused or flagged 'below-min-rate' (status, errors or sections)")
         if refused:
             report.notes.append("the daemon refused to derive: " + next(
-                (str(e) for e in st.get("last_errors") if "below" in str(e)), ""))
+                (str(e) for e in st.get("last_errors") or [] if "below" in str(e)), ""))
         need(not any_valid, "no section with valid band levels from a rate below the minimum")
     elif case == "daemon-configured-below-min-rate":
         pass  # asserted by the refusal check in _run_with

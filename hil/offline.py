@@ -64,8 +64,8 @@ def offline_records(run: Any, adc_delay_s: Delay | None = None, gps_delay_s: Del
     """Summary records of `run` through `edge.pipeline.Pipeline` (see `reception`)."""
     from dataclasses import replace
 
-    from edge.derivation import DerivationConfig
-    from edge.pipeline import Pipeline, PipelineConfig, PipelineMeta
+    from edge.core.derivation import DerivationConfig
+    from edge.core.pipeline import Pipeline, PipelineConfig, PipelineMeta
 
     sc = run.scenario
     config = PipelineConfig(derivation=replace(DerivationConfig(), vehicle_track=sc.vehicle_track))

@@ -142,6 +142,7 @@ class SimulatedTram:
         self.speedup = float(speedup)
         self.loop = loop
         self.adc_kind = adc
+        self.duration_s: float = run.counts.shape[0] / run.true_sample_rate_hz  # one lap [s]
         # lap -> that lap's NMEA lines (default: synthesised while the previous lap plays)
         self.lap_lines = lap_lines or (lambda lap: lap_gps_lines(run.scenario, lap, self.duration_s))
         self.channel = f"roughlog-sim-{uuid.uuid4().hex[:8]}"
@@ -150,10 +151,9 @@ class SimulatedTram:
             if self._own_bus else bus
         self.adc_pty = PtyPair() if adc == "serial" else None
         self.pty = PtyPair()
-        self.duration_s = run.counts.shape[0] / run.true_sample_rate_hz
         self.lap = 0
-        self.adc = None
-        self.gps = None
+        self.adc: EmulatedAdc | EmulatedSerialAdc | None = None
+        self.gps: EmulatedGps | None = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.t0: float | None = None
@@ -162,6 +162,7 @@ class SimulatedTram:
         run = self.run
         first_counter = run.first_counter + lap * run.counts.shape[0]
         if self.adc_kind == "serial":
+            assert self.adc_pty is not None  # made for the serial ADC
             self.adc = EmulatedSerialAdc.from_run(self.adc_pty, run, first_counter=first_counter,
                                                   speedup=self.speedup, adc_id=0)
         else:
@@ -186,6 +187,7 @@ class SimulatedTram:
         lap = 0
         # the next lap's NMEA is synthesised while this one plays (it takes seconds)
         upcoming = self.lap_lines(1) if self.loop else None
+        assert self.adc is not None and self.gps is not None and self.t0 is not None  # start() began lap 0
         while not self._stop.is_set():
             self.adc.wait(None if not self.loop else 0.5)
             if not (self.adc.finished.is_set() and self.gps.finished.is_set()):
@@ -206,7 +208,7 @@ class SimulatedTram:
     @property
     def finished(self) -> bool:
         return (not self.loop and self.adc is not None and self.adc.finished.is_set()
-                and self.gps.finished.is_set())
+                and self.gps is not None and self.gps.finished.is_set())
 
     def errors(self) -> list[str]:
         return [f"{n}: {e!r}" for n, e in (("adc emulator", self.adc and self.adc.error),
@@ -258,6 +260,7 @@ def simulated_mapping(scenario, run, data_dir: Path, tram: SimulatedTram, config
     storage["data_dir"] = str(data_dir)
     storage.setdefault("rotate_interval_s", 60.0)
     if tram.adc_kind == "serial":
+        assert tram.adc_pty is not None  # made for the serial ADC
         adc = {"kind": "serial", "serial": {"port": tram.adc_pty.slave_path}}
     else:
         adc = {"kind": "can", "can": {"interface": "virtual", "channel": tram.channel, "fd": True}}

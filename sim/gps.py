@@ -136,8 +136,8 @@ def build_route(config: RouteConfig, length_m: float, spacing_m: float = 50.0) -
     h = math.radians(config.heading_deg)
     direction = math.sin(h) * east + math.cos(h) * north
     xyz0 = geodetic_to_ecef(config.start_lat_deg, config.start_lon_deg, 0.0)
-    lat, lon, _ = ecef_to_geodetic(xyz0[None, :] + d[:, None] * direction[None, :])
-    return Route.from_points(lat, lon, name="straight line from the scenario's start")
+    lat_deg, lon_deg, _ = ecef_to_geodetic(xyz0[None, :] + d[:, None] * direction[None, :])
+    return Route.from_points(lat_deg, lon_deg, name="straight line from the scenario's start")
 
 
 def _course_deg(route: Route, chainage_m: np.ndarray) -> np.ndarray:

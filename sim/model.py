@@ -234,7 +234,7 @@ def _build_mesh(params: VehicleTrack, opt: ModelOptions) -> _Mesh:
     ntd = np.einsum("q,qi,qj->ij", wq, nn, d1)
     dtd = np.einsum("q,qi,qj->ij", wq, d1, d1)
     btb = np.einsum("q,qi,qj->ij", wq, d2, d2)
-    comps = {name: ([], [], []) for name in ("m", "c0", "g_m", "g_c", "k0", "kg_m")}
+    comps: dict[str, tuple[list, list, list]] = {name: ([], [], []) for name in ("m", "c0", "g_m", "g_c", "k0", "kg_m")}
     for e in range(ne):
         r = -length + h * (e + xi)
         depth = np.clip((np.abs(r) - (length - opt.absorbing_length_m)) / opt.absorbing_length_m, 0.0, 1.0)
@@ -314,10 +314,10 @@ class _Stepper:
         self.gc_band = _band(mesh.g_c)
         self.k0_band = _band(mesh.k0)
         self.kg_band = _band(mesh.kg_m)
-        self.v_ref = None
-        self.a_ref = None
-        self.v_rhs = None
-        self.a_rhs = None
+        self.v_ref: float | None = None   # the speed [m/s] and acceleration [m/s^2] the factorisation is for
+        self.a_ref: float | None = None
+        self.v_rhs: float | None = None   # ... and the banded RHS matrices
+        self.a_rhs: float | None = None
         self.factorisations = 0
         self.lost = 0
         self.contact_d = 0.0
@@ -423,7 +423,7 @@ class _Stepper:
         n = mesh.n_dof
         ir, iw = mesh.i_rail, mesh.i_wheel
         b1, b2, hdt = dt, 0.25 * dt * dt, 0.5 * dt
-        if self.v_ref is None or abs(v - self.v_ref) > self.opt.speed_tolerance_mps \
+        if self.v_ref is None or self.a_ref is None or abs(v - self.v_ref) > self.opt.speed_tolerance_mps \
                 or abs(a - self.a_ref) > self.opt.accel_tolerance_mps2:
             self._factorise(v, a)
         neg_kc = sp.hstack([-mesh.k(v, a), -mesh.c(v)]).tocsr()
@@ -504,7 +504,7 @@ def _impulse_response(mesh: _Mesh, params: VehicleTrack, opt: ModelOptions, dt: 
     """
     st = _Stepper(mesh, params, dataclasses.replace(opt, contact="linear"), dt)
     block = 1024
-    chunks = []
+    chunks: list[np.ndarray] = []
     total = 0.0
     zi = np.zeros(len(fir) - 1)
     while True:

@@ -304,6 +304,7 @@ class Profile:
         x = self._check_x(x_m)
         if self._wheel is None:
             return np.zeros(x.shape)
+        assert self.wheel_distance_m is not None  # the spline _wheel is built from it
         c = float(self.wheel_distance_m[-1])
         return self._wheel(np.mod(x, c))
 

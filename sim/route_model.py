@@ -391,6 +391,7 @@ class RouteStepper:
         b_full = np.zeros(self.mesh.n_dof)
         b_full[:self.mesh.n_rail] = self.b_static
         seg_key = None
+        fb: tuple[np.ndarray, np.ndarray, np.ndarray]  # the foundation at the segment's end, set below before use
         i = 0
         while i < n_steps:
             if seg_idx[i] != seg_key:

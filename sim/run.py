@@ -32,6 +32,7 @@ from edge.formats import rawlog
 from sim.gps import GpsTrack, build_route, synthesize_gps
 from sim.scenario import Scenario, ScenarioError, roughness_spec
 from sim.sensor import SensorModel
+from sim.speed import SpeedProfile
 
 MONOTONIC_BASE_S = 1000.0  # the simulated computer's CLOCK_MONOTONIC at t = 0 (an uptime)
 CHUNK_S = 5.0
@@ -274,7 +275,7 @@ class _RunSpeed:
     profile from simulation.start_m on.
     """
 
-    base: object
+    base: SpeedProfile
     t0: float
     lead_s: float
     v_start: float

@@ -298,6 +298,7 @@ class SpeedConfig:
             for name in ("v0_mps", "accel_mps2"):
                 if getattr(self, name) is None:
                     raise ScenarioError(f"{where}.{name} is required for profile = 'acceleration'")
+            assert self.v0_mps is not None and self.accel_mps2 is not None  # the loop above
             if self.v0_mps < 0:
                 raise ScenarioError(f"{where}.v0_mps must be >= 0 (no reversing), got {self.v0_mps!r}")
             if self.v0_mps == 0 and self.accel_mps2 <= 0:
@@ -319,8 +320,10 @@ class SpeedConfig:
         from sim import speed as sp
 
         if self.profile == "constant":
+            assert self.speed_mps is not None  # __post_init__ refuses a constant profile without it
             return sp.ConstantSpeed(self.speed_mps)
         if self.profile == "acceleration":
+            assert self.v0_mps is not None and self.accel_mps2 is not None  # as __post_init__ checked
             return sp.ConstantAcceleration(self.v0_mps, self.accel_mps2)
         return sp.SpeedTable(points=tuple(tuple(p) for p in self.points), against=self.against)
 

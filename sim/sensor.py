@@ -80,7 +80,7 @@ class SensorModel:
             self._hp = signal.butter(config.high_pass_order, config.high_pass_hz, btype="high",
                                      fs=self.sample_rate_hz, output="sos")
         if config.anti_alias_order > 0:
-            self.anti_alias_hz = config.anti_alias_hz or 0.4 * self.sample_rate_hz
+            self.anti_alias_hz: float | None = config.anti_alias_hz or 0.4 * self.sample_rate_hz
             self._sos = signal.butter(config.anti_alias_order, self.anti_alias_hz, btype="low",
                                       fs=self.sample_rate_hz, output="sos")
             self._zi: np.ndarray | None = None

@@ -237,3 +237,7 @@ class SpeedTable:
             with np.errstate(divide="ignore", invalid="ignore"):
                 tau = np.where(g != 0, np.log1p(g * ds / vk[i]) / np.where(g == 0, 1, g), ds / vk[i])
         return tk[i] + tau
+
+
+# a speed profile: `state(t_s) -> (s_m, v_mps, a_mps2)` (sim.scenario.SpeedConfig.build makes one)
+SpeedProfile = ConstantSpeed | ConstantAcceleration | SpeedTable

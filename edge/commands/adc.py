@@ -19,7 +19,10 @@ import json
 import math
 import sys
 import time
+from typing import TYPE_CHECKING
 
+if TYPE_CHECKING:  # numpy is imported at first use: the command starts fast
+    import numpy as np
 
 
 def _shown(value, unit: str) -> str:
@@ -54,8 +57,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
 class _Totals:
     def __init__(self) -> None:
         self.n_ch = 0
-        self.clipped = None
-        self.sumsq = None
+        self.clipped: np.ndarray | None = None  # per channel, from the first block
+        self.sumsq: np.ndarray | None = None
         self.n_valid = 0
         self.samples = 0
 
@@ -106,7 +109,8 @@ def run(args: argparse.Namespace) -> int:
     if not args.json:
         out.write(f"listening on {describe} for ADC {args.adc_id} (minimum rate {min_rate:.1f} Hz)\n")
     win_t0 = t0
-    first_rx = last_rx = None
+    first_rx: float | None = None
+    last_rx: float | None = None
     valid_after_first = 0
     try:
         while True:
@@ -139,7 +143,7 @@ def run(args: argparse.Namespace) -> int:
     # the final figure: valid samples per second over the whole run (from the
     # first block's arrival to the last's), not the last, possibly short, window
     now = time.monotonic()
-    if first_rx is not None and last_rx > first_rx:
+    if first_rx is not None and last_rx is not None and last_rx > first_rx:
         last_effective = valid_after_first / (last_rx - first_rx)
     _report(out, args, source, clock, totals, last_effective, min_rate, now - t0, final=True)
     if totals.n_valid == 0:

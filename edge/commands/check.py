@@ -134,7 +134,7 @@ def run(args: argparse.Namespace) -> int:
         gps_utc = "skip"
     else:
         gps_utc = check_sources_direct(rep, cfg, args.duration)
-    if gps_utc != "skip":
+    if not isinstance(gps_utc, str):  # "skip": the clock is not compared
         check_clock(rep, gps_utc)
     else:
         check_clock(rep, None)
@@ -201,13 +201,13 @@ def _rate_verdict(rate, nominal, minimum) -> tuple[bool, str]:
                 f"tolerance {RATE_TOLERANCE * 100:g} %)")
 
 
-def _gps_line(rep: Report, fix: bool, sats, hdop, speed, where: str) -> None:
+def _gps_line(rep: Report, fix: bool | None, sats, hdop, speed, where: str) -> None:
     rep.line(bool(fix), "gps", f"{'valid fix' if fix else 'NO valid fix'} ({where}): satellites "
                                f"{sats if sats is not None else '-'}, HDOP {hdop if hdop is not None else '-'}, "
                                f"speed {f'{speed:.1f} m/s' if speed is not None else '-'}")
 
 
-def check_sources_live(rep: Report, live: dict, cfg) -> float | None:
+def check_sources_live(rep: Report, live: dict, cfg) -> float | str | None:
     speed = live.get("speedup") or 1.0
     for src in live.get("sources", []):
         if src.get("name") == "adc":

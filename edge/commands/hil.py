@@ -12,6 +12,7 @@ Exit code 0 when every check passed, 1 when one failed, 2 for bad arguments.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -140,9 +141,10 @@ def run(args: argparse.Namespace) -> int:
             return 2
     opts = HilOptions(scenario=args.scenario, length_m=length_m, bus=bus, speedup=speedup, faults=faults,
                       tolerance_db=args.tolerance_db, work_dir=args.work_dir, keep=args.keep,
-                      fd=not args.classic,
-                      # under software emulation (hil/guest.py) the daemon takes minutes to import
-                      **({"ready_timeout_s": 900.0, "drain_s": 120.0} if os.environ.get("ROUGHLOG_IN_GUEST") else {}))
+                      fd=not args.classic)
+    if os.environ.get("ROUGHLOG_IN_GUEST"):
+        # under software emulation (hil/guest.py) the daemon takes minutes to import
+        opts = dataclasses.replace(opts, ready_timeout_s=900.0, drain_s=120.0)
     if matrix:
         only = args.only.split(",") if args.only else None
         rows, reports = run_matrix(opts, short=args.faults == "matrix-short", log=log, only=only)

@@ -131,7 +131,7 @@ def replay_files(paths: Iterable[str], config=None, route=None, report: ReplayRe
 
     config = config or PipelineConfig()
     report = report if report is not None else ReplayReport()
-    pipeline = None
+    pipeline: Pipeline | None = None
     key = None
     for path in paths:
         reader = rawlog.RawReader(path)
@@ -173,9 +173,11 @@ def replay_files(paths: Iterable[str], config=None, route=None, report: ReplayRe
                     key = k
                     report.runs += 1
             elif isinstance(item, rawlog.AccelBlock):
+                assert pipeline is not None  # a raw file's run metadata comes before its blocks (rawlog)
                 report.blocks += 1
                 yield from _counted(pipeline.push_block(item.to_sample_block()), report)
             elif isinstance(item, rawlog.NmeaMessage):
+                assert pipeline is not None  # as for the blocks
                 report.nmea_lines += 1
                 yield from _counted(pipeline.push_nmea(item.text, item.receive_monotonic_ns * 1e-9), report)
         if reader.torn:

@@ -31,6 +31,7 @@ from __future__ import annotations
 import collections
 import math
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -38,6 +39,11 @@ from edge.core.acquisition import AntiAliasFilter
 from edge.core.provenance import vehicle_track_values
 from edge.core.derivation import DerivationConfig, SectionDeriver
 from edge.core.timeline import Timeline, TimelineConfig
+
+if TYPE_CHECKING:  # types only: both are imported when first needed
+    from drivers.nmea import NmeaParser
+    from edge.core.derivation import Section
+    from edge.core.route_sections import RouteSection, RouteSectionDeriver
 
 # Histories for the section centres: one entry per block / per fix; ~10 minutes
 # at 20 blocks/s and 10 fixes/s, far longer than a section takes to be emitted.
@@ -140,25 +146,27 @@ class Pipeline:
         self.config = config or PipelineConfig()
         self.n_channels = int(n_channels)
         self._chainage = None
+        self.deriver: RouteSectionDeriver | SectionDeriver
+        self._route_deriver: RouteSectionDeriver | None = None  # the same object, when on a route
         if route is not None:
             from edge.core.route import RouteChainage
             from edge.core.route_sections import RouteSectionDeriver
 
             self._chainage = RouteChainage(route)
             # route chainage: either direction, anchored to the integrated speed, off-route
-            self.deriver = RouteSectionDeriver(float(sample_rate_hz), self.config.derivation, self.n_channels,
-                                               anti_alias=self.config.anti_alias)
+            self.deriver = self._route_deriver = RouteSectionDeriver(
+                float(sample_rate_hz), self.config.derivation, self.n_channels, anti_alias=self.config.anti_alias)
         else:
             # the deriver does its own sampling-rate check; the timeline's is the same rule
             self.deriver = SectionDeriver(float(sample_rate_hz), self.config.derivation, self.n_channels,
                                           anti_alias=self.config.anti_alias)
         self.timeline = Timeline(self.config.timeline, float(sample_rate_hz), chainage_fn=self._chainage)
-        self._parser = None
+        self._parser: NmeaParser | None = None
         self._pos_hist = FixedRing(_POS_HISTORY, 2)  # (position_m, utc_s)
         self._fix_hist = FixedRing(_FIX_HISTORY, 3)  # (utc_s, lat_deg, lon_deg)
         self._flags: set[str] = set()
         self._fed_end: int | None = None  # sample counter after the last block fed to the derivation
-        self.counts = collections.Counter()
+        self.counts: collections.Counter[str] = collections.Counter()
         self._vehicle_track = vehicle_track_values(self.config.derivation.vehicle_track)
 
     # ------------------------------------------------------------------ input
@@ -218,9 +226,10 @@ class Pipeline:
                 out.extend(self._records(self.deriver.mark_gap()))
             self._fed_end = pb.block.end_counter
             accel = pb.block.samples.astype(np.float64) * pb.block.scale_mps2_per_count
-            if self._chainage is not None:
-                sections = self.deriver.feed(accel, pos, valid=pb.block.valid, utc_s=pb.utc_s,
-                                             speed_mps=pb.speed_mps, off_route=pb.off_route)
+            sections: list[RouteSection] | list[Section]
+            if self._route_deriver is not None:
+                sections = self._route_deriver.feed(accel, pos, valid=pb.block.valid, utc_s=pb.utc_s,
+                                                    speed_mps=pb.speed_mps, off_route=pb.off_route)
             else:
                 sections = self.deriver.feed(accel, pos, valid=pb.block.valid, utc_s=pb.utc_s)
             out.extend(self._records(sections))

@@ -31,6 +31,7 @@ import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -317,7 +318,7 @@ def _parse_geojson(text: str):
     if not isinstance(doc, dict) or "type" not in doc:
         raise RouteError("GeoJSON must be an object with a \"type\"")
     name = ""
-    geometry = doc
+    geometry: Any = doc  # parsed JSON: checked below
     if doc["type"] == "FeatureCollection":
         feats = doc.get("features")
         if not isinstance(feats, list):
@@ -452,6 +453,7 @@ class ChainageTracker:
         return TrackedFix(chainage_m, offset_m, off_route, self.direction)
 
     def _continuous_choice(self, chain: np.ndarray, dist: np.ndarray, best: int) -> int:
+        assert self._last_chainage_m is not None  # called only once a chainage is known
         """Index of the route segment to use, preferring the branch the tram is on.
 
         The on-route segments (|offset| <= off_route_m) form runs of consecutive

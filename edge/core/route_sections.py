@@ -267,6 +267,7 @@ class RouteSectionDeriver:
         return c
 
     def _feed_run(self, a, p, s, v, u, have_speed, off) -> list[RouteSection]:
+        assert self._deriver is not None  # a run with a direction has its deriver
         c = self._anchored(p, s, have_speed)
         pos = c if self.direction == "increasing" else self._mirror_c() - c
         self._note_off_route(pos, off)
@@ -292,6 +293,7 @@ class RouteSectionDeriver:
                     last_u = float(pos[idx[t - 1]]) if t > 0 else self._last_u
                     self._off_since_u = last_u if math.isfinite(last_u) else -math.inf
                 else:
+                    assert self._off_since_u is not None  # a transition from off the route
                     self._off_spans.append((self._off_since_u, float(pos[idx[t]])))
                     self._off_since_u = None
         if fin.any():

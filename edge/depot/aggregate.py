@@ -269,7 +269,7 @@ def _set_variables(con, config: AggregateConfig) -> None:
 
 def _bad_json_lines(path: Path, limit: int = 5) -> tuple[int, list[str]]:
     """Count lines of `path` that are not a JSON object; describe the first few."""
-    bad, where = 0, []
+    bad, where = 0, list[str]()
     opener = open
     if path.suffix == ".gz":
         import gzip
@@ -360,16 +360,16 @@ def aggregate_files(paths: Iterable[str | Path], config: AggregateConfig = Aggre
     as described by docs/aggregate.schema.json.
     """
     warn = sys.stderr if warn is None else warn
-    paths = [Path(p) for p in paths]
-    if not paths:
+    files = [Path(p) for p in paths]
+    if not files:
         raise AggregateError("aggregate: no summaries files given")
     if calibration is not None:
-        return _aggregate_calibrated(paths, config, warn, progress, Path(calibration))
+        return _aggregate_calibrated(files, config, warn, progress, Path(calibration))
     duckdb = import_duckdb()
     con = duckdb.connect()
     try:
         _set_variables(con, config)
-        _load(con, paths, warn, progress)
+        _load(con, files, warn, progress)
         total = con.execute("SELECT count(*) FROM summaries").fetchone()[0]
         used = con.execute(f"SELECT count(*) FROM ({USABLE_SQL})").fetchone()[0]
         if used < total:

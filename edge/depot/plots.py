@@ -124,7 +124,7 @@ def select_section_records(records: Sequence[dict], section: int | None = None,
     if section is not None:
         chosen = [r for r in recs if r.get("section") == section]
         if not chosen:
-            have = sorted({r.get("section") for r in recs if r.get("section") is not None})
+            have = sorted({s for r in recs if (s := r.get("section")) is not None})
             span = f"{have[0]}..{have[-1]}" if have else "none"
             raise PlotError(f"no summary record for section {section} (sections present: {span})")
         return chosen
@@ -330,6 +330,7 @@ def plot_track(records: Sequence[dict], out: str | Path, band_m: float | None = 
         if rms:
             y = np.array([_num(r.get("rms_accel_mps2")) for r in rs])
         else:
+            assert band_m is not None  # exactly one of band_m and rms (checked above)
             y = np.full(x.shape, np.nan)
             for i, r in enumerate(rs):
                 bands = _arr(r.get("bands_m"))

@@ -26,7 +26,8 @@ import re
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from collections.abc import Set
+from typing import Any, Callable, overload
 
 from edge.errors import RoughlogError
 
@@ -220,8 +221,15 @@ class _Table:
             return True, self.values[name]
         return False, default
 
+    # the overloads: a key with a default always gives a value; with None, a value or None
+    @overload
     def number(self, name: str, default: float, lo: float | None = None, hi: float | None = None,
-               lo_open: bool = False, unit: str = "") -> float:
+               lo_open: bool = False, unit: str = "") -> float: ...
+    @overload
+    def number(self, name: str, default: None, lo: float | None = None, hi: float | None = None,
+               lo_open: bool = False, unit: str = "") -> float | None: ...
+    def number(self, name: str, default: float | None, lo: float | None = None, hi: float | None = None,
+               lo_open: bool = False, unit: str = "") -> float | None:
         present, value = self.get(name, default)
         if not present:
             return default
@@ -233,6 +241,12 @@ class _Table:
             return default
         return float(value)
 
+    @overload
+    def integer(self, name: str, default: int, lo: int | None = None, hi: int | None = None,
+                unit: str = "", optional: bool = False) -> int: ...
+    @overload
+    def integer(self, name: str, default: None, lo: int | None = None, hi: int | None = None,
+                unit: str = "", optional: bool = False) -> int | None: ...
     def integer(self, name: str, default: int | None, lo: int | None = None, hi: int | None = None,
                 unit: str = "", optional: bool = False) -> int | None:
         present, value = self.get(name, default)
@@ -246,6 +260,12 @@ class _Table:
             return default
         return value
 
+    @overload
+    def string(self, name: str, default: str, choices: tuple[str, ...] | None = None,
+               nonempty: bool = True) -> str: ...
+    @overload
+    def string(self, name: str, default: None, choices: tuple[str, ...] | None = None,
+               nonempty: bool = True) -> str | None: ...
     def string(self, name: str, default: str | None, choices: tuple[str, ...] | None = None,
                nonempty: bool = True) -> str | None:
         present, value = self.get(name, default)
@@ -314,7 +334,7 @@ class _Checker:
 
 
 def _dataclass_from_table(checker: _Checker, where: str, values: Any, build: Callable[..., Any],
-                          known: set[str], skip: set[str] = frozenset(), extra: dict | None = None) -> Any:
+                          known: set[str], skip: Set[str] = frozenset(), extra: dict | None = None) -> Any:
     """Build another module's frozen dataclass from a table, reporting every bad key.
 
     The owning module validates its own values (raising ValueError naming the
@@ -401,7 +421,7 @@ def config_from_mapping(mapping: dict, source: str = "configuration") -> DaemonC
     anti_alias = None
     if aa_raw is not None:
         from edge.core.acquisition import AntiAliasFilter
-        from edge.params import ParameterError
+        from edge.core.params import ParameterError
 
         if not isinstance(aa_raw, dict):
             checker.problem(f"sources.adc.anti_alias = {aa_raw!r}: must be a table")

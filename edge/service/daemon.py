@@ -37,7 +37,7 @@ import threading
 import time
 import uuid
 from pathlib import Path
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
 
@@ -48,6 +48,10 @@ from edge.service.config import DaemonConfig, check_identifier
 from edge.service.sdnotify import Notifier
 from edge.service.status import StatusServer
 from edge.service.storage import Quota, RawStore, SummaryStore, recover_data_dir
+
+if TYPE_CHECKING:  # types only: the uploader is imported when one is configured, the NMEA reader at open
+    from drivers.nmea import Fix
+    from edge.upload import Outbox, Uploader
 
 LOG = logging.getLogger("roughlog.daemon")
 
@@ -249,7 +253,7 @@ class GpsInput:
         self.timescale = timescale
         self.reader = NmeaReader(config.gps.port, config.gps.baud, capacity=config.queues.gps_fixes * 8)
         self.reader.start()
-        self.last_fix = None
+        self.last_fix: Fix | None = None
 
     @property
     def is_open(self) -> bool:
@@ -350,8 +354,8 @@ class Daemon:
         self.raw: RawStore | None = None
         self.summaries: SummaryStore | None = None
         self.quota: Quota | None = None
-        self.outbox = None
-        self.uploader = None
+        self.outbox: Outbox | None = None
+        self.uploader: Uploader | None = None
         self.status_server: StatusServer | None = None
         self.recovery: list = []
         self.last_records: collections.deque = collections.deque(maxlen=64)
@@ -447,9 +451,9 @@ class Daemon:
 
         cfg = self.config
         chans = {c.id: c for c in cfg.channels}
+        per_channel = {i: c.scale_mps2_per_count for i, c in chans.items()}  # None: the ADC's own scale
         n = int(adc_config.n_channels)
-        scales = tuple(float(chans[i].scale_mps2_per_count) if i in chans and chans[i].scale_mps2_per_count
-                       else float(adc_config.scale_mps2_per_count) for i in range(n))
+        scales = tuple(float(per_channel.get(i) or adc_config.scale_mps2_per_count) for i in range(n))
         return rawlog.RunMetadata(
             sample_rate_hz=float(adc_config.sample_rate_hz), scale_mps2_per_count=scales,
             vehicle_id=cfg.vehicle_id, sensor_id=None, run_id=self.run_id, source=self._source_label,
@@ -674,6 +678,7 @@ class Daemon:
             self.sections_overflow += 1
 
     def _storage_loop(self) -> None:
+        assert self.raw is not None and self.summaries is not None and self.quota is not None  # made by start() before the storage thread
         next_quota = 0.0
         next_trim = time.monotonic() + TRIM_EVERY_S
         summary_opened = time.monotonic()
@@ -729,6 +734,7 @@ class Daemon:
     def _storage_repair(self, now: float) -> None:
         """After a write error: resume raw recording once the quota sees space and the back-off
         has passed, rewrite the raw files given up into valid MCAP, close set-aside summaries."""
+        assert self.raw is not None and self.summaries is not None and self.quota is not None  # made by start() before the storage thread
         if self._raw_hold_until and now >= self._raw_hold_until and self.quota.state.raw_recording:
             self._raw_hold_until = 0.0
             LOG.warning("storage: raw recording resumes after the write error")
@@ -739,10 +745,12 @@ class Daemon:
             self.summaries.repair()
 
     def _raw_recording(self) -> bool:
+        assert self.quota is not None  # made by start() before the storage thread
         return self.quota.state.raw_recording and not self._raw_hold_until
 
     def _raw_write_failed(self, exc: OSError) -> None:
         """A raw write failed (ENOSPC, EIO): give the file up (kept for salvage), pause raw recording."""
+        assert self.raw is not None and self.quota is not None  # made by start() before the storage thread
         self.raw_write_errors += 1
         self.raw.abandon()
         now = time.monotonic()
@@ -755,6 +763,7 @@ class Daemon:
                    f"derivation and summaries go on")
 
     def _store(self, item: tuple) -> None:
+        assert self.raw is not None  # made by start() before the storage thread
         kind = item[0]
         if kind == "record":
             self._append_record(item[1])
@@ -775,6 +784,7 @@ class Daemon:
             self._raw_backoff_s = 0.0
 
     def _store_raw(self, kind: str, item: tuple) -> None:
+        assert self.raw is not None  # made by start() before the storage thread
         if kind == "block":
             b = item[1]
             key = (float(b.sample_rate_hz), int(b.n_channels), float(b.scale_mps2_per_count))
@@ -807,6 +817,7 @@ class Daemon:
             w.write_status(item[1], time.time_ns())
 
     def _append_record(self, rec: dict) -> None:
+        assert self.summaries is not None  # made by start() before the storage thread
         if self.records_pending:
             # keep the order: behind those already waiting (retried by the storage loop)
             self._keep_pending(rec, None)
@@ -844,6 +855,7 @@ class Daemon:
                        f"{self.summary_write_errors} write errors): {exc.strerror or exc}")
 
     def _retry_pending(self) -> None:
+        assert self.summaries is not None  # made by start() before the storage thread
         while self.records_pending:
             rec = self.records_pending[0]
             try:
@@ -864,6 +876,7 @@ class Daemon:
                     self.summary_write_errors)
 
     def _upload_loop(self) -> None:
+        assert self.uploader is not None  # the thread runs only with an uploader
         while not self.stop_event.is_set():
             try:
                 self.uploader.run(self.stop_event, idle_poll_s=30.0)
@@ -981,7 +994,7 @@ class Daemon:
                 upload = {"state": "error", "last_error": str(exc)}
         with self._lock:
             errors = list(self._errors)
-        pipeline_status = {}
+        pipeline_status: dict = {}
         if self.pipeline is not None:
             try:
                 pipeline_status = self.pipeline.status()

@@ -537,7 +537,7 @@ class Outbox:
         if st2.st_size != size or st2.st_mtime_ns != st.st_mtime_ns:
             raise ValueError(f"outbox: {p} changed while it was hashed: only closed files can be queued")
         e = Entry(path=str(p), kind=kind, date=date, name=p.name, size=size, mtime_ns=st.st_mtime_ns,
-                  sha256=sha, added_utc=_utc_iso(time.time()))
+                  sha256=sha, added_utc=_utc_iso(time.time()) or "")  # now is finite: never ""
         with self._lock:
             self._write(e)
             self._entries[e.entry_id] = e
@@ -764,7 +764,7 @@ class Uploader:
         self.rng = rng or random.Random()
         parts = urllib.parse.urlsplit(config.base_url)
         self._https = parts.scheme == "https"
-        self._host = parts.hostname
+        self._host = parts.hostname or ""  # UploadConfig refuses a base_url without a host
         self._port = parts.port or (443 if self._https else 80)
         self._base_path = parts.path.rstrip("/")
         self._auth: str | None = None
