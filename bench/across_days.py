@@ -11,6 +11,7 @@ the day-2 minus day-3 level difference over the bands.
 
 from __future__ import annotations
 
+import os
 import json
 import sys
 import tempfile
@@ -19,7 +20,10 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+if __name__ == "__main__" and not __package__:
+    # run as a file (`python bench/across_days.py`): bench/ would come first on sys.path, where
+    # sim.py, hil.py and drivers.py stand for the packages; run as the module instead
+    os.execv(sys.executable, [sys.executable, "-m", "bench.across_days", *sys.argv[1:]])
 
 from edge.depot.aggregate import AggregateConfig, aggregate_files
 from tests.across_days import build_route, make_pass, rail_profiles

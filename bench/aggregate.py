@@ -11,6 +11,7 @@ aggregation in Python must at least pay). Prints records/s and the ratio.
 
 from __future__ import annotations
 
+import os
 import argparse
 import json
 import sys
@@ -20,7 +21,10 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+if __name__ == "__main__" and not __package__:
+    # run as a file (`python bench/aggregate.py`): bench/ would come first on sys.path, where
+    # sim.py, hil.py and drivers.py stand for the packages; run as the module instead
+    os.execv(sys.executable, [sys.executable, "-m", "bench.aggregate", *sys.argv[1:]])
 
 from edge.depot.aggregate import AggregateConfig, aggregate_files
 from edge.core.bands import iso3095_limit_db, nominal_wavelengths_m

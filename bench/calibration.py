@@ -32,8 +32,10 @@ import os
 import sys
 import time
 
-_HERE = os.path.dirname(os.path.abspath(__file__))
-sys.path[:] = [p for p in sys.path if os.path.abspath(p or os.curdir) != _HERE]
+if __name__ == "__main__" and not __package__:
+    # run as a file (`python bench/calibration.py`): bench/ would come first on sys.path, where
+    # sim.py, hil.py and drivers.py stand for the packages; run as the module instead
+    os.execv(sys.executable, [sys.executable, "-m", "bench.calibration", *sys.argv[1:]])
 
 import numpy as np
 

@@ -54,7 +54,10 @@ import threading
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+if __name__ == "__main__" and not __package__:
+    # run as a file (`python bench/daemon.py`): bench/ would come first on sys.path, where
+    # sim.py, hil.py and drivers.py stand for the packages; run as the module instead
+    os.execv(sys.executable, [sys.executable, "-m", "bench.daemon", *sys.argv[1:]])
 
 EMULATOR_THREADS = ("hil-adc", "hil-gps", "sim-laps", "MainThread", "drain-can", "drain-gps")
 

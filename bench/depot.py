@@ -36,7 +36,10 @@ import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+if __name__ == "__main__" and not __package__:
+    # run as a file (`python bench/depot.py`): bench/ would come first on sys.path, where
+    # sim.py, hil.py and drivers.py stand for the packages; run as the module instead
+    os.execv(sys.executable, [sys.executable, "-m", "bench.depot", *sys.argv[1:]])
 
 from edge.depot.aggregate import aggregate_files
 from edge.depot.dataset import ingest, part_path
@@ -47,11 +50,10 @@ REAL_SECTIONS_PER_CHANNEL_DAY = 15_000  # issue 19: ~300 km a day, a section eve
 
 _DUCK_CHILD = r"""
 import json, resource, sys, time
-sys.path.insert(0, sys.argv[1])
 from edge.depot.query import DayRange, open_engine
 t = time.perf_counter()
-with open_engine("duckdb", memory_limit=sys.argv[4]) as e:
-    n = len(e.aggregate(sys.argv[2], days=DayRange(None, sys.argv[3])))
+with open_engine("duckdb", memory_limit=sys.argv[3]) as e:
+    n = len(e.aggregate(sys.argv[1], days=DayRange(None, sys.argv[2])))
 dt = time.perf_counter() - t
 print(json.dumps({"s": dt, "out": n, "rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
 """
@@ -138,8 +140,9 @@ def main() -> int:
 
         rows = []
         for n in sizes:
-            out = subprocess.run([sys.executable, "-c", _DUCK_CHILD, str(Path(__file__).resolve().parent.parent),
-                                  str(ds), spec.day(n - 1), args.duckdb_memory],
+            # the child imports what this process does: -c puts the current directory first,
+            # and PYTHONPATH passes on
+            out = subprocess.run([sys.executable, "-c", _DUCK_CHILD, str(ds), spec.day(n - 1), args.duckdb_memory],
                                  capture_output=True, text=True, check=True)
             rows.append({"days": n, "records": n * per_day, **{f"duck_{k}": v for k, v in
                                                                json.loads(out.stdout.splitlines()[-1]).items()}})

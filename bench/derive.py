@@ -22,8 +22,10 @@ import tracemalloc
 
 # `python bench/derive.py` puts bench/ first on the path, where bench/sim.py would
 # shadow the sim package: look packages up from the installed tree instead
-_HERE = os.path.dirname(os.path.abspath(__file__))
-sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != _HERE]
+if __name__ == "__main__" and not __package__:
+    # run as a file (`python bench/derive.py`): bench/ would come first on sys.path, where
+    # sim.py, hil.py and drivers.py stand for the packages; run as the module instead
+    os.execv(sys.executable, [sys.executable, "-m", "bench.derive", *sys.argv[1:]])
 
 # one core: the derivation is single-threaded; BLAS/OpenMP pools are sized when numpy
 # is imported, so the limits are set before that import (afterwards they do nothing)

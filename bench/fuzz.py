@@ -37,8 +37,11 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-# bench/drivers.py would shadow the drivers package: the repository root, not bench/, first
-sys.path[:] = [str(ROOT)] + [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
+if __name__ == "__main__" and not __package__:
+    # run as a file (`python bench/fuzz.py`): bench/ would come first on sys.path, where
+    # sim.py, hil.py and drivers.py stand for the packages; run as the module instead
+    os.execv(sys.executable, [sys.executable, "-m", "bench.fuzz", *sys.argv[1:]])
+
 TARGETS = ("nmea", "can", "serial", "sequencer")  # "mixed": all four in one process (the suite's run)
 
 
@@ -265,7 +268,7 @@ def run_target(target: str, seconds: float, artifacts: Path, extra: list[str] | 
         old.unlink()  # a previous run's find, already reported then
     corpus = Path(tempfile.mkdtemp(prefix=f"fuzz-{target}-", dir=artifacts))
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    cmd = [sys.executable, str(Path(__file__).resolve()), "--child", target, "--",
+    cmd = [sys.executable, "-m", "bench.fuzz", "--child", target, "--",
            f"-max_total_time={max(1, int(seconds))}", f"-artifact_prefix={artifacts}/{target}-",
            "-print_final_stats=1", "-max_len=2048", *(extra or []), str(corpus)]
     t0 = time.monotonic()

@@ -37,7 +37,10 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+if __name__ == "__main__" and not __package__:
+    # run as a file (`python bench/hil.py`): bench/ would come first on sys.path, where
+    # sim.py, hil.py and drivers.py stand for the packages; run as the module instead
+    os.execv(sys.executable, [sys.executable, "-m", "bench.hil", *sys.argv[1:]])
 
 from hil.emulators import EmulatedAdc
 from hil.rigs import RigUnavailable, bus_availability, open_rig

@@ -46,10 +46,10 @@ import os
 import sys
 import time
 
-# run as `python bench/sim.py`, this file's directory is sys.path[0] and the file itself
-# would shadow the `sim` package: drop that entry before importing the simulator.
-_HERE = os.path.dirname(os.path.abspath(__file__))
-sys.path[:] = [p for p in sys.path if os.path.abspath(p or os.curdir) != _HERE]
+if __name__ == "__main__" and not __package__:
+    # run as a file (`python bench/sim.py`): bench/ would come first on sys.path, where
+    # sim.py, hil.py and drivers.py stand for the packages; run as the module instead
+    os.execv(sys.executable, [sys.executable, "-m", "bench.sim", *sys.argv[1:]])
 
 import numpy as np
 import scipy.linalg as sla

@@ -33,8 +33,10 @@ import threading
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path[:] = [str(ROOT)] + [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
+if __name__ == "__main__" and not __package__:
+    # run as a file (`python bench/soak.py`): bench/ would come first on sys.path, where
+    # sim.py, hil.py and drivers.py stand for the packages; run as the module instead
+    os.execv(sys.executable, [sys.executable, "-m", "bench.soak", *sys.argv[1:]])
 
 import numpy as np
 from mcap.reader import make_reader

@@ -23,7 +23,10 @@ import time
 
 import numpy as np
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+if __name__ == "__main__" and not __package__:
+    # run as a file (`python bench/timing.py`): bench/ would come first on sys.path, where
+    # sim.py, hil.py and drivers.py stand for the packages; run as the module instead
+    os.execv(sys.executable, [sys.executable, "-m", "bench.timing", *sys.argv[1:]])
 
 ROUGH_M = 72.5
 NEIGHBOURS_M = (0.125, 0.08, 0.063)

@@ -32,10 +32,12 @@ import tempfile
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO / "tests"))  # the nginx helper the upload tests use
-sys.path.insert(0, str(REPO))
+if __name__ == "__main__" and not __package__:
+    # run as a file (`python bench/upload.py`): bench/ would come first on sys.path, where
+    # sim.py, hil.py and drivers.py stand for the packages; run as the module instead
+    os.execv(sys.executable, [sys.executable, "-m", "bench.upload", *sys.argv[1:]])
 
-from upload_helpers import Nginx
+from tests.upload_helpers import Nginx  # the nginx helper the upload tests use
 
 _CHILD = r"""
 import json, os, resource, sys, time
