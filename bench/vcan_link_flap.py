@@ -22,9 +22,11 @@ import struct
 import subprocess
 import sys
 import time
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the project's hil, not bench/hil.py
+if __name__ == "__main__" and not __package__:
+    # run as a file (`python bench/vcan_link_flap.py`): bench/ would come first on sys.path, where
+    # sim.py, hil.py and drivers.py stand for the packages; run as the module instead
+    os.execv(sys.executable, [sys.executable, "-m", "bench.vcan_link_flap", *sys.argv[1:]])
 
 FRAME = "=IB3x64s"  # struct canfd_frame: can_id, len, flags + reserved, data
 
@@ -118,7 +120,8 @@ def main() -> int:
         return 0
     from hil.guest import run_in_guest
 
-    res = run_in_guest(["python3", str(Path(__file__).resolve()), "--in-guest", "--flaps", str(args.flaps)],
+    # in the guest from the project tree (run_in_guest's default cwd), as the module
+    res = run_in_guest(["python3", "-m", "bench.vcan_link_flap", "--in-guest", "--flaps", str(args.flaps)],
                        timeout_s=900)
     sys.stdout.write(res.stdout)
     sys.stderr.write(res.stderr)
