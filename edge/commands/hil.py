@@ -12,6 +12,7 @@ Exit code 0 when every check passed, 1 when one failed, 2 for bad arguments.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -57,9 +58,14 @@ def configure(parser: argparse.ArgumentParser) -> None:
 GUEST_DEFAULT_SCENARIO = "paper-2k"
 
 #: FD frames per second each bus carries to the daemon with margin on a loaded 2-core
-#: machine (the daemon reads python-can's slcan byte by byte: at 1000 FD frames/s it
-#: fell seconds behind; bench/hil.py measures the receive path alone).
-FRAME_BUDGET = {"slcan": 400.0, "udp_multicast": 1500.0, "vcan": 3000.0}
+#: machine. slcan: a quarter of what the whole link (emulated adapter, pty, the daemon's
+#: chunked `drivers.slcan_bus.SlcanBus`) sustained at load 7.6, `python bench/slcan.py
+#: --only-sustained`: "python-can slcanBus 0 (baseline), SlcanBus 3000" frames/s (the old
+#: 400 was for python-can's byte-by-byte reader, which held not even 250 there). Half
+#: (4.5x for one channel at 10 kHz) was too much: at load 15-17 `roughlog hil --bus slcan`
+#: lost 2610 and 10140 samples to the CAN source's silence reopens; at 2x it lost none at
+#: load 18.8. udp_multicast, vcan: bench/hil.py measures the receive path alone.
+FRAME_BUDGET = {"slcan": 750.0, "udp_multicast": 1500.0, "vcan": 3000.0}
 MAX_AUTO_SPEEDUP = 8.0
 
 
@@ -140,9 +146,10 @@ def run(args: argparse.Namespace) -> int:
             return 2
     opts = HilOptions(scenario=args.scenario, length_m=length_m, bus=bus, speedup=speedup, faults=faults,
                       tolerance_db=args.tolerance_db, work_dir=args.work_dir, keep=args.keep,
-                      fd=not args.classic,
-                      # under software emulation (hil/guest.py) the daemon takes minutes to import
-                      **({"ready_timeout_s": 900.0, "drain_s": 120.0} if os.environ.get("ROUGHLOG_IN_GUEST") else {}))
+                      fd=not args.classic)
+    if os.environ.get("ROUGHLOG_IN_GUEST"):
+        # under software emulation (hil/guest.py) the daemon takes minutes to import
+        opts = dataclasses.replace(opts, ready_timeout_s=900.0, drain_s=120.0)
     if matrix:
         only = args.only.split(",") if args.only else None
         rows, reports = run_matrix(opts, short=args.faults == "matrix-short", log=log, only=only)

@@ -110,12 +110,13 @@ def segment_line_kernel(n_cells: int, cell_m: float, circumference_m: float, ord
     (x = (i + 1/2) cell, i = 0 .. n_cells - 1), its mean taken off and Hann-windowed as the
     derivation treats the cells (docs/derivation.md, inverse mode) [cell values x cells].
 
-    (orders, n_lines) complex; window: the derivation's (default scipy's periodic Hann).
+    (orders, n_lines) complex; window: the derivation's (default the periodic Hann,
+    edge.core.dsp.hann_periodic).
     """
-    from scipy import signal as _signal
+    from edge.core.dsp import hann_periodic  # scipy.signal.get_window("hann", n), without its import
 
     n = np.atleast_1d(np.asarray(orders, dtype=float))
-    w = _signal.get_window("hann", n_cells) if window is None else np.asarray(window, dtype=float)
+    w = hann_periodic(n_cells) if window is None else np.asarray(window, dtype=float)
     x = (np.arange(n_cells) + 0.5) * cell_m
     e = np.exp(2j * np.pi * np.outer(n, x) / circumference_m)
     e -= e.mean(axis=1, keepdims=True)

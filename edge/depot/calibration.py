@@ -584,7 +584,7 @@ def fit_track(obs: Sequence[Observation], prior: VehicleTrack | None = None,
         th = theta.copy()
         th[i] += h
         grad[i] = (p2_frequency_hz(prob.track_of(th)) - p2) / h
-    p2_sigma = float(math.sqrt(max(grad @ cov @ grad, 0.0))) if np.all(np.isfinite(cov)) else math.inf
+    p2_sigma = float(math.sqrt(max(float(grad @ cov @ grad), 0.0))) if np.all(np.isfinite(cov)) else math.inf
     mean_segments = float(np.mean(prob.segments))
     expected = (1.0 / mean_segments)  # var of ln of a mean of M periodograms ~ psi'(M) ~ 1/M
     passes = {(o.run_id, o.key[1:]) for o in use}
@@ -1164,7 +1164,7 @@ def wheel_spectra(records: Sequence[dict], stretches: Sequence[dict] = (), min_s
     return out
 
 
-def wheel_band_ms_in_psd(harmonic_ms: Sequence[float], circumference_m: float, bands_m: Sequence[float],
+def wheel_band_ms_in_psd(harmonic_ms: Sequence[float] | np.ndarray, circumference_m: float, bands_m: Sequence[float],
                          dkappa_cpm: float) -> np.ndarray:
     """Band mean squares of the wheel as a section's segment PSD holds them [m^2].
 

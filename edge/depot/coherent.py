@@ -267,7 +267,8 @@ def _section_removal(o: dict, c: dict, b: np.ndarray, var_b: np.ndarray, usable:
     return {"bands_m": cb, "rail_ms_m2": rail, "error_ms_m2": err, "wheel_ms_m2": wheel}
 
 
-def apply_coherent(rec: dict, res: dict | None, k_seg: int, n_h: Sequence[float], max_sigma_db: float = 0.75) -> dict:
+def apply_coherent(rec: dict, res: dict | None, k_seg: int, n_h: Sequence[float] | np.ndarray,
+                   max_sigma_db: float = 0.75) -> dict:
     """remove_wheel's output `rec` with its coherent bands replaced by eq. (C2) where it holds
     (rail > 0): `rail_levels_db`, the random part sqrt(4 x / (K N_h)) of the estimate's own
     error x = E_b / ms_rail beating with the rail (eq. 6 with x for the wheel), the

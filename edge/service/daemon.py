@@ -35,9 +35,8 @@ import os
 import signal
 import threading
 import time
-import uuid
 from pathlib import Path
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
 
@@ -48,6 +47,10 @@ from edge.service.config import DaemonConfig, check_identifier
 from edge.service.sdnotify import Notifier
 from edge.service.status import StatusServer
 from edge.service.storage import Quota, RawStore, SummaryStore, recover_data_dir
+
+if TYPE_CHECKING:  # types only: the uploader is imported when one is configured, the NMEA reader at open
+    from drivers.nmea import Fix
+    from edge.upload import Outbox, Uploader
 
 LOG = logging.getLogger("roughlog.daemon")
 
@@ -164,7 +167,8 @@ def _utc_iso(t_s: float | None) -> str | None:
 def default_run_id(vehicle_id: str | None) -> str:
     """``<vehicle>-<UTC start>``: unique per start, and carrying the date the uploader files it under."""
     stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
-    return f"{vehicle_id or 'roughlog'}-{stamp}-{uuid.uuid4().hex[:4]}"
+    # 2 random bytes, as uuid4().hex[:4] gave, without uuid's import (start-up: docs/performance.md)
+    return f"{vehicle_id or 'roughlog'}-{stamp}-{os.urandom(2).hex()}"
 
 
 # ---------------------------------------------------------------------------
@@ -249,7 +253,7 @@ class GpsInput:
         self.timescale = timescale
         self.reader = NmeaReader(config.gps.port, config.gps.baud, capacity=config.queues.gps_fixes * 8)
         self.reader.start()
-        self.last_fix = None
+        self.last_fix: Fix | None = None
 
     @property
     def is_open(self) -> bool:
@@ -323,6 +327,11 @@ class Daemon:
         self.samples_dropped_queue = 0
         self.raw_dropped = 0
         self.raw_skipped_full = 0
+        # valid ADC samples of the blocks counted in raw_dropped or raw_skipped_full: what the
+        # raw files miss, in samples (bench/soak.py adds the decoded samples up with it)
+        self.raw_samples_not_recorded = 0
+        # closed files the outbox could not take (its state is on the data disk), to retry
+        self._unqueued: collections.deque = collections.deque(maxlen=4096)
         self.sections_done = 0
         self.sections_overflow = 0
         self.records_written = 0
@@ -343,6 +352,9 @@ class Daemon:
         self.adc: AdcInput | None = None
         self.gps: GpsInput | None = None
         self.pipeline = None
+        # set by the pipeline thread once it has built the first pipeline (or refused it):
+        # READY does not wait for it (docs/performance.md, start-up)
+        self.pipeline_built = threading.Event()
         self._pipeline_key: tuple | None = None
         self._pipeline_refused: tuple | None = None
         self._utc_offset_s: float | None = None
@@ -350,13 +362,14 @@ class Daemon:
         self.raw: RawStore | None = None
         self.summaries: SummaryStore | None = None
         self.quota: Quota | None = None
-        self.outbox = None
-        self.uploader = None
+        self.outbox: Outbox | None = None
+        self.uploader: Uploader | None = None
         self.status_server: StatusServer | None = None
         self.recovery: list = []
         self.last_records: collections.deque = collections.deque(maxlen=64)
         self.on_record: Callable[[dict], None] | None = None
         self.malloc_tuned = False
+        self.pipeline_resident_bytes = 0
         self.trims = 0
         self.trim_cpu_s = 0.0
 
@@ -410,12 +423,11 @@ class Daemon:
         self.adc = AdcInput(cfg, self.timescale, bus=self._adc_bus)
         self.gps = GpsInput(cfg, self.timescale) if cfg.gps.enabled else None
         self.raw = RawStore(st, self.run_id, self._raw_metadata(self.adc.adc_config), on_closed=self._closed_file)
-        # built here, before any thread of ours receives: building it imports scipy.signal
-        # (about 1 s), and done in the pipeline thread while the ADC thread receives, that
-        # import starved the receiving thread of the GIL on a loaded machine, its frames
-        # waited past the receive-time plausibility window and the clock fit went wrong
-        # (docs/performance.md, start-up)
-        self._pipeline_for(self.adc.adc_config)  # ready for the first fix; rebuilt if the ADC says otherwise
+        # the pipeline is built by the pipeline thread, after READY, while the ADC thread
+        # already receives: its blocks wait in adc_q (bounded; ~0.1 s of numpy work, no
+        # heavy import since edge.core.dsp: the frames do not outlive the receive-time
+        # window, which a 1 s scipy.signal import there once made them do at load 20);
+        # docs/performance.md, start-up
         # 6. threads
         for name, target in (("adc", self._adc_loop), ("pipeline", self._pipeline_loop),
                              ("storage", self._storage_loop)):
@@ -447,9 +459,9 @@ class Daemon:
 
         cfg = self.config
         chans = {c.id: c for c in cfg.channels}
+        per_channel = {i: c.scale_mps2_per_count for i, c in chans.items()}  # None: the ADC's own scale
         n = int(adc_config.n_channels)
-        scales = tuple(float(chans[i].scale_mps2_per_count) if i in chans and chans[i].scale_mps2_per_count
-                       else float(adc_config.scale_mps2_per_count) for i in range(n))
+        scales = tuple(float(per_channel.get(i) or adc_config.scale_mps2_per_count) for i in range(n))
         return rawlog.RunMetadata(
             sample_rate_hz=float(adc_config.sample_rate_hz), scale_mps2_per_count=scales,
             vehicle_id=cfg.vehicle_id, sensor_id=None, run_id=self.run_id, source=self._source_label,
@@ -488,6 +500,9 @@ class Daemon:
             self._take(self.pipeline.flush())
         try:
             self.pipeline = self._make_pipeline(*key)
+            # its buffers resident now, not as the run first reaches into them (a slow RSS
+            # creep of up to their size otherwise: edge.service.memory.prefault)
+            self.pipeline_resident_bytes = memory.prefault(self.pipeline)
             self._pipeline_key = key
             self._pipeline_refused = None
         except ValueError as exc:
@@ -504,8 +519,28 @@ class Daemon:
         if self.outbox is not None:
             try:
                 self.outbox.add(path)
-            except Exception as exc:  # noqa: BLE001 - the file stays; `scan` at next start finds it
-                self.error(f"outbox: could not queue {path.name}: {exc}")
+            except Exception as exc:  # noqa: BLE001 - retried from the storage loop (_queue_unqueued)
+                # the outbox's state lives on the data disk: full, it cannot take the file
+                # (found by bench/soak.py: every summaries file closed while the disk was
+                # full waited for the next start's scan, not uploaded for the rest of the run)
+                if len(self._unqueued) == self._unqueued.maxlen:
+                    LOG.warning("outbox: %s waits for the next start's scan (more than %d files to queue)",
+                                self._unqueued[0].name, self._unqueued.maxlen)
+                self._unqueued.append(path)
+                self.error(f"outbox: could not queue {path.name}: {exc}; retried when there is room")
+
+    def _queue_unqueued(self) -> None:
+        """Queue the closed files the outbox could not take (a full disk), oldest first, until
+        one fails again."""
+        while self._unqueued and self.outbox is not None:
+            path = self._unqueued[0]
+            if path.exists():
+                try:
+                    self.outbox.add(path)
+                except Exception:  # noqa: BLE001 - still no room: the next pass tries again
+                    return
+                LOG.info("outbox: %s queued after the disk had room again", path.name)
+            self._unqueued.popleft()  # queued, or gone (a raw file the quota deleted)
 
     def _is_uploaded(self, path: Path) -> bool:
         return bool(self.outbox is not None and self.outbox.is_uploaded(path))
@@ -555,6 +590,14 @@ class Daemon:
                            f"dropped so far; the sections they fall in are flagged queue-overflow")
 
     def _pipeline_loop(self) -> None:
+        assert self.adc is not None
+        # first the pipeline for the ADC's configuration (rebuilt if its blocks say otherwise),
+        # before any fix or block is taken: they wait in their queues meanwhile
+        try:
+            self._pipeline_for(self.adc.adc_config)
+        except Exception as exc:  # noqa: BLE001 - the raw data is still recorded
+            self.error(f"pipeline: building: {type(exc).__name__}: {exc}")
+        self.pipeline_built.set()
         next_dog = 0.0
         next_status = time.monotonic() + STATUS_EVERY_S
         dog_every = self.notifier.watchdog_interval_s or 5.0
@@ -590,6 +633,7 @@ class Daemon:
                         self._guarded(pipeline.push_block, b)
                     if not self.store_q.put(("block", b, log_ns)):
                         self.raw_dropped += 1
+                        self.raw_samples_not_recorded += int(np.count_nonzero(b.valid))
             except Exception as exc:  # noqa: BLE001 - a bad block must not end the measurement
                 self.error(f"pipeline: {type(exc).__name__}: {exc}")
             if not self.stop_event.is_set() and self._stop_when is not None and self._stop_when():
@@ -674,6 +718,7 @@ class Daemon:
             self.sections_overflow += 1
 
     def _storage_loop(self) -> None:
+        assert self.raw is not None and self.summaries is not None and self.quota is not None  # made by start() before the storage thread
         next_quota = 0.0
         next_trim = time.monotonic() + TRIM_EVERY_S
         summary_opened = time.monotonic()
@@ -729,6 +774,7 @@ class Daemon:
     def _storage_repair(self, now: float) -> None:
         """After a write error: resume raw recording once the quota sees space and the back-off
         has passed, rewrite the raw files given up into valid MCAP, close set-aside summaries."""
+        assert self.raw is not None and self.summaries is not None and self.quota is not None  # made by start() before the storage thread
         if self._raw_hold_until and now >= self._raw_hold_until and self.quota.state.raw_recording:
             self._raw_hold_until = 0.0
             LOG.warning("storage: raw recording resumes after the write error")
@@ -737,12 +783,16 @@ class Daemon:
                 (LOG.info if r.result != "failed" else LOG.warning)("storage: %s", r.describe())
         if self.summaries.damaged:
             self.summaries.repair()
+        if self._unqueued:
+            self._queue_unqueued()
 
     def _raw_recording(self) -> bool:
+        assert self.quota is not None  # made by start() before the storage thread
         return self.quota.state.raw_recording and not self._raw_hold_until
 
     def _raw_write_failed(self, exc: OSError) -> None:
         """A raw write failed (ENOSPC, EIO): give the file up (kept for salvage), pause raw recording."""
+        assert self.raw is not None and self.quota is not None  # made by start() before the storage thread
         self.raw_write_errors += 1
         self.raw.abandon()
         now = time.monotonic()
@@ -755,12 +805,13 @@ class Daemon:
                    f"derivation and summaries go on")
 
     def _store(self, item: tuple) -> None:
+        assert self.raw is not None  # made by start() before the storage thread
         kind = item[0]
         if kind == "record":
             self._append_record(item[1])
             return
         if not self._raw_recording():
-            self.raw_skipped_full += 1
+            self._skipped(item)
             return
         taken = self.raw.messages_accepted
         try:
@@ -769,12 +820,18 @@ class Daemon:
             # skipped only if no writer took it: a failed fsync or close comes after the
             # writer took the message, and the given-up file accounts for it (salvage)
             if self.raw.messages_accepted == taken:
-                self.raw_skipped_full += 1
+                self._skipped(item)
             self._raw_write_failed(exc)
         else:
             self._raw_backoff_s = 0.0
 
+    def _skipped(self, item: tuple) -> None:
+        self.raw_skipped_full += 1
+        if item[0] == "block":
+            self.raw_samples_not_recorded += int(np.count_nonzero(item[1].valid))
+
     def _store_raw(self, kind: str, item: tuple) -> None:
+        assert self.raw is not None  # made by start() before the storage thread
         if kind == "block":
             b = item[1]
             key = (float(b.sample_rate_hz), int(b.n_channels), float(b.scale_mps2_per_count))
@@ -807,6 +864,7 @@ class Daemon:
             w.write_status(item[1], time.time_ns())
 
     def _append_record(self, rec: dict) -> None:
+        assert self.summaries is not None  # made by start() before the storage thread
         if self.records_pending:
             # keep the order: behind those already waiting (retried by the storage loop)
             self._keep_pending(rec, None)
@@ -844,6 +902,7 @@ class Daemon:
                        f"{self.summary_write_errors} write errors): {exc.strerror or exc}")
 
     def _retry_pending(self) -> None:
+        assert self.summaries is not None  # made by start() before the storage thread
         while self.records_pending:
             rec = self.records_pending[0]
             try:
@@ -864,6 +923,7 @@ class Daemon:
                     self.summary_write_errors)
 
     def _upload_loop(self) -> None:
+        assert self.uploader is not None  # the thread runs only with an uploader
         while not self.stop_event.is_set():
             try:
                 self.uploader.run(self.stop_event, idle_poll_s=30.0)
@@ -963,6 +1023,8 @@ class Daemon:
         disk.update({"data_dir": str(cfg.storage.data_dir), "quota_bytes": cfg.storage.quota_bytes,
                      "reserve_bytes": cfg.storage.reserve_bytes, "raw_dropped": self.raw_dropped,
                      "raw_skipped_full": self.raw_skipped_full,
+                     "raw_samples_not_recorded": self.raw_samples_not_recorded,
+                     "files_not_queued_for_upload": len(self._unqueued),
                      "raw_file": self.raw.path.name if self.raw and self.raw.path else None,
                      "summaries_file": self.summaries.path.name if self.summaries and self.summaries.path else None,
                      "records_pending": len(self.records_pending), "records_lost": self.records_lost,
@@ -981,7 +1043,7 @@ class Daemon:
                 upload = {"state": "error", "last_error": str(exc)}
         with self._lock:
             errors = list(self._errors)
-        pipeline_status = {}
+        pipeline_status: dict = {}
         if self.pipeline is not None:
             try:
                 pipeline_status = self.pipeline.status()
@@ -999,7 +1061,8 @@ class Daemon:
                        "storage": len(self.store_q), "storage_high_water": self.store_q.high_water},
             "pipeline": pipeline_status, "disk": disk, "upload": upload,
             "recovery": [r.describe() for r in self.recovery],
-            "memory": {**memory.process_memory(), "malloc_tuned": self.malloc_tuned, "trims": self.trims,
+            "memory": {**memory.process_memory(), "malloc_tuned": self.malloc_tuned,
+                       "pipeline_resident_bytes": self.pipeline_resident_bytes, "trims": self.trims,
                        "trim_cpu_s": self.trim_cpu_s},
             "errors_total": self._error_count, "last_errors": errors,
         }
