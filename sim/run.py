@@ -9,7 +9,7 @@
 (the ~1 km `line`) is simulated and written in bounded memory: each chunk is
 simulated by `sim.model.simulate` from a warm-up point `warmup_s` before it (the
 model starts at rest; the start transient has died out long before the chunk
-begins — see tests/test_runs_sim.py for the stitching error) and only the
+begins — see tests/test_sim_runs.py for the stitching error) and only the
 chunk's own samples are kept. Sample k is at t_k = k / f_true on the run's clock
 (t = 0 at the start of the run: the lead-in, then simulation.start_m), f_true = f_s (1 + clock_error_ppm 1e-6): the ADC's
 crystal is off by that much, while the recording states the nominal f_s.

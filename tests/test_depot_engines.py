@@ -187,7 +187,7 @@ def calibrated_fleet(tmp_path_factory):
     from edge.core.params import VehicleTrack
     from edge.depot.calibration import calibrate
     from sim.freqdomain import constant_speed_record, random_profile
-    from tests.test_calibration import WHEEL_C_M, _wheel_profile
+    from tests.test_depot_calibration import WHEEL_C_M, _wheel_profile
 
     require_module("pyarrow")
     tmp = tmp_path_factory.mktemp("calibrated")
