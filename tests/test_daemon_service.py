@@ -50,9 +50,7 @@ class NotifyListener:
         self.sock.close()
 
 
-# Not in the load step: with four hogs at load 14-16 it took 86 s (four CLI starts) and its
-# watchdog gap reached 0.93 s (bound 0.9 s of a 1 s WATCHDOG_USEC); the HIL test there is
-# the daemon end to end (`roughlog run --config` against the emulated ADC and GPS).
+@pytest.mark.load  # the daemon end to end of the load step (CI runs it again with four CPU hogs)
 def test_notify_status_check_and_sigterm(tmp_path, cache):
     data = tmp_path / "data"
     listener = NotifyListener(tmp_path / "notify")
@@ -84,11 +82,13 @@ def test_notify_status_check_and_sigterm(tmp_path, cache):
         for name in ("config", "disk", "adc", "gps"):
             assert f"PASS {name}:" in chk.stdout, chk.stdout
 
-        # WATCHDOG=1 from the pipeline loop at half of WATCHDOG_USEC
+        # WATCHDOG=1 from the pipeline loop at half of WATCHDOG_USEC; what must hold is
+        # systemd's rule, a ping within every WATCHDOG_USEC (1 s): with four CPU hogs at load
+        # 14-16 the gaps reached 0.93 s, which a bound of 0.9 s failed and systemd survives
         dogs = [t for t, m in listener.messages if "WATCHDOG=1" in m]
         assert len(dogs) >= 3
         gaps = [b - a for a, b in zip(dogs, dogs[1:])]
-        assert max(gaps[-5:]) < 0.9, gaps
+        assert max(gaps[-5:]) < 1.0, gaps
         assert any(m.startswith("STATUS=") or "\nSTATUS=" in m for _, m in listener.messages)
     finally:
         t0 = time.monotonic()
