@@ -176,10 +176,11 @@ def prefault(obj: object, max_depth: int = 6) -> int:
     maps only when first written. A buffer sized for the worst case — the derivation's
     sample buffer holds a segment at the slowest speed (`SectionDeriver`: 4 x 202 786
     samples at 10 kHz, twice, 18 MiB with the others at the reference load) — then becomes
-    resident only as the run first reaches into it: the RSS creeps up for as long as new
-    high-water marks come (found: +2.6 MiB in the first 100 min of run, +1.4 MiB in the
-    next 300, always below that size). Touched when built, the memory is taken once, at
-    start, and a later growth of the RSS is a real one (docs/operations.md, memory).
+    resident only as the run first reaches into it: the RSS creeps up, ever more slowly,
+    for as long as new high-water marks come (issue 16: the memory test's window measured
+    +2.16 MB before the daemon prefaulted, +0.50 MB after). Touched when built, the memory
+    is taken once, at start, and a later growth of the RSS is a real one
+    (docs/operations.md, Resources).
 
     Walks the attributes of objects of this project's packages (``edge``, ``drivers``)
     and the lists, tuples and dicts they hold, `max_depth` levels down. Each page's first
