@@ -14,12 +14,12 @@ import numpy as np
 from edge.core.deriver.grid import _EPS_M
 from edge.core.deriver.record import Section
 from edge.core.inverse import cell_means
-from edge.core.lazy import lazy_module
+from edge.core import dsp
 from edge.core.spectra import one_sided_density_scale
 from edge.core.wheel import harmonic_basis, sync_harmonic_sums
 from edge.core.deriver.state import DeriverState
 
-sfft = lazy_module("scipy.fft")  # imported at first use: DerivationConfig alone stays cheap (docs/performance.md)
+sfft = dsp.fft  # scipy.fft's transform without its 0.6 s import (edge.core.dsp, docs/performance.md)
 _STRETCHES = 32        # inverse mode: stretches of a segment with their own speed in the response
 
 
@@ -46,8 +46,7 @@ class InverseMode(DeriverState):
                                                    self._dx * self._wheel_dec, cfg.wheel_circumference_m,
                                                    self._wheel_harmonics, orders=self._wheel_orders)
                 self._wheel_bins = self._wheel_harmonics
-            from scipy import signal as _signal
-            self._cell_window = _signal.get_window("hann", nc)
+            self._cell_window = dsp.hann_periodic(nc)  # scipy.signal.get_window("hann", n), not its import
             s2 = float(np.sum(self._cell_window ** 2))
             k_top = min(self._n_lines, nc // 2 + 1)
             self._cell_scale = one_sided_density_scale(nc, 1.0 / self._dx, s2, self._n_lines)

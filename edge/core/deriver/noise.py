@@ -13,11 +13,11 @@ import math
 
 import numpy as np
 
-from edge.core.lazy import lazy_module
+from edge.core import dsp
 from edge.core.spectra import one_sided_density_scale
 from edge.core.deriver.state import DeriverState
 
-sfft = lazy_module("scipy.fft")  # imported at first use: DerivationConfig alone stays cheap (docs/performance.md)
+sfft = dsp.fft  # scipy.fft's transform without its 0.6 s import (edge.core.dsp, docs/performance.md)
 
 
 class NoiseEstimate(DeriverState):
@@ -39,8 +39,7 @@ class NoiseEstimate(DeriverState):
         self._nw_count = 0
         if measure:
             self._nw_psd = np.zeros((self.n_channels, self._nw // 2 + 1))
-            from scipy import signal as _sg
-            self._nw_win = _sg.get_window("hann", self._nw)
+            self._nw_win = dsp.hann_periodic(self._nw)  # scipy.signal.get_window("hann", n), not its import
             self._nw_scale = one_sided_density_scale(self._nw, self.fs, float(np.sum(self._nw_win ** 2)))
             jj = np.arange(self._nw // 2 + 1)
             self._nw_smooth = (np.clip(np.minimum(np.floor(jj / 1.06), jj - 1), 1, None).astype(np.intp),
