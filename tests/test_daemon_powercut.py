@@ -183,7 +183,10 @@ def test_sigkill_8_times_during_the_line_run(tmp_path, cache):
 SHORT_LINE = SHORT_SCENARIO.replace("length_m = 300.0", "length_m = 375.0").replace("end_m = 300.0", "end_m = 375.0")
 
 
+# Only in the load step (``-m load`` replaces the default ``-m 'not soak'``): in the main
+# run the 8 cuts above check the same, and 35-58 s more there would be over the suite's budget.
 @pytest.mark.load
+@pytest.mark.soak
 def test_sigkill_twice_during_a_short_run(tmp_path, cache):
     """The power cut of the load step (four CPU hogs in CI): 2 SIGKILLs in 25 s of run, the
     first two lives long enough to derive (the plan adapts to the measured start-up), the same
