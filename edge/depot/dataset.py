@@ -303,28 +303,20 @@ def pass_key(r: dict) -> tuple:
     return (r.get("run_id"), r.get("vehicle_id"), r.get("sensor_id"), r.get("channel"))
 
 
-def calibrated_rows(rows: Iterable[dict], stretches: Sequence[dict], key=None) -> Iterator[dict]:
+def calibrated_rows(rows: Iterable[dict], stretches: Sequence[dict], key) -> Iterator[dict]:
     """Dataset rows re-compensated with a calibration (edge.depot.calibration.calibrate_records,
-    docs/calibration.md): each row as a record, calibrated, checked again; the source and
-    partition columns kept.
-
-    key : None: one row at a time, so an engine can map it over partitions. Else the
-        passes' grouping (edge.depot.aggregate.pass_group_key): the rows are calibrated
-        together and the rail without the wheel is published where the average over a
-        group's passes is sure enough (combine_passes), as `roughlog aggregate
-        --calibration` does; an engine hands in whole groups (all rows of one key).
+    docs/calibration.md), calibrated together (the coherent wheel removal needs a pass's
+    sections together), the rail without the wheel published where the average over a
+    group's passes is sure enough (combine_passes, grouped by `key`:
+    edge.depot.aggregate.pass_group_key), as `roughlog aggregate --calibration` does;
+    each checked again as a row (calibrated_row), the source and partition columns kept.
     """
     from edge.depot.calibration import calibrate_records, combine_passes
 
-    out = calibrated_row
-    if key is None:
-        for row in rows:
-            yield out(row, calibrate_records([record_from_row(row)], stretches)[0])
-        return
     rows = list(rows)
     recs = combine_passes(calibrate_records([record_from_row(r) for r in rows], stretches), key=key)
     for row, rec in zip(rows, recs):
-        yield out(row, rec)
+        yield calibrated_row(row, rec)
 
 
 # --- the upload root ---------------------------------------------------------------
