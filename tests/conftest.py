@@ -7,11 +7,12 @@ is skipped saying what is missing.
 
 from __future__ import annotations
 
-import concurrent.futures
 import importlib.util
 import os
 import shutil
-import threading
+import signal
+import subprocess
+import sys
 
 import pytest
 
@@ -48,33 +49,35 @@ def _needs_guest(item: pytest.Item) -> bool:
 
 
 #: The guest image's build, started in the background at collection time (below).
-_guest_build: concurrent.futures.Future | None = None
+_guest_build: subprocess.Popen | None = None
 
 
 def pytest_collection_modifyitems(session: pytest.Session, config: pytest.Config, items: list[pytest.Item]) -> None:
     """The tests that boot the qemu guest run last, and a clean checkout (as in CI)
-    starts building the guest image in a background thread as soon as the tests are
+    starts building the guest image in a background process as soon as the tests are
     collected: the build (3-6 minutes, most of it debootstrap and pip waiting on the
-    package mirror) overlaps the rest of the suite instead of adding to it."""
+    package mirror) overlaps the rest of the suite instead of adding to it. A process,
+    not a thread: the tests that measure this process's memory must see only their own."""
     global _guest_build
     guest = [it for it in items if _needs_guest(it)]
     if not guest:
         return
     items[:] = [it for it in items if not _needs_guest(it)] + guest
-    from hil.guest import build_image, cached_image, guest_status
+    from hil.guest import cached_image, guest_status
 
     if guest_status()[0] and cached_image() is None:
-        _guest_build = concurrent.futures.Future()
-        fut = _guest_build
+        # its errors are not lost: the fixture's own build_image() (under the image's
+        # lock, after this one) reuses what it built or fails naming the step
+        _guest_build = subprocess.Popen([sys.executable, "-c", "from hil.guest import build_image; build_image()"],
+                                        stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                        stderr=subprocess.DEVNULL, start_new_session=True)
 
-        def build() -> None:
-            try:
-                fut.set_result(build_image())
-            except BaseException as exc:  # noqa: BLE001 - handed to the fixture that waits for it
-                fut.set_exception(exc)
 
-        # a daemon thread: a session that ends early (-x) does not wait for the build
-        threading.Thread(target=build, name="guest-build", daemon=True).start()
+def pytest_unconfigure(config: pytest.Config) -> None:
+    # a session that ended before the guest's tests (-x, a failure) does not leave the build running
+    if _guest_build is not None and _guest_build.poll() is None:
+        os.killpg(_guest_build.pid, signal.SIGTERM)
+        _guest_build.wait()
 
 
 @pytest.fixture(scope="session")
@@ -89,7 +92,7 @@ def guest_image():
         missing(f"the vcan guest cannot be built here: {why}")
     try:
         if _guest_build is not None:
-            return _guest_build.result()
+            _guest_build.wait()
         return build_image()
     except GuestError as exc:
         missing(f"the vcan guest could not be built: {exc}")
