@@ -16,6 +16,7 @@
 from __future__ import annotations
 
 import json
+import mmap
 import os
 import subprocess
 import sys
@@ -102,9 +103,17 @@ class _Holder:
     __module__ = "edge.test_holder"
 
     def __init__(self) -> None:
-        self.buf = np.zeros((4, 1 << 18))          # 8 MiB, mapped on first write
-        self.nested = {"a": [np.zeros(1 << 18)]}   # 2 MiB, two levels down
+        # fresh anonymous mappings, as np.zeros gets from calloc for a buffer this big in a
+        # new process: in this long-lived test process malloc may hand np.zeros memory it
+        # already holds (resident), which would leave prefault nothing to map
+        self.buf = _fresh(4 * (1 << 18)).reshape(4, 1 << 18)   # 8 MiB, mapped on first write
+        self.nested = {"a": [_fresh(1 << 18)]}                  # 2 MiB, two levels down
         self.buf[0, :8] = np.arange(8)
+
+
+def _fresh(n: int) -> np.ndarray:
+    """n float64 zeros in pages of their own that no one has written yet."""
+    return np.frombuffer(mmap.mmap(-1, n * 8, flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS), dtype=np.float64)
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="RSS from /proc")
