@@ -159,7 +159,15 @@ def powercut_run(tmp_path: Path, scenario_text: str | None, n_kills: int, seed: 
     # 4. nothing missing but what was in flight at a kill: every hole contains a kill
     start_utc = sim.start_utc_ns / 1e9
     kills_utc = [start_utc + k for k in kills_run_s]
-    holes = [(a1, b0) for (a0, a1), (b0, b1) in zip(spans, spans[1:]) if b0 - a0 > 2.5 * hop_s]
+    # a hole: a stretch of time that no section covers (the sections overlap by design);
+    # not a gap between two starts, which a slow section (braking at the end of the line)
+    # makes long with nothing missing
+    holes = []
+    covered_to = spans[0][1]
+    for b0, b1 in spans[1:]:
+        if b0 - covered_to > 1.5 * hop_s:
+            holes.append((covered_to, b0))
+        covered_to = max(covered_to, b1)
     for h0, h1 in holes:
         assert any(h0 - 3.0 <= k <= h1 + 0.5 for k in kills_utc), (
             f"sections missing between {h0 - start_utc:.1f} s and {h1 - start_utc:.1f} s of the run, "
